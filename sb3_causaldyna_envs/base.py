@@ -1,0 +1,128 @@
+"""The contract every task of this package follows, and which CausalDyna reads.
+
+:class:`PropertyEnv` is a Gymnasium env whose observation contains time-invariant object
+properties. It exposes, on ``env.unwrapped``:
+
+- ``observation_layout``: an :class:`~sb3_causaldyna_envs.layout.ObservationLayout`;
+- ``property_distributions``: the training distribution of each property (name -> distribution);
+- ``counterfactual_space``: the property space ``M`` of the active preset (the out-of-distribution
+  test range, or the tail values), name -> distribution;
+- ``evaluation_values``: the grid of values an evaluation sweep uses, name -> tuple;
+- ``compute_transition_reward(obs, action, next_obs)``: the task reward, vectorised over a batch
+  (not named ``compute_reward``: SB3 reads that name on ``env.unwrapped`` as the goal-env API
+  ``compute_reward(achieved_goal, desired_goal, info)`` and HER would call it with those).
+
+Properties are drawn from their distributions at every ``reset()``; ``reset(options={"mass": v})``
+sets one for that episode only.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+import gymnasium as gym
+import numpy as np
+
+from sb3_causaldyna_envs.layout import ObservationLayout
+from sb3_causaldyna_envs.properties import DistributionLike, PropertyDistribution, as_distribution
+
+
+@dataclass(frozen=True)
+class PropertyPreset:
+    """A named experimental setting of the properties.
+
+    :param train: training distribution per property (properties not named keep the env default).
+    :param counterfactual: the counterfactual space ``M`` per property (what CausalDyna imagines and
+        what the test distribution draws from).
+    :param evaluation_values: values an evaluation sweep visits, per property.
+    :param description: one line for humans.
+    """
+
+    train: Mapping[str, PropertyDistribution]
+    counterfactual: Mapping[str, PropertyDistribution]
+    evaluation_values: Mapping[str, tuple[float, ...]] = field(default_factory=dict)
+    description: str = ""
+
+
+class PropertyEnv(gym.Env):
+    """Base class of the envs with observed, per-episode object properties.
+
+    Subclasses define ``observation_layout``, ``default_properties`` (every property in the
+    observation, with its default value), ``presets`` and the simulation itself through
+    :meth:`_reset_simulation` and :meth:`step`.
+
+    :param preset: name of a preset in ``presets`` (``None`` keeps every property at its default).
+    :param counterfactual_space: overrides the preset's ``M`` (name -> distribution-like).
+    :param properties: per-property training distributions (number, distribution or dict form),
+        overriding the preset, e.g. ``mass=Uniform(0.01, 0.05)``.
+    """
+
+    observation_layout: ClassVar[ObservationLayout]
+    default_properties: ClassVar[Mapping[str, float]]
+    presets: ClassVar[Mapping[str, PropertyPreset]] = {}
+    default_preset: ClassVar[str | None] = None
+
+    def __init__(self, preset: str | None = None, counterfactual_space: Mapping[str, DistributionLike] | None = None, **properties: Any):
+        super().__init__()
+        preset = self.default_preset if preset == "default" else preset
+        if preset is not None and preset not in self.presets:
+            raise ValueError(f"preset={preset!r} is unknown; allowed are {sorted(self.presets)} or None")
+        self.preset = preset
+        chosen = self.presets[preset] if preset is not None else PropertyPreset({}, {})
+        self._check_property_names(properties, "gym.make")
+        dists = {name: as_distribution(v, name) for name, v in self.default_properties.items()}
+        dists.update(chosen.train)
+        dists.update({name: as_distribution(v, name) for name, v in properties.items()})
+        self.property_distributions: dict[str, PropertyDistribution] = dists
+        if counterfactual_space is None:
+            self.counterfactual_space: dict[str, PropertyDistribution] = dict(chosen.counterfactual)
+        else:
+            self._check_property_names(counterfactual_space, "counterfactual_space")
+            self.counterfactual_space = {
+                n: as_distribution(v, n, f"counterfactual_space[{n!r}]") for n, v in counterfactual_space.items()
+            }
+        self.evaluation_values: dict[str, tuple[float, ...]] = dict(chosen.evaluation_values)
+        self.properties: dict[str, float] = {n: float(d.support[0]) for n, d in dists.items()}
+
+    # ----------------------------------------------------------------------------------------
+    def _check_property_names(self, names: Mapping[str, Any], where: str) -> None:
+        unknown = sorted(set(names) - set(self.default_properties))
+        if unknown:
+            raise ValueError(
+                f"{where}: unknown property {unknown[0]!r} for {type(self).__name__}; "
+                f"allowed are {sorted(self.default_properties)}"
+            )
+
+    def sample_properties(self, options: Mapping[str, Any] | None = None) -> dict[str, float]:
+        """Draw this episode's properties, applying per-episode overrides from ``options``."""
+        options = dict(options or {})
+        self._check_property_names(options, "reset(options=...)")
+        values = {}
+        for name, dist in self.property_distributions.items():
+            if name in options:
+                values[name] = float(as_distribution(options[name], name, f"options[{name!r}]").sample(self.np_random))
+            else:
+                values[name] = float(dist.sample(self.np_random))
+        return values
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        self.properties = self.sample_properties(options)
+        obs, info = self._reset_simulation(self.properties)
+        return obs, info
+
+    def _reset_simulation(self, properties: dict[str, float]) -> tuple[np.ndarray, dict]:
+        """Start an episode with the given property values; return ``(obs, info)``."""
+        raise NotImplementedError
+
+    def compute_transition_reward(self, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
+        """The reward of a batch of transitions, from the observations alone.
+
+        :param obs: ``[batch, obs_dim]`` observations before the step.
+        :param action: ``[batch, act_dim]`` actions in the action space's units.
+        :param next_obs: ``[batch, obs_dim]`` observations after the step.
+        :return: ``[batch]`` rewards, equal to what ``step()`` returns.
+        """
+        raise NotImplementedError

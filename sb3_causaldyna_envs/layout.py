@@ -1,0 +1,103 @@
+"""Machine-readable observation layouts.
+
+An algorithm that intervenes on object properties must know where they are in the flat
+observation, and which entries do not change within an episode (properties, goal, object size):
+those are inputs to a dynamics model but are never predicted, so a counterfactual value stays
+exactly fixed during a model rollout.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class ObservationLayout:
+    """Names and sizes of the entries of a flat observation vector, in order.
+
+    :param fields: ``(name, size)`` pairs in observation order.
+    :param constant: names of the fields that stay constant within an episode.
+    :param properties: names of the size-1 fields holding time-invariant object properties
+        (a subset of ``constant``).
+    """
+
+    fields: tuple[tuple[str, int], ...]
+    constant: frozenset[str] = field(default_factory=frozenset)
+    properties: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "fields", tuple((str(n), int(s)) for n, s in self.fields))
+        object.__setattr__(self, "constant", frozenset(self.constant))
+        object.__setattr__(self, "properties", tuple(self.properties))
+        names = [n for n, _ in self.fields]
+        if len(set(names)) != len(names):
+            raise ValueError(f"fields: duplicate names in {names}")
+        sizes = dict(self.fields)
+        for n in self.constant:
+            if n not in sizes:
+                raise ValueError(f"constant: unknown field {n!r}; fields are {names}")
+        for n in self.properties:
+            if n not in sizes or sizes[n] != 1:
+                raise ValueError(f"properties: {n!r} must be a field of size 1")
+            if n not in self.constant:
+                raise ValueError(f"properties: {n!r} must also be listed as constant")
+
+    @classmethod
+    def build(cls, fields: Sequence[tuple[str, int]], constant: Iterable[str] = (), properties: Iterable[str] = ()) -> ObservationLayout:
+        """Build a layout; properties are added to the constant set automatically."""
+        properties = tuple(properties)
+        return cls(tuple(fields), frozenset(constant) | frozenset(properties), properties)
+
+    @property
+    def size(self) -> int:
+        """Length of the observation vector."""
+        return sum(s for _, s in self.fields)
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return tuple(n for n, _ in self.fields)
+
+    def slice(self, name: str) -> slice:
+        """The slice of ``name`` in the observation."""
+        start = 0
+        for n, s in self.fields:
+            if n == name:
+                return slice(start, start + s)
+            start += s
+        raise KeyError(f"unknown observation field {name!r}; fields are {list(self.names)}")
+
+    def index(self, name: str) -> int:
+        """The index of a size-1 field."""
+        sl = self.slice(name)
+        if sl.stop - sl.start != 1:
+            raise KeyError(f"field {name!r} has size {sl.stop - sl.start}, not 1")
+        return sl.start
+
+    @property
+    def slices(self) -> dict[str, slice]:
+        """``name -> slice`` for every field."""
+        return {n: self.slice(n) for n in self.names}
+
+    @property
+    def property_indices(self) -> dict[str, int]:
+        """``property name -> observation index``."""
+        return {n: self.index(n) for n in self.properties}
+
+    @property
+    def constant_mask(self) -> np.ndarray:
+        """Boolean mask over the observation: True where the entry is constant within an episode."""
+        mask = np.zeros(self.size, dtype=bool)
+        for n in self.constant:
+            mask[self.slice(n)] = True
+        return mask
+
+    def to_dict(self) -> dict:
+        """A JSON-friendly description: ``{"fields": {name: [start, stop]}, "constant": [...], "properties": [...]}``."""
+        return {
+            "fields": {n: [sl.start, sl.stop] for n, sl in self.slices.items()},
+            "constant": sorted(self.constant),
+            "properties": list(self.properties),
+        }
