@@ -1,0 +1,3 @@
+from sb3_causaldyna.causaldyna.causaldyna import CausalDyna
+
+__all__ = ["CausalDyna"]

@@ -1,0 +1,93 @@
+"""The counterfactual property space ``M`` and the intervention of the paper's Alg. 1.
+
+A :class:`CounterfactualSpace` knows where each property lives in the observation and which
+distribution its counterfactual values come from; :meth:`CounterfactualSpace.intervene` replaces
+``m`` by ``m_CF`` in a batch of start states.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch as th
+
+from sb3_causaldyna_envs.properties import DistributionLike, PropertyDistribution, as_distribution
+
+
+@dataclass(frozen=True)
+class CounterfactualSpace:
+    """Observation indices and counterfactual distributions of the intervened properties.
+
+    :param indices: property name -> index in the observation.
+    :param distributions: property name -> distribution of ``m_CF`` (same keys as ``indices``).
+    """
+
+    indices: Mapping[str, int]
+    distributions: Mapping[str, PropertyDistribution]
+
+    def __bool__(self) -> bool:
+        return bool(self.distributions)
+
+    def intervene(self, obs: th.Tensor, rng: np.random.Generator) -> th.Tensor:
+        """Return a copy of ``obs`` (``[n, obs_dim]``) with every property replaced by a fresh draw from ``M``."""
+        out = obs.clone()
+        for name, dist in self.distributions.items():
+            values = np.asarray(dist.sample(rng, size=obs.shape[0]), dtype=np.float32)
+            out[:, self.indices[name]] = th.as_tensor(values, device=obs.device, dtype=obs.dtype)
+        return out
+
+    def describe(self) -> dict[str, Any]:
+        return {name: {"index": int(self.indices[name]), "distribution": repr(d)} for name, d in self.distributions.items()}
+
+
+def build_counterfactual_space(
+    spec: str | Mapping[str, DistributionLike] | None,
+    property_indices: Mapping[str, int] | None,
+    env_indices: Mapping[str, int] | None,
+    env_space: Mapping[str, PropertyDistribution] | None,
+    obs_dim: int,
+) -> CounterfactualSpace | None:
+    """Resolve the user's ``counterfactual_space`` / ``property_indices`` against what the env declares.
+
+    :param spec: ``"env"`` (the env's declared space), ``None`` (no intervention) or an explicit
+        ``name -> distribution`` mapping.
+    :param property_indices: explicit ``name -> observation index`` (overrides the env's layout).
+    :param env_indices: the env's ``name -> index`` (``None`` if it declares none).
+    :param env_space: the env's declared counterfactual space (``None`` if it declares none).
+    :param obs_dim: observation width, to check indices.
+    :return: the resolved space, or ``None`` when no property is known (the algorithm then acts as MBPO).
+    """
+    if spec is None:
+        return None
+    indices = dict(env_indices or {})
+    if property_indices is not None:
+        if not isinstance(property_indices, Mapping):
+            raise ValueError(f"property_indices={property_indices!r}: expected a mapping name -> observation index")
+        indices = {str(k): v for k, v in property_indices.items()}
+    for name, idx in indices.items():
+        if isinstance(idx, bool) or not isinstance(idx, (int, np.integer)) or not 0 <= int(idx) < obs_dim:
+            raise ValueError(f"property_indices[{name!r}]={idx!r}: must be an integer index in [0, {obs_dim - 1}]")
+    if len(set(int(i) for i in indices.values())) != len(indices):
+        raise ValueError(f"property_indices={indices!r}: indices overlap; each property needs its own observation entry")
+    if isinstance(spec, str):
+        if spec != "env":
+            raise ValueError(f"counterfactual_space={spec!r}: allowed are 'env', None or a mapping name -> distribution")
+        if not env_space:
+            return None
+        dists = dict(env_space)
+    elif isinstance(spec, Mapping):
+        dists = {str(n): as_distribution(v, str(n), f"counterfactual_space[{n!r}]") for n, v in spec.items()}
+    else:
+        raise ValueError(f"counterfactual_space={spec!r}: allowed are 'env', None or a mapping name -> distribution")
+    missing = sorted(set(dists) - set(indices))
+    if missing:
+        raise ValueError(
+            f"counterfactual_space names property {missing[0]!r}, whose observation index is unknown; "
+            f"known properties are {sorted(indices)} (give property_indices={{{missing[0]!r}: index}})"
+        )
+    if not dists:
+        return None
+    return CounterfactualSpace({n: int(indices[n]) for n in dists}, dists)

@@ -1,0 +1,128 @@
+"""A bootstrap ensemble of probabilistic networks, batched over members in every layer.
+
+Every layer holds its weights as one ``[members, in, out]`` tensor, so a forward pass of all
+members (or of any subset, e.g. the elites, each on its own slice of the batch) is one batched
+matrix product per layer, with no Python loop over members.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch as th
+from torch import nn
+from torch.nn import functional as F
+
+
+class EnsembleLinear(nn.Module):
+    """A linear layer with an independent weight matrix per ensemble member.
+
+    :param n_members: number of members.
+    :param in_features: input width.
+    :param out_features: output width.
+    """
+
+    def __init__(self, n_members: int, in_features: int, out_features: int):
+        super().__init__()
+        self.weight = nn.Parameter(th.empty(n_members, in_features, out_features))
+        self.bias = nn.Parameter(th.zeros(n_members, 1, out_features))
+        # Truncated normal with std 1/(2 sqrt(fan_in)), as the MBPO/PETS models use.
+        std = 1.0 / (2.0 * math.sqrt(in_features))
+        nn.init.trunc_normal_(self.weight, std=std, a=-2 * std, b=2 * std)
+
+    def forward(self, x: th.Tensor, members: th.Tensor | None = None) -> th.Tensor:
+        """:param x: ``[n, batch, in]`` where ``n`` is the number of members used.
+        :param members: indices of the members to use (all when ``None``).
+        """
+        weight, bias = (self.weight, self.bias) if members is None else (self.weight[members], self.bias[members])
+        return th.baddbmm(bias, x, weight)
+
+
+class ProbabilisticEnsemble(nn.Module):
+    """Gaussian ensemble: each member maps a normalised input to a mean and a bounded log-variance
+    of a normalised target.
+
+    The log-variance is clamped softly between learned per-member bounds (initialised at -10 and
+    0.5), which keeps variances finite away from the data while staying differentiable.
+
+    :param input_dim: input width.
+    :param output_dim: target width.
+    :param n_members: ensemble size.
+    :param net_arch: hidden layer widths.
+    :param activation_fn: activation class (Swish / SiLU by default, as the paper).
+    :param n_elites: how many members are kept as elites after a fit (all by default).
+    """
+
+    def __init__(
+        self,
+        input_dim: int,
+        output_dim: int,
+        n_members: int = 7,
+        net_arch: Sequence[int] = (200, 200, 200),
+        activation_fn: type[nn.Module] = nn.SiLU,
+        n_elites: int | None = None,
+    ):
+        super().__init__()
+        self.input_dim, self.output_dim, self.n_members = int(input_dim), int(output_dim), int(n_members)
+        widths = [self.input_dim, *[int(w) for w in net_arch]]
+        self.hidden = nn.ModuleList(EnsembleLinear(n_members, a, b) for a, b in zip(widths[:-1], widths[1:]))
+        self.activation = activation_fn()
+        self.head = EnsembleLinear(n_members, widths[-1], 2 * self.output_dim)
+        self.max_logvar = nn.Parameter(th.full((n_members, 1, self.output_dim), 0.5))
+        self.min_logvar = nn.Parameter(th.full((n_members, 1, self.output_dim), -10.0))
+        # Normalisers (set from the training split at every fit) and the current elites; buffers,
+        # so they travel with state_dict() through save/load.
+        self.register_buffer("input_mean", th.zeros(self.input_dim))
+        self.register_buffer("input_std", th.ones(self.input_dim))
+        self.register_buffer("target_mean", th.zeros(self.output_dim))
+        self.register_buffer("target_std", th.ones(self.output_dim))
+        self.register_buffer("elites", th.arange(n_members if n_elites is None else n_elites))
+
+    def forward(self, x: th.Tensor, members: th.Tensor | None = None) -> tuple[th.Tensor, th.Tensor]:
+        """Mean and log-variance of the normalised target for normalised inputs ``x: [n, batch, in]``."""
+        h = x
+        for layer in self.hidden:
+            h = self.activation(layer(h, members))
+        out = self.head(h, members)
+        mean, raw_logvar = out[..., : self.output_dim], out[..., self.output_dim :]
+        max_lv = self.max_logvar if members is None else self.max_logvar[members]
+        min_lv = self.min_logvar if members is None else self.min_logvar[members]
+        logvar = max_lv - F.softplus(max_lv - raw_logvar)
+        logvar = min_lv + F.softplus(logvar - min_lv)
+        return mean, logvar
+
+    def set_normalizers(self, inputs: th.Tensor, targets: th.Tensor) -> None:
+        """Standardise inputs and targets by the statistics of ``inputs``/``targets`` (``[N, dim]``).
+
+        Entries that do not vary (e.g. a property held fixed in training) keep a unit scale, so
+        a counterfactual value there becomes a finite, if large, z-score instead of a division by 0.
+        """
+        for data, mean, std in ((inputs, self.input_mean, self.input_std), (targets, self.target_mean, self.target_std)):
+            m, s = data.mean(0), data.std(0)
+            mean.copy_(m)
+            std.copy_(th.where(s > 1e-6, s, th.ones_like(s)))
+
+    def normalize_inputs(self, x: th.Tensor) -> th.Tensor:
+        return (x - self.input_mean) / self.input_std
+
+    def nll_loss(self, x: th.Tensor, y: th.Tensor) -> th.Tensor:
+        """Gaussian negative log-likelihood (without the constant) summed over members, plus the
+        penalty that keeps the learned log-variance bounds tight.
+
+        :param x: normalised inputs ``[members, batch, in]``.
+        :param y: normalised targets ``[members, batch, out]``.
+        """
+        mean, logvar = self(x)
+        nll = ((mean - y) ** 2 * th.exp(-logvar) + logvar).mean(dim=(1, 2)).sum()
+        return nll + 0.01 * (self.max_logvar.sum() - self.min_logvar.sum())
+
+    @th.no_grad()
+    def mse(self, x: th.Tensor, y: th.Tensor, chunk: int = 8192) -> th.Tensor:
+        """Per-member mean squared error of the mean prediction on one shared normalised set ``[N, dim]``."""
+        total = th.zeros(self.n_members, device=x.device)
+        for start in range(0, x.shape[0], chunk):
+            xb = x[start : start + chunk].expand(self.n_members, -1, -1)
+            mean, _ = self(xb)
+            total += ((mean - y[start : start + chunk]) ** 2).mean(-1).sum(-1)
+        return total / max(x.shape[0], 1)

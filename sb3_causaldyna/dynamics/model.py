@@ -1,0 +1,117 @@
+"""The world model as the paper's structural causal model (its Fig. 2).
+
+The state is ``s = [s_-m ; m]``. The ensemble predicts the change of the time-varying entries
+``s_-m`` (and, when the env offers no reward function, the reward) from ``(s, a)``; the entries that
+are constant within an episode (the properties ``m``, the goal, the object size) are inputs only and
+are copied through unchanged. A counterfactual ``m_CF`` therefore stays exactly fixed over all K
+steps of a rollout.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import torch as th
+from torch import nn
+
+from sb3_causaldyna.dynamics.ensemble import ProbabilisticEnsemble
+from sb3_causaldyna.dynamics.trainer import FitResult, fit_ensemble
+
+
+class DynamicsModel(nn.Module):
+    """Predicts ``(next_obs, reward)`` from ``(obs, action)`` with a probabilistic ensemble.
+
+    :param obs_dim: observation width.
+    :param action_dim: action width.
+    :param constant_mask: boolean mask of the observation entries that are constant within an
+        episode (copied through, never predicted).
+    :param learn_reward: predict the reward too (when the env has no reward function).
+    :param n_members: ensemble size.
+    :param n_elites: members used for rollouts.
+    :param net_arch: hidden widths.
+    :param activation_fn: activation class.
+    :param out_of_range_margin: a predicted entry further than this many data ranges outside the
+        range seen in the training data marks the prediction as invalid.
+    """
+
+    def __init__(
+        self,
+        obs_dim: int,
+        action_dim: int,
+        constant_mask: np.ndarray,
+        learn_reward: bool,
+        n_members: int = 7,
+        n_elites: int = 5,
+        net_arch: Sequence[int] = (200, 200, 200),
+        activation_fn: type[nn.Module] = nn.SiLU,
+        out_of_range_margin: float = 1.0,
+    ):
+        super().__init__()
+        constant_mask = np.asarray(constant_mask, dtype=bool)
+        self.obs_dim, self.action_dim, self.learn_reward = int(obs_dim), int(action_dim), bool(learn_reward)
+        self.n_elites = int(n_elites)
+        self.out_of_range_margin = float(out_of_range_margin)
+        self.register_buffer("dynamic_idx", th.as_tensor(np.flatnonzero(~constant_mask), dtype=th.long))
+        self.n_dynamic = int(self.dynamic_idx.numel())
+        self.ensemble = ProbabilisticEnsemble(
+            self.obs_dim + self.action_dim, self.n_dynamic + int(self.learn_reward), n_members, net_arch, activation_fn, n_elites
+        )
+        self.register_buffer("obs_low", th.full((self.n_dynamic,), -float("inf")))
+        self.register_buffer("obs_high", th.full((self.n_dynamic,), float("inf")))
+
+    # ----------------------------------------------------------------------------------------
+    def targets(self, obs: th.Tensor, next_obs: th.Tensor, reward: th.Tensor) -> th.Tensor:
+        """Training targets: the change of the dynamic entries (and the reward)."""
+        delta = next_obs[:, self.dynamic_idx] - obs[:, self.dynamic_idx]
+        return th.cat([delta, reward.reshape(-1, 1)], 1) if self.learn_reward else delta
+
+    def fit(
+        self, obs: th.Tensor, actions: th.Tensor, next_obs: th.Tensor, rewards: th.Tensor, optimizer: th.optim.Optimizer, rng: np.random.Generator, **kwargs
+    ) -> FitResult:
+        """Fit the ensemble on real transitions (see :func:`~sb3_causaldyna.dynamics.trainer.fit_ensemble`)."""
+        dyn = next_obs[:, self.dynamic_idx]
+        span = (dyn.max(0).values - dyn.min(0).values).clamp_min(1e-6)
+        self.obs_low.copy_(dyn.min(0).values - self.out_of_range_margin * span)
+        self.obs_high.copy_(dyn.max(0).values + self.out_of_range_margin * span)
+        inputs = th.cat([obs, actions], 1)
+        return fit_ensemble(self.ensemble, optimizer, inputs, self.targets(obs, next_obs, rewards), rng, self.n_elites, **kwargs)
+
+    @th.no_grad()
+    def sample(self, obs: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, th.Tensor | None, th.Tensor]:
+        """Sample one step for a batch: each sample is assigned one elite at random, and each elite
+        runs only on its own slice of the batch (one batched matmul per layer).
+
+        :return: ``(next_obs, reward or None, valid)``; ``valid`` is False where the prediction is
+            non-finite or wildly outside the range of the training data.
+        """
+        n = obs.shape[0]
+        elites = self.ensemble.elites
+        n_el = elites.numel()
+        per = -(-n // n_el)
+        perm = th.randperm(n, device=obs.device)
+        pad = per * n_el - n
+        order = th.cat([perm, perm[:pad]]) if pad else perm
+        x = self.ensemble.normalize_inputs(th.cat([obs, actions], 1)[order]).view(n_el, per, -1)
+        mean, logvar = self.ensemble(x, elites)
+        draw = (mean + th.randn_like(mean) * th.exp(0.5 * logvar)).reshape(n_el * per, -1)[: n]
+        out = th.empty_like(draw)
+        out[perm] = draw
+        out = out * self.ensemble.target_std + self.ensemble.target_mean
+        next_obs = obs.clone()
+        next_obs[:, self.dynamic_idx] = obs[:, self.dynamic_idx] + out[:, : self.n_dynamic]
+        dyn = next_obs[:, self.dynamic_idx]
+        valid = th.isfinite(out).all(1) & ((dyn >= self.obs_low) & (dyn <= self.obs_high)).all(1)
+        reward = out[:, self.n_dynamic] if self.learn_reward else None
+        return next_obs, reward, valid
+
+    @th.no_grad()
+    def disagreement(self, obs: th.Tensor, actions: th.Tensor) -> float:
+        """Mean (over samples and predicted entries) std of the elites' mean predictions, in
+        normalised target units: the ensemble's epistemic uncertainty on these inputs."""
+        if obs.shape[0] == 0:
+            return float("nan")
+        elites = self.ensemble.elites
+        x = self.ensemble.normalize_inputs(th.cat([obs, actions], 1)).expand(elites.numel(), -1, -1)
+        mean, _ = self.ensemble(x, elites)
+        return float(mean.std(0).mean()) if elites.numel() > 1 else 0.0

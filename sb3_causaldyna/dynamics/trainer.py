@@ -1,0 +1,117 @@
+"""Fitting the ensemble: holdout split, bootstrap, early stopping with per-member snapshots, elites."""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch as th
+
+from sb3_causaldyna.dynamics.ensemble import ProbabilisticEnsemble
+
+
+@dataclass
+class FitResult:
+    """What one fit did (logged by the algorithm)."""
+
+    epochs: int
+    updates: int
+    train_loss: float
+    holdout_mse: float
+    holdout_mse_per_member: list[float]
+    elites: list[int]
+    seconds: float
+    n_train: int
+    n_holdout: int
+
+
+def fit_ensemble(
+    model: ProbabilisticEnsemble,
+    optimizer: th.optim.Optimizer,
+    inputs: th.Tensor,
+    targets: th.Tensor,
+    rng: np.random.Generator,
+    n_elites: int,
+    holdout_ratio: float = 0.2,
+    max_holdout: int = 5000,
+    batch_size: int = 256,
+    epoch_size: int = 10_000,
+    max_epochs: int = 20,
+    patience: int = 5,
+    min_improvement: float = 0.01,
+    max_seconds: float | None = None,
+) -> FitResult:
+    """Fit ``model`` on ``(inputs, targets)`` (raw ``[N, dim]`` tensors on the model's device).
+
+    The data is split at random into a training part and a holdout of ``holdout_ratio`` (at most
+    ``max_holdout`` samples). Each member trains on its own bootstrap resample of the training part.
+    After every epoch (``epoch_size`` samples per member, or one pass if the training part is
+    smaller) each member's holdout MSE is measured; a member that improved by more than
+    ``min_improvement`` (relative) is snapshotted. Training stops after ``patience`` epochs in
+    which no member improved, or at ``max_epochs`` / ``max_seconds``; then every member is restored
+    to its best snapshot and the ``n_elites`` best become the elites.
+    """
+    start = time.perf_counter()
+    n = inputs.shape[0]
+    n_holdout = min(int(n * holdout_ratio), max_holdout) if n > 1 else 0
+    perm = th.as_tensor(rng.permutation(n), device=inputs.device)
+    hold_idx, train_idx = perm[:n_holdout], perm[n_holdout:]
+    model.set_normalizers(inputs[train_idx], targets[train_idx])
+    x_all = model.normalize_inputs(inputs)
+    y_all = (targets - model.target_mean) / model.target_std
+    x_train, y_train = x_all[train_idx], y_all[train_idx]
+    # With too little data for a holdout, early stopping watches the training data instead.
+    x_hold, y_hold = (x_all[hold_idx], y_all[hold_idx]) if n_holdout > 0 else (x_train, y_train)
+    n_train = x_train.shape[0]
+    n_members = model.n_members
+    bootstrap = th.as_tensor(rng.integers(0, n_train, size=(n_members, n_train)), device=inputs.device)
+
+    # "best" starts at the current (warm-started) model's holdout error: a finite value, so the
+    # relative-improvement test never divides inf by inf.
+    best = model.mse(x_hold, y_hold).clone()
+    # Every parameter has the member dimension first, so a member's snapshot is a slice of it.
+    snapshot = {k: p.detach().clone() for k, p in model.named_parameters()}
+    epochs_since_improvement, updates, epoch, train_loss = 0, 0, 0, float("nan")
+    steps_per_epoch = max(1, math.ceil(min(n_train, epoch_size) / batch_size))
+    for epoch in range(1, max_epochs + 1):
+        losses = []
+        for _ in range(steps_per_epoch):
+            pick = th.as_tensor(rng.integers(0, n_train, size=(n_members, batch_size)), device=inputs.device)
+            rows = th.gather(bootstrap, 1, pick)
+            loss = model.nll_loss(x_train[rows], y_train[rows])
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            losses.append(loss.detach())
+            updates += 1
+        train_loss = float(th.stack(losses).mean()) / n_members
+        current = model.mse(x_hold, y_hold)
+        improved = (best - current) / best.abs().clamp_min(1e-12) > min_improvement
+        if bool(improved.any()):
+            best = th.where(improved, current, best)
+            params = dict(model.named_parameters())
+            for k, saved in snapshot.items():
+                saved[improved] = params[k].detach()[improved]
+            epochs_since_improvement = 0
+        else:
+            epochs_since_improvement += 1
+        if epochs_since_improvement >= patience:
+            break
+        if max_seconds is not None and time.perf_counter() - start > max_seconds:
+            break
+    model.load_state_dict({**model.state_dict(), **snapshot})
+    order = th.argsort(best)
+    model.elites.copy_(th.sort(order[:n_elites]).values)
+    return FitResult(
+        epochs=epoch,
+        updates=updates,
+        train_loss=train_loss,
+        holdout_mse=float(best[model.elites].mean()),
+        holdout_mse_per_member=[float(v) for v in best],
+        elites=[int(i) for i in model.elites],
+        seconds=time.perf_counter() - start,
+        n_train=n_train,
+        n_holdout=n_holdout,
+    )

@@ -1,0 +1,106 @@
+"""What every cell records about where and how it ran, and the file helpers the records use.
+
+Files are written atomically (a temporary file in the same folder, then ``os.replace``): a run
+killed mid-write leaves the previous version, never a truncated file.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import platform
+import subprocess
+import sys
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+from sb3_causaldyna.evaluation.callbacks import write_csv_atomic as write_csv  # noqa: F401  (one implementation)
+
+
+def software_versions() -> dict[str, str]:
+    """Versions of python, torch, stable-baselines3, gymnasium, numpy and this package."""
+    import gymnasium
+    import numpy
+    import stable_baselines3
+    import torch
+
+    import sb3_causaldyna
+
+    return {
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "stable_baselines3": stable_baselines3.__version__,
+        "gymnasium": gymnasium.__version__,
+        "numpy": numpy.__version__,
+        "sb3_causaldyna": sb3_causaldyna.__version__,
+    }
+
+
+def machine_description() -> dict[str, Any]:
+    """CPU model (``lscpu``'s "Model name", else ``/proc/cpuinfo``), core count, OS and host name."""
+    model = None
+    try:
+        out = subprocess.run(["lscpu"], capture_output=True, text=True, timeout=10, env={**os.environ, "LC_ALL": "C"}).stdout
+        model = next((line.split(":", 1)[1].strip() for line in out.splitlines() if line.startswith("Model name")), None)
+    except (OSError, subprocess.SubprocessError):
+        pass
+    if model is None and Path("/proc/cpuinfo").is_file():
+        lines = Path("/proc/cpuinfo").read_text().splitlines()
+        model = next((line.split(":", 1)[1].strip() for line in lines if line.startswith("model name")), None)
+    return {
+        "cpu_model": model or platform.processor() or "unknown",
+        "cpu_count": available_cores(),
+        "platform": platform.platform(),
+        "hostname": platform.node(),
+    }
+
+
+def available_cores() -> int:
+    """Cores this process may run on (the affinity mask where the OS has one)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+def command_line(argv: list[str] | None = None) -> str:
+    """The command as a shell line: ``causaldyna-experiment <argv>`` (``sys.argv[1:]`` by default)."""
+    import shlex
+
+    return shlex.join(["causaldyna-experiment", *(sys.argv[1:] if argv is None else argv)])
+
+
+def to_jsonable(value: Any) -> Any:
+    """``value`` with only JSON types: mappings and sequences recursively, numpy scalars unwrapped, NaN as None, others as repr."""
+    if isinstance(value, Mapping):
+        return {str(k): to_jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [to_jsonable(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return None  # JSON has no NaN
+    if hasattr(value, "item") and callable(value.item):  # numpy scalars
+        return to_jsonable(value.item())
+    if isinstance(value, (str, int, float, bool)) or value is None:
+        return value
+    return repr(value)
+
+
+def write_json(path: str | os.PathLike, data: Mapping[str, Any]) -> None:
+    """Write ``data`` as indented JSON, atomically (non-JSON values become their ``repr``, NaN becomes null)."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w") as f:
+        json.dump(to_jsonable(data), f, indent=2, sort_keys=False)
+        f.write("\n")
+    os.replace(tmp, path)
+
+
+def read_json(path: str | os.PathLike) -> dict[str, Any] | None:
+    """The JSON object in ``path``, or ``None`` if the file does not exist."""
+    path = Path(path)
+    if not path.is_file():
+        return None
+    with open(path) as f:
+        return json.load(f)
