@@ -24,7 +24,9 @@ LAST_N_STEPS = 20
 class Predictor(Protocol):
     """Anything with SB3's ``predict``: an algorithm, a policy, or a scripted controller."""
 
-    def predict(self, observation: Any, state: Any = None, episode_start: Any = None, deterministic: bool = False) -> tuple[Any, Any]: ...
+    def predict(
+        self, observation: Any, state: Any = None, episode_start: Any = None, deterministic: bool = False
+    ) -> tuple[Any, Any]: ...
 
 
 def episode_fractional_success(step_successes: Sequence[float], last_n: int = LAST_N_STEPS) -> float:
@@ -67,7 +69,9 @@ def run_episode(
     obs, _ = env.reset(seed=seed, options={property_name: value})
     applied = float(env.unwrapped.properties[property_name])
     if not np.isclose(applied, value):
-        raise RuntimeError(f"{type(env.unwrapped).__name__} ignored reset(options={{{property_name!r}: {value}}}): the episode has {applied}")
+        raise RuntimeError(
+            f"{type(env.unwrapped).__name__} ignored reset(options={{{property_name!r}: {value}}}): the episode has {applied}"
+        )
     successes: list[float] = []
     total_reward = 0.0
     done = False
@@ -142,8 +146,11 @@ def evaluate_plan(
     """
     per_value = []
     episode = 0
-    for value, n in zip(plan.values, plan.episodes):
-        fsr = [run_episode(policy, env, plan.property_name, value, seed + episode + k, deterministic, last_n)["fsr"] for k in range(n)]
+    for value, n in zip(plan.values, plan.episodes, strict=True):
+        fsr = [
+            run_episode(policy, env, plan.property_name, value, seed + episode + k, deterministic, last_n)["fsr"]
+            for k in range(n)
+        ]
         episode += n
         per_value.append(np.mean(fsr))
     per_value = np.asarray(per_value)

@@ -44,10 +44,9 @@ def auc_ratio(steps: Sequence[float], fsr: Sequence[float], n_steps: int | None 
     if n_steps < 1:
         raise ValueError(f"n_steps={n_steps!r} must be >= 1")
     n = np.arange(1, n_steps + 1, dtype=float)
-    if method == "linear":
-        f = np.interp(n, steps, fsr)
-    else:
-        f = fsr[np.clip(np.searchsorted(steps, n, side="right") - 1, 0, None)]
+    # "previous": the latest evaluation at or before n (before the first one: the first one)
+    latest = np.clip(np.searchsorted(steps, n, side="right") - 1, 0, None)
+    f = np.interp(n, steps, fsr) if method == "linear" else fsr[latest]
     return float(f.mean())
 
 

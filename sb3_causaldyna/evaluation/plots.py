@@ -70,17 +70,30 @@ def plot_fsr_sweep(
     """
     fig, ax = plt.subplots(figsize=(6.4, 4.2))
     per_seed = sweep.groupby(["method", "seed", "value"])["fsr"].mean().reset_index()
-    for i, (method, rows) in enumerate(per_seed.groupby("method", sort=False)):
+    for i, method in enumerate(dict.fromkeys(sweep["method"])):  # the caller's order, not alphabetical
+        rows = per_seed[per_seed["method"] == method]
         table = rows.pivot(index="value", columns="seed", values="fsr").sort_index()
         mean, low, high = _band(table, spread)
-        label = method if not legend_values or method not in legend_values else f"{method} ({legend_name} {legend_values[method]:.2f})"
+        label = (
+            method
+            if not legend_values or method not in legend_values
+            else f"{method} ({legend_name} {legend_values[method]:.2f})"
+        )
         color = _color(method, i)
         ax.plot(mean.index, mean.values, "o-", color=color, label=label)
         ax.fill_between(mean.index, low.values, high.values, color=color, alpha=0.2)
     for x in boundaries:
         ax.axvline(x, color="black", linewidth=1.5)
-    if boundaries:
-        ax.text(0.01, 0.02, "seen | unseen", transform=ax.transAxes, fontsize=8, color="0.3")
+        ax.text(
+            x,
+            0.97,
+            " seen | unseen ",
+            transform=ax.get_xaxis_transform(),
+            ha="center",
+            va="top",
+            fontsize=8,
+            bbox={"facecolor": "white", "edgecolor": "none"},
+        )
     if property_name is None:
         property_name = str(sweep["property"].iloc[0]) if "property" in sweep else "property value"
     ax.set_xlabel(property_name)
@@ -120,9 +133,12 @@ def plot_learning_curves(
     :return: ``out_path``.
     """
     fig, axes = plt.subplots(1, len(columns), figsize=(5.2 * len(columns), 4.0), squeeze=False)
-    for ax, column in zip(axes[0], columns):
+    for ax, column in zip(axes[0], columns, strict=True):
         for i, (method, rows) in enumerate(curves.groupby("method", sort=False)):
-            aucs = [auc_ratio(r["timesteps"], r[column], n_steps, auc_method) for _, r in rows.sort_values("timesteps").groupby("seed")]
+            aucs = [
+                auc_ratio(r["timesteps"], r[column], n_steps, auc_method)
+                for _, r in rows.sort_values("timesteps").groupby("seed")
+            ]
             mean_auc, std_auc = mean_std(aucs)
             table = rows.pivot_table(index="timesteps", columns="seed", values=column).sort_index()
             mean, low, high = _band(table, spread)
@@ -169,7 +185,15 @@ def plot_head_tail(
         mean, low, high = _band(table, spread)
         errors = np.vstack([mean - low, high - mean])
         tail_label = f" (tail {mean['tail']:.2f})" if "tail" in groups else ""
-        ax.bar(x + (i - (len(methods) - 1) / 2) * width, mean.values, width, yerr=errors, capsize=3, color=_color(method, i), label=f"{method}{tail_label}")
+        ax.bar(
+            x + (i - (len(methods) - 1) / 2) * width,
+            mean.values,
+            width,
+            yerr=errors,
+            capsize=3,
+            color=_color(method, i),
+            label=f"{method}{tail_label}",
+        )
     ax.set_xticks(x, list(groups))
     ax.set_ylabel("fractional success rate")
     ax.set_ylim(0, 1.05)

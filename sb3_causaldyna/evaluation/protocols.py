@@ -39,7 +39,9 @@ def varied_property(env: gym.Env, property_name: str | None = None) -> str:
     base = env.unwrapped
     if property_name is not None:
         if property_name not in base.property_distributions:
-            raise ValueError(f"property_name={property_name!r} is not a property of {type(base).__name__}; allowed are {sorted(base.property_distributions)}")
+            raise ValueError(
+                f"property_name={property_name!r} is not a property of {type(base).__name__}; allowed are {sorted(base.property_distributions)}"
+            )
         return property_name
     candidates = sorted(base.counterfactual_space) or sorted(base.evaluation_values)
     if len(candidates) != 1:
@@ -85,7 +87,9 @@ def head_and_tail(env: gym.Env, property_name: str) -> tuple[float, tuple[float,
     """
     dist = env.unwrapped.property_distributions[property_name]
     if not isinstance(dist, Choice) or len(dist.values) < 2:
-        raise ValueError(f"head/tail needs a training distribution with several values (a Choice); {property_name!r} has {dist!r}")
+        raise ValueError(
+            f"head/tail needs a training distribution with several values (a Choice); {property_name!r} has {dist!r}"
+        )
     head = float(dist.values[int(np.argmax(dist.probs))])
     return head, tuple(float(v) for v in dist.values if float(v) != head)
 
@@ -144,12 +148,14 @@ def _distribution_points(dist: PropertyDistribution, n_episodes: int, rng: np.ra
     if isinstance(dist, Fixed):
         return [(dist.value, n_episodes, 1.0)]
     if isinstance(dist, Choice):
-        return [(float(v), n_episodes, float(p)) for v, p in zip(dist.values, dist.probs) if p > 0]
+        return [(float(v), n_episodes, float(p)) for v, p in zip(dist.values, dist.probs, strict=True) if p > 0]
     draws = np.atleast_1d(dist.sample(rng, size=n_episodes))
     return [(float(v), 1, 1.0 / n_episodes) for v in draws]
 
 
-def learning_curve_plan(env: gym.Env, protocol: str, n_episodes: int, property_name: str | None = None, seed: int = 0) -> EvaluationPlan:
+def learning_curve_plan(
+    env: gym.Env, protocol: str, n_episodes: int, property_name: str | None = None, seed: int = 0
+) -> EvaluationPlan:
     """The evaluation a learning-curve point runs, for a protocol.
 
     - ``"ood"``: ``train`` = the training distribution, ``test`` = ``counterfactual_space`` (the unseen range).
@@ -173,7 +179,9 @@ def learning_curve_plan(env: gym.Env, protocol: str, n_episodes: int, property_n
     rng = np.random.default_rng(seed)
     if check_protocol(protocol) == "ood":
         if name not in base.counterfactual_space:
-            raise ValueError(f"protocol 'ood' needs counterfactual_space[{name!r}] (the unseen test range); the env has {sorted(base.counterfactual_space)}")
+            raise ValueError(
+                f"protocol 'ood' needs counterfactual_space[{name!r}] (the unseen test range); the env has {sorted(base.counterfactual_space)}"
+            )
         group_points = {
             "train": _distribution_points(base.property_distributions[name], n_episodes, rng),
             "test": _distribution_points(base.counterfactual_space[name], n_episodes, rng),

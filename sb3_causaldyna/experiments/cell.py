@@ -23,7 +23,7 @@ import os
 import shutil
 import time
 import traceback
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -34,7 +34,14 @@ from sb3_causaldyna.evaluation.callbacks import FractionalSuccessCallback
 from sb3_causaldyna.evaluation.fractional_success import sweep_fractional_success
 from sb3_causaldyna.evaluation.metrics import auc_ratio, summarize_sweep
 from sb3_causaldyna.experiments.config import AlgoConfig
-from sb3_causaldyna.experiments.records import command_line, machine_description, read_json, software_versions, to_jsonable, write_csv, write_json
+from sb3_causaldyna.experiments.records import (
+    machine_description,
+    read_json,
+    software_versions,
+    to_jsonable,
+    write_csv,
+    write_json,
+)
 
 #: Seed of the evaluation episodes, the same for every method and training seed: all cells are
 #: evaluated on the same start states, goals and property draws.
@@ -81,7 +88,7 @@ class CellSpec:
     sweep_episodes: int
     checkpoint_freq: int
     device: str = "cpu"
-    command: str = field(default_factory=command_line)
+    command: str = ""
 
     @property
     def algo(self) -> str:
@@ -218,7 +225,9 @@ def run_cell(spec: CellSpec, verbose: int = 1) -> dict[str, Any]:
         result = read_json(result_path) or {}
         if result.get("status") == "finished" and int(result["num_timesteps"]) >= spec.total_timesteps:
             if verbose:
-                print(f"[{spec.name}] finished with {result['num_timesteps']} >= {spec.total_timesteps} steps: skipped", flush=True)
+                print(
+                    f"[{spec.name}] finished with {result['num_timesteps']} >= {spec.total_timesteps} steps: skipped", flush=True
+                )
             return {**result, "status": "skipped"}
         return _train_and_record(spec, result, verbose)
     except Exception as exc:  # record and go on with the other cells; the rerun resumes from the checkpoint
@@ -270,11 +279,21 @@ def _train_and_record(spec: CellSpec, result: dict[str, Any], verbose: int) -> d
         curve=curve_rows,
     )
     checkpoint = CellCheckpointCallback(checkpoint_dir, spec.checkpoint_freq, curve, wall_before)
-    session = {"command": spec.command, "started": time.strftime("%Y-%m-%dT%H:%M:%S"), "from_timesteps": start_steps, "resumed": state is not None}
-    result.update(status="running", total_timesteps=spec.total_timesteps, num_timesteps=start_steps, sessions=[*sessions, session])
+    session = {
+        "command": spec.command,
+        "started": time.strftime("%Y-%m-%dT%H:%M:%S"),
+        "from_timesteps": start_steps,
+        "pid": os.getpid(),
+        "resumed": state is not None,
+    }
+    result.update(
+        status="running", total_timesteps=spec.total_timesteps, num_timesteps=start_steps, sessions=[*sessions, session]
+    )
     write_json(spec.cell_dir / "result.json", result)
     if verbose:
-        print(f"[{spec.name}] {'resuming at' if state else 'starting at'} {start_steps} -> {spec.total_timesteps} steps", flush=True)
+        print(
+            f"[{spec.name}] {'resuming at' if state else 'starting at'} {start_steps} -> {spec.total_timesteps} steps", flush=True
+        )
 
     remaining = spec.total_timesteps - start_steps
     if remaining > 0:
@@ -286,7 +305,9 @@ def _train_and_record(spec: CellSpec, result: dict[str, Any], verbose: int) -> d
     write_csv(spec.cell_dir / "sweep.csv", sweep)
     frame = curve.curve_frame()
     n_steps = int(model.num_timesteps)
-    session.update(ended=time.strftime("%Y-%m-%dT%H:%M:%S"), to_timesteps=n_steps, wall_time_s=checkpoint.wall_time_s - wall_before)
+    session.update(
+        ended=time.strftime("%Y-%m-%dT%H:%M:%S"), to_timesteps=n_steps, wall_time_s=checkpoint.wall_time_s - wall_before
+    )
     result.update(
         status="finished",
         num_timesteps=n_steps,
@@ -312,5 +333,10 @@ def _train_and_record(spec: CellSpec, result: dict[str, Any], verbose: int) -> d
 def spec_to_dict(spec: CellSpec) -> dict[str, Any]:
     """A JSON-friendly view of a spec (for the experiment record)."""
     out = dataclasses.asdict(spec)
-    out["config"] = {"algo": spec.config.algo, "env_id": spec.config.env_id, "entry": spec.config.entry, "overrides": spec.config.overrides}
+    out["config"] = {
+        "algo": spec.config.algo,
+        "env_id": spec.config.env_id,
+        "entry": spec.config.entry,
+        "overrides": spec.config.overrides,
+    }
     return out

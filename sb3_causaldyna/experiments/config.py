@@ -21,6 +21,7 @@ an algorithm can be read without importing it.
 from __future__ import annotations
 
 import ast
+import contextlib
 import copy
 import importlib
 import inspect
@@ -137,15 +138,22 @@ def applicable_keys(algo: str) -> frozenset[str]:
 def split_overrides(overrides: Mapping[str, Any], algos: Sequence[str]) -> dict[str, dict[str, Any]]:
     """Which overrides apply to which algorithm (a key applies where it is a parameter).
 
-    :raises ValueError: if a key applies to none of ``algos`` (most likely a typo).
+    A key of another known algorithm is accepted and applied to none, so that a command can be
+    rerun on a subset of its methods unchanged.
+
+    :raises ValueError: if a key is a parameter of no known algorithm (most likely a typo).
     :return: algo -> the overrides applied to it.
     """
     keys = {algo: applicable_keys(algo) for algo in algos}
+    known = set().union(*keys.values())
+    for other in set(ALGORITHMS) - set(algos):
+        with contextlib.suppress(ImportError):  # an algorithm not importable yet cannot vouch for a key
+            known |= applicable_keys(other)
     for key in overrides:
         if key in REJECTED_KEYS:
             raise ValueError(f"--hyperparams {key}=...: not supported: {REJECTED_KEYS[key]}")
-        if not any(key in k for k in keys.values()):
-            raise ValueError(f"--hyperparams {key}=...: not a parameter of any of {list(algos)}")
+        if key not in known:
+            raise ValueError(f"--hyperparams {key}=...: not a parameter of any of {sorted(ALGORITHMS)}")
     return {algo: {k: v for k, v in overrides.items() if k in keys[algo]} for algo in algos}
 
 
@@ -226,9 +234,13 @@ def load_config(
         if key in RUNNER_KWARGS:
             raise ValueError(f"{where}: key {key!r} is set by the runner for every cell; remove it")
         if key not in allowed:
-            raise ValueError(f"{where}: key {key!r} is neither an rl-zoo3 key nor a parameter of {algo}; allowed are {sorted(allowed)}")
+            raise ValueError(
+                f"{where}: key {key!r} is neither an rl-zoo3 key nor a parameter of {algo}; allowed are {sorted(allowed)}"
+            )
     if entry.get("normalize") not in (None, False):
-        raise ValueError(f"{where}: normalize={entry['normalize']!r} is not supported: property interventions and FSR evaluation need raw observations")
+        raise ValueError(
+            f"{where}: normalize={entry['normalize']!r} is not supported: property interventions and FSR evaluation need raw observations"
+        )
     if int(entry.get("n_envs", 1)) < 1:
         raise ValueError(f"{where}: n_envs={entry['n_envs']!r} must be >= 1")
     config = AlgoConfig(algo, env_id, entry, dict(overrides or {}))

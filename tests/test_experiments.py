@@ -1,0 +1,179 @@
+"""Tests of sb3_causaldyna.experiments: config loading, env ids, the parallel runner, the report and resuming."""
+
+from __future__ import annotations
+
+import json
+import os
+import shlex
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+from sb3_causaldyna.experiments import load_config, parse_overrides, resolve_env_id, run_experiment
+from sb3_causaldyna.experiments.config import split_overrides
+from sb3_causaldyna.experiments.runner import main
+
+ALGOS = ["sac", "causaldyna", "mbpo"]
+#: tiny, fast cells: a few gradient steps and one short model fit
+TINY = {"learning_starts": 100, "gradient_steps": 1, "model_train_freq": 100, "model_max_epochs": 1}
+TINY_ARGS = [f"{k}={v}" for k, v in TINY.items()]
+EVAL = {"eval_freq": 100, "eval_episodes": 1, "sweep_episodes": 1, "checkpoint_freq": 100}
+
+
+def read(path: Path) -> dict:
+    return json.loads(path.read_text())
+
+
+def test_parse_and_split_overrides():
+    assert parse_overrides(["a=1", "b=[64, 64]", "c=dict(net_arch=[8])", "d=True"]) == {
+        "a": 1,
+        "b": [64, 64],
+        "c": "dict(net_arch=[8])",
+        "d": True,
+    }
+    with pytest.raises(ValueError):
+        parse_overrides(["novalue"])
+    applied = split_overrides({"counterfactual_ratio": 0.5, "learning_starts": 10}, ALGOS)
+    assert applied["causaldyna"] == {"counterfactual_ratio": 0.5, "learning_starts": 10}
+    assert applied["mbpo"] == applied["sac"] == {"learning_starts": 10}
+    with pytest.raises(ValueError, match="not a parameter"):
+        split_overrides({"learnin_starts": 10}, ALGOS)
+
+
+def test_load_config_checks_keys(tmp_path):
+    config = load_config(
+        "sac", "PuckMass-v0", {"policy_kwargs": "dict(net_arch=[8], activation_fn=nn.Tanh)", "train_freq": [1, "step"]}
+    )
+    kwargs = config.model_kwargs()
+    assert kwargs["policy_kwargs"]["net_arch"] == [8] and kwargs["train_freq"] == (1, "step")
+    assert "n_timesteps" not in kwargs and config.n_timesteps > 0
+    for bad, match in (
+        ({"normalize": True}, "normalize"),
+        ({"frame_stack": 2}, "not supported"),
+        ({"rollout_length": 3}, "neither"),
+    ):
+        (tmp_path / "sac.yml").write_text("E-v0:\n  n_timesteps: 10\n" + "".join(f"  {k}: {v}\n" for k, v in bad.items()))
+        with pytest.raises(ValueError, match=match):
+            load_config("sac", "E-v0", directory=tmp_path)
+
+
+def test_resolve_env_id():
+    assert resolve_env_id("PuckMass-v0", "unbalanced") == "PuckMassUnbalanced-v0"
+    assert resolve_env_id("PuckMassUnbalanced-v0", "unbalanced") == "PuckMassUnbalanced-v0"
+    assert resolve_env_id("PuckMass-v0", "ood") == "PuckMass-v0"
+    with pytest.raises(ValueError, match="unbalanced setting"):
+        resolve_env_id("PuckMassUnbalanced-v0", "ood")
+
+
+def test_runner_parallel_report_resume_and_skip(tmp_path):
+    out = tmp_path / "exp"
+    run = dict(out=out, algos=ALGOS, seeds=[0, 1], timesteps=300, hyperparams=TINY, n_jobs=2, verbose=0, **EVAL)
+    results = run_experiment("ood", "PuckMass-v0", **run)
+    assert [r["status"] for r in results] == ["finished"] * 6
+
+    pids = set()
+    for algo in ALGOS:
+        for seed in (0, 1):
+            cell = out / algo / f"seed_{seed}"
+            result = read(cell / "result.json")
+            assert result["num_timesteps"] == 300 and result["wall_time_s"] > 0
+            assert set(result["versions"]) >= {"python", "torch", "stable_baselines3", "sb3_causaldyna"}
+            assert result["machine"]["cpu_model"] and result["command"].startswith("run_experiment('ood', 'PuckMass-v0'")
+            assert result["hyperparams"]["learning_starts"] == 100 and result["hyperparams"]["n_timesteps"] == 300
+            assert ("counterfactual_ratio" in result["hyperparams"]) == (algo == "causaldyna")
+            pids.add(result["sessions"][0]["pid"])
+            assert pd.read_csv(cell / "learning_curve.csv")["timesteps"].tolist() == [0, 100, 200, 300]
+            assert sorted(pd.read_csv(cell / "sweep.csv")["value"].unique()) == [
+                0.5,
+                0.75,
+                1.0,
+                1.25,
+                1.5,
+                2.0,
+                2.5,
+                3.0,
+                3.5,
+                4.0,
+            ]
+            assert read(cell / "checkpoint" / "state.json")["num_timesteps"] == 300
+    assert len(pids) == 2 and os.getpid() not in pids  # two worker processes shared the six cells
+    report = (out / "report.md").read_text()
+    for algo in ALGOS:
+        assert f"| {algo} | 2 |" in report
+    assert "no paper counterpart" in report and (out / "fsr_sweep.png").is_file() and (out / "learning_curves.png").is_file()
+
+    # a larger budget continues a finished cell from its checkpoint
+    curve_before = pd.read_csv(out / "sac" / "seed_0" / "learning_curve.csv")
+    other_before = (out / "causaldyna" / "seed_0" / "result.json").read_text()
+    run_experiment("ood", "PuckMass-v0", **{**run, "algos": ["sac"], "seeds": [0], "timesteps": 500, "n_jobs": 1})
+    cell = out / "sac" / "seed_0"
+    result = read(cell / "result.json")
+    assert result["num_timesteps"] == 500 and read(cell / "checkpoint" / "state.json")["num_timesteps"] == 500
+    assert [(s["from_timesteps"], s["resumed"]) for s in result["sessions"]] == [(0, False), (300, True)]
+    curve = pd.read_csv(cell / "learning_curve.csv")
+    assert curve["timesteps"].tolist() == [0, 100, 200, 300, 400, 500]
+    pd.testing.assert_frame_equal(curve.iloc[:4], curve_before)  # appended, not recomputed
+    assert (out / "causaldyna" / "seed_0" / "result.json").read_text() == other_before
+
+    # the original command again: every cell is finished with enough steps and is skipped
+    results = run_experiment("ood", "PuckMass-v0", **{**run, "n_jobs": 1})
+    assert [r["status"] for r in results] == ["skipped"] * 6
+    assert read(cell / "result.json")["num_timesteps"] == 500
+
+
+def test_killed_run_resumes_from_checkpoint(tmp_path):
+    out = tmp_path / "exp"
+    args = [
+        "ood",
+        "--env",
+        "PuckMass-v0",
+        "--algos",
+        "sac",
+        "--seeds",
+        "0",
+        "--timesteps",
+        "1200",
+        "--out",
+        str(out),
+        "--n-jobs",
+        "1",
+    ]
+    args += [
+        "--eval-freq",
+        "100",
+        "--checkpoint-freq",
+        "100",
+        "--eval-episodes",
+        "1",
+        "--sweep-episodes",
+        "1",
+        "--hyperparams",
+        *TINY_ARGS,
+        "-q",
+    ]
+    state_path = out / "sac" / "seed_0" / "checkpoint" / "state.json"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "sb3_causaldyna.experiments", *args], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
+    try:
+        deadline = time.monotonic() + 90
+        while not state_path.is_file() and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.05)
+    finally:
+        proc.kill()
+        proc.wait()
+    killed_at = read(state_path)["num_timesteps"]
+    assert 100 <= killed_at < 1200, "the run ended before it could be killed"
+    assert read(out / "sac" / "seed_0" / "result.json")["status"] == "running"
+
+    assert main(args) == 0
+    result = read(out / "sac" / "seed_0" / "result.json")
+    assert result["status"] == "finished" and result["num_timesteps"] == 1200
+    assert result["command"] == shlex.join(["causaldyna-experiment", *args])
+    assert result["sessions"][-1]["from_timesteps"] == killed_at and result["sessions"][-1]["resumed"]
+    assert pd.read_csv(out / "sac" / "seed_0" / "learning_curve.csv")["timesteps"].tolist() == list(range(0, 1300, 100))
+    assert len(read(out / "experiment.json")["invocations"]) == 2
