@@ -1,0 +1,373 @@
+"""Tests of the PyBullet TriFinger tasks (PushingMass, PickingMass, PushingFriction)."""
+
+from __future__ import annotations
+
+import math
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pybullet as p
+import pytest
+
+import sb3_causaldyna_envs  # noqa: F401  (registers the ids)
+from sb3_causaldyna_envs.trifinger import rewards
+from sb3_causaldyna_envs.trifinger.robot import JOINT_TARGET_HIGH, JOINT_TARGET_LOW, REST_POSE, denormalise_action, pd_torque
+from sb3_causaldyna_envs.trifinger.tasks import PickingMassEnv, PushingFrictionEnv, PushingMassEnv, TriFingerTaskEnv
+
+IDS = ["PushingMass-v0", "PickingMass-v0", "PushingFriction-v0"]
+LAYOUT = TriFingerTaskEnv.observation_layout
+S = LAYOUT.slices
+
+
+def make(env_id: str = "PushingMass-v0", **kwargs) -> TriFingerTaskEnv:
+    return gym.make(env_id, **kwargs).unwrapped
+
+
+def normalised(q: np.ndarray) -> np.ndarray:
+    """Joint-position targets (rad) to the normalised action."""
+    return (2 * (q - JOINT_TARGET_LOW) / (JOINT_TARGET_HIGH - JOINT_TARGET_LOW) - 1).astype(np.float32)
+
+
+# ------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("env_id", IDS)
+def test_env_checkers(env_id):
+    from gymnasium.utils.env_checker import check_env as gym_check_env
+    from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*infinity.*")  # unbounded SI observations, on purpose
+        env = make(env_id, render_mode="rgb_array")
+        gym_check_env(env)
+        env.close()
+        env = make(env_id)
+        sb3_check_env(env)
+        env.close()
+
+
+def test_layout_and_initial_state():
+    env = make("PushingMass-v0")
+    assert LAYOUT.names == (
+        "time_left",
+        "joint_positions",
+        "joint_velocities",
+        "fingertip_positions",
+        "object_position",
+        "object_orientation",
+        "object_linear_velocity",
+        "object_angular_velocity",
+        "object_size",
+        "mass",
+        "friction",
+        "goal_position",
+        "goal_orientation",
+    )
+    assert LAYOUT.size == 53 == env.observation_space.shape[0]
+    assert LAYOUT.constant == {"object_size", "mass", "friction", "goal_position", "goal_orientation"}
+    assert LAYOUT.properties == ("mass", "friction")
+    assert env.action_space.shape == (9,) and env.action_space.dtype == np.float32
+    obs, info = env.reset(seed=0)
+    assert obs.dtype == np.float32
+    assert obs[S["time_left"]][0] == pytest.approx(10.0)
+    np.testing.assert_allclose(obs[S["joint_positions"]], REST_POSE, atol=1e-6)
+    np.testing.assert_allclose(obs[S["object_position"]], [0, -0.08, 0.0325], atol=1e-6)
+    np.testing.assert_allclose(obs[S["object_size"]], 0.065, atol=1e-7)
+    # Fingertips at rest hover 5.6 cm above the floor, as in CausalWorld.
+    np.testing.assert_allclose(obs[S["fingertip_positions"]].reshape(3, 3)[:, 2], 0.056, atol=2e-3)
+    assert set(info) == {"fractional_success", "mass", "friction"}
+    assert env.episode_steps == 250
+    assert make("PushingMass-v0", skip_frame=3).episode_steps == 833
+
+
+def test_constant_fields_stay_constant_and_time_runs_out():
+    env = make("PickingMass-v0", skip_frame=3, episode_seconds=0.12)
+    obs, _ = env.reset(seed=1)
+    mask = LAYOUT.constant_mask
+    first = obs.copy()
+    for t in range(1, 11):
+        obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
+        np.testing.assert_array_equal(obs[mask], first[mask])
+        assert obs[0] == pytest.approx(0.12 - 0.012 * t, abs=1e-6)
+        assert terminated is False
+        assert truncated is (t == 10)
+
+
+def test_same_seed_same_trajectory():
+    def rollout(env: TriFingerTaskEnv, seed: int) -> np.ndarray:
+        obs, _ = env.reset(seed=seed)
+        actions = np.random.default_rng(seed).uniform(-1, 1, (30, 9)).astype(np.float32)
+        return np.array([obs] + [env.step(a)[0] for a in actions])
+
+    a, b = make(), make()
+    first = rollout(a, 7)
+    rollout(a, 8)  # history in the same client must not leak into the next episode
+    np.testing.assert_array_equal(first, rollout(a, 7))
+    np.testing.assert_array_equal(first, rollout(b, 7))
+    assert not np.array_equal(first, rollout(b, 9))
+
+
+def test_goal_sampling():
+    push, pick = make("PushingMass-v0"), make("PickingMass-v0")
+    for seed in range(40):
+        obs, _ = push.reset(seed=seed)
+        goal = obs[S["goal_position"]]
+        assert np.hypot(goal[0], goal[1]) <= 0.11 + 1e-6 and goal[2] == pytest.approx(0.0325)
+        np.testing.assert_array_equal(obs[S["goal_orientation"]], [0, 0, 0, 1])
+        obs, _ = pick.reset(seed=seed)
+        goal = obs[S["goal_position"]]
+        assert goal[0] == goal[1] == 0 and 0.08 <= goal[2] <= 0.20
+        np.testing.assert_allclose(obs[S["object_position"]], [0, 0, 0.0325], atol=1e-6)
+    yawed = make("PushingMass-v0", goal_yaw_range=0.5)
+    yaws = [
+        2 * math.atan2(yawed.reset(seed=s)[0][S["goal_orientation"]][2], yawed.reset(seed=s)[0][S["goal_orientation"]][3])
+        for s in range(20)
+    ]
+    assert max(np.abs(yaws)) <= 0.5 + 1e-6 and np.std(yaws) > 0.1
+
+
+# ------------------------------------------------------------------------------------------------
+def test_choice_preset_frequencies():
+    env = make("PushingMassUnbalanced-v0")
+    env.reset(seed=0)
+    n = 2000
+    masses = np.array([env.reset()[0][S["mass"]][0] for _ in range(n)])
+    for value, prob in zip((0.002, 0.01, 0.05), (0.05, 0.9, 0.05), strict=True):
+        freq = np.mean(np.isclose(masses, value))
+        assert abs(freq - prob) < 4 * math.sqrt(prob * (1 - prob) / n), (value, freq)
+    assert env.counterfactual_space["mass"].values == (0.002, 0.05)
+    assert env.evaluation_values["mass"] == (0.002, 0.01, 0.05)
+
+    friction = make("PushingFrictionUnbalanced-v0")
+    friction.reset(seed=1)
+    values = np.array([friction.reset()[0][S["friction"]][0] for _ in range(1000)])
+    assert abs(np.mean(np.isclose(values, 0.55)) - 0.9) < 0.04
+    assert friction.properties["mass"] == 0.02  # the other property keeps its default
+
+
+def test_ood_presets():
+    env = make("PickingMass-v0")
+    env.reset(seed=0)
+    masses = np.array([env.reset()[0][S["mass"]][0] for _ in range(500)])
+    assert masses.min() >= 0.015 - 1e-7 and masses.max() <= 0.045 + 1e-7 and abs(masses.mean() - 0.03) < 0.002
+    assert env.counterfactual_space["mass"].support == (0.045, 0.1)
+    np.testing.assert_allclose(env.evaluation_values["mass"], np.arange(1, 11) * 0.01)
+    fr = make("PushingFriction-v0")
+    assert fr.property_distributions["friction"].support == (0.3, 0.6)
+    assert fr.counterfactual_space["friction"].support == (0.6, 0.8)
+    np.testing.assert_allclose(fr.evaluation_values["friction"], np.arange(0.3, 0.8001, 0.05))
+
+
+def test_observed_property_equals_simulated():
+    env = make("PushingFriction-v0", mass={"low": 0.01, "high": 0.1})
+    c = env._client
+    for seed in range(5):
+        obs, info = env.reset(seed=seed)
+        mass = p.getDynamicsInfo(env.arena.block, -1, physicsClientId=c)[0]
+        mu = (
+            p.getDynamicsInfo(env.arena.block, -1, physicsClientId=c)[1]
+            * p.getDynamicsInfo(env.arena.floor, -1, physicsClientId=c)[1]
+        )
+        assert obs[S["mass"]][0] == pytest.approx(mass, rel=1e-6) and info["mass"] == mass
+        assert obs[S["friction"]][0] == pytest.approx(mu, rel=1e-6) and info["friction"] == pytest.approx(mu)
+    # Per-episode override, then back to the distribution.
+    obs, info = env.reset(options={"mass": 0.08, "friction": 0.7})
+    assert p.getDynamicsInfo(env.arena.block, -1, physicsClientId=c)[0] == 0.08 and info["friction"] == 0.7
+    assert obs[S["mass"]][0] == pytest.approx(0.08)
+    assert env.reset()[1]["mass"] != 0.08
+    fixed = make("PickingMass-v0", mass=0.05)
+    assert all(fixed.reset(seed=s)[1]["mass"] == 0.05 for s in range(3))
+
+
+def _strike(env: TriFingerTaskEnv, **options) -> float:
+    """A fixed, fast swing of finger 0 that hits the pushing block from +y; block travel (m)."""
+    obs, _ = env.reset(seed=0, options=options)
+    start, end = REST_POSE.copy(), REST_POSE.copy()
+    start[:3] = [-0.2, 0.3, -0.9]  # tip just behind the block's +y face, 3.8 cm up
+    end[:3] = [-0.2, -0.2, -1.2]
+    for _ in range(15):
+        obs, *_ = env.step(normalised(start))
+    before = obs[S["object_position"]].copy()
+    for k in range(3):
+        obs, *_ = env.step(normalised(start + (end - start) * k / 2))
+    for _ in range(15):
+        obs, *_ = env.step(normalised(end))
+    return float(np.linalg.norm((obs[S["object_position"]] - before)[:2]))
+
+
+def test_physics_heavier_block_moves_less_and_friction_slows():
+    env = make("PushingMass-v0")
+    light, heavy = _strike(env, mass=0.01), _strike(env, mass=0.1)
+    assert light > 0.05 and light - heavy > 0.01, (light, heavy)
+    slippery, rough = _strike(env, friction=0.3), _strike(env, friction=0.8)
+    assert slippery - rough > 0.015, (slippery, rough)
+
+
+def test_pd_control_law():
+    q, qd = np.full(9, 0.1), np.linspace(-2, 2, 9)
+    target = denormalise_action(np.zeros(9))
+    np.testing.assert_allclose(target, (JOINT_TARGET_LOW + JOINT_TARGET_HIGH) / 2)
+    np.testing.assert_allclose(denormalise_action(np.full(9, 5.0)), JOINT_TARGET_HIGH)  # clipped
+    tau = np.clip(np.tile([10, 10, 10], 3) * (target - q) - np.tile([0.1, 0.3, 0.001], 3) * qd, -0.36, 0.36)
+    tau = np.clip(tau - np.tile([0.08, 0.08, 0.04], 3) * qd, -0.36, 0.36)
+    np.testing.assert_allclose(pd_torque(target, q, qd), tau)
+
+
+# ------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("env_id,skip", [("PushingMass-v0", 10), ("PickingMass-v0", 10), ("PushingFriction-v0", 3)])
+def test_step_reward_equals_batched_reward(env_id, skip):
+    env = make(env_id, skip_frame=skip)
+    obs, _ = env.reset(seed=3)
+    env.action_space.seed(3)
+    batch = {"obs": [], "action": [], "next_obs": [], "reward": [], "success": []}
+    for _ in range(60):
+        action = env.action_space.sample()
+        next_obs, reward, _, _, info = env.step(action)
+        for key, value in zip(batch, (obs, action, next_obs, reward, info["fractional_success"]), strict=True):
+            batch[key].append(value)
+        obs = next_obs
+    b = {k: np.array(v) for k, v in batch.items()}
+    np.testing.assert_allclose(
+        env.compute_transition_reward(b["obs"], b["action"], b["next_obs"]), b["reward"], rtol=1e-9, atol=1e-12
+    )
+    np.testing.assert_allclose(env.fractional_success(b["next_obs"]), b["success"])
+    assert np.std(b["reward"]) > 0
+
+
+def test_reward_terms_by_hand():
+    env = make("PushingMass-v0")
+    obs, _ = env.reset(seed=0)
+    obs[S["goal_position"]] = [0.2, -0.08, 0.0325]
+    nxt = obs.copy()
+    nxt[S["object_position"]] = obs[S["object_position"]] + [0.01, 0, 0]  # 1 cm towards the goal
+    tips = obs[S["fingertip_positions"]].reshape(3, 3).astype(np.float64)
+    d = lambda block: np.linalg.norm(tips - block)  # noqa: E731
+    expected_tips = d(obs[S["object_position"]]) - d(nxt[S["object_position"]])
+    terms = rewards.pushing_terms(obs[None].astype(np.float64), nxt[None].astype(np.float64), LAYOUT)[0]
+    np.testing.assert_allclose(terms, [expected_tips, 0.01, 0], atol=1e-6)
+    expected = (750 * expected_tips + 250 * 0.01) * 0.04
+    assert env.compute_transition_reward(obs[None], None, nxt[None])[0] == pytest.approx(expected, rel=1e-4)
+    weighted = make("PushingMass-v0", dense_reward_weights=(0, 1, 0), fractional_reward_weight=0)
+    assert weighted.compute_transition_reward(obs[None], None, nxt[None])[0] == pytest.approx(0.01 * 0.04, rel=1e-4)
+
+    pick = make("PickingMass-v0")
+    obs, _ = pick.reset(seed=0)
+    nxt = obs.copy()
+    nxt[S["object_position"]] = obs[S["object_position"]] + [0, 0, 0.02]  # lifted 2 cm
+    nxt[S["joint_velocities"]] = obs[S["joint_velocities"]] + 3.0
+    terms = rewards.picking_terms(obs[None].astype(np.float64), nxt[None].astype(np.float64), LAYOUT)[0]
+    gap = abs(obs[S["goal_position"]][2] - nxt[S["object_position"]][2])
+    assert terms[0] == pytest.approx(0.02, abs=1e-6) and terms[1] == pytest.approx(-gap, abs=1e-6)
+    assert terms[2] == pytest.approx(0, abs=1e-6) and terms[7] == pytest.approx(-9.0, rel=1e-6)
+    # Rest-pose tips are far outside the block, so term 7 is minus the two smallest mean distances.
+    far = np.abs(nxt[S["fingertip_positions"]].reshape(3, 3) - nxt[S["object_position"]])
+    far[far < 0.065] = 0
+    assert terms[6] == pytest.approx(-np.sort(far.mean(1))[:2].sum(), rel=1e-5)
+
+
+def _obs_with(object_position, goal_position=(0.0, 0.0, 0.0325), object_yaw=0.0, goal_yaw=0.0) -> np.ndarray:
+    obs = np.zeros((1, LAYOUT.size))
+    obs[0, S["object_size"]] = 0.065
+    obs[0, S["object_position"]] = object_position
+    obs[0, S["goal_position"]] = goal_position
+    obs[0, S["object_orientation"]] = [0, 0, math.sin(object_yaw / 2), math.cos(object_yaw / 2)]
+    obs[0, S["goal_orientation"]] = [0, 0, math.sin(goal_yaw / 2), math.cos(goal_yaw / 2)]
+    return obs
+
+
+def test_fractional_success_pinned():
+    fs = lambda *a, **k: rewards.fractional_success(_obs_with(*a, **k), LAYOUT)[0]  # noqa: E731
+    assert fs((0, 0, 0.0325)) == pytest.approx(1.0)
+    assert fs((0.2, 0, 0.0325)) == 0.0
+    assert fs((0.0325, 0, 0.0325)) == pytest.approx(0.5)  # half a block width along x
+    assert fs((0.0325, 0.0325, 0.0325)) == pytest.approx(0.25)
+    assert fs((0, 0, 0.0325 + 0.065 / 4)) == pytest.approx(0.75)
+    # A 45-degree goal: an aligned block covers half of the goal's box; a turned block all of it.
+    assert fs((0, 0, 0.0325), goal_yaw=math.pi / 4) == pytest.approx(0.5)
+    assert fs((0, 0, 0.0325), object_yaw=math.pi / 4, goal_yaw=math.pi / 4) == pytest.approx(1.0)
+    unrotated, size = np.array([0, 0, 0, 1.0]), np.full(3, 0.065)
+    half_off = rewards.box_overlap_fraction(np.array([0.0325, 0, 0]), unrotated, size, np.zeros(3), unrotated, size)
+    assert half_off == pytest.approx(0.5)
+    # And from the env: info holds the same value as the vectorised function.
+    env = make("PushingMass-v0")
+    obs, info = env.reset(seed=0)
+    assert info["fractional_success"] == pytest.approx(env.fractional_success(obs[None])[0])
+
+
+def test_aabb_matches_pybullet():
+    env = make("PickingMass-v0")
+    env.reset(seed=0)
+    orn = p.getQuaternionFromEuler([0.3, -0.5, 1.1])
+    p.resetBasePositionAndOrientation(env.arena.block, [0.01, 0.02, 0.1], orn, physicsClientId=env._client)
+    lo, hi = np.array(p.getAABB(env.arena.block, physicsClientId=env._client))
+    np.testing.assert_allclose(rewards.aabb_half_extents(np.array(orn), env.block_size), (hi - lo) / 2, atol=1e-6)
+
+
+# ------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    "kwargs,match",
+    [
+        ({"mass": 0.0}, r"mass=.*0\.0.*> 0"),
+        ({"mass": -0.01}, r"mass=.*-0\.01.*> 0"),
+        ({"friction": -0.1}, r"friction=.*-0\.1.*>= 0"),
+        ({"mass": {"values": [0.01, 0.02], "probs": [0.5, 0.6]}}, r"mass=.*probs.*sum to 1"),
+        ({"mass": {"low": 0.0, "high": 0.05}}, r"mass=.*0\.0.*> 0"),
+        ({"colour": 1.0}, r"unknown property 'colour'.*allowed are \['friction', 'mass'\]"),
+        ({"preset": "nope"}, r"preset='nope' is unknown; allowed are \['ood', 'unbalanced'\]"),
+        ({"counterfactual_space": {"mass": -1.0}}, r"counterfactual_space\['mass'\]=.*-1\.0.*> 0"),
+        ({"counterfactual_space": {"size": 1.0}}, r"counterfactual_space: unknown property 'size'"),
+        ({"skip_frame": 0}, r"skip_frame=0: must be an integer >= 1"),
+        ({"episode_seconds": 0.0}, r"episode_seconds=0\.0: must be"),
+        ({"dense_reward_weights": (1.0, 2.0)}, r"dense_reward_weights=\(1\.0, 2\.0\): .* needs 3"),
+        ({"goal_yaw_range": -1.0}, r"goal_yaw_range=-1\.0: must be in \[0, pi\]"),
+        ({"render_mode": "ansi"}, r"render_mode='ansi': allowed are None or 'rgb_array'"),
+    ],
+)
+def test_bad_construction_raises(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        gym.make("PushingMass-v0", **kwargs)
+
+
+def test_bad_reset_options_raise():
+    env = make("PickingMass-v0")
+    with pytest.raises(ValueError, match=r"options\['mass'\]=.*0.*> 0"):
+        env.reset(options={"mass": 0})
+    with pytest.raises(ValueError, match=r"options\['friction'\]=.*-1.*>= 0"):
+        env.reset(options={"friction": -1})
+    with pytest.raises(ValueError, match=r"reset\(options=...\): unknown property 'gravity'"):
+        env.reset(options={"gravity": 9.81})
+    with pytest.raises(ValueError, match=r"probs"):
+        PushingMassEnv(mass={"values": [0.01], "probs": [2.0]})
+
+
+def test_render_and_close():
+    env = make("PushingFriction-v0", render_mode="rgb_array")
+    env.reset(seed=0)
+    img = env.render()
+    assert img.shape == (240, 320, 3) and img.dtype == np.uint8 and img.std() > 10
+    assert make("PushingMass-v0").render() is None
+    env.close()
+    env.close()  # idempotent
+    assert env.render() is None
+    with pytest.raises(RuntimeError, match="closed"):
+        env.step(np.zeros(9, np.float32))
+
+
+def test_classes():
+    assert issubclass(PushingMassEnv, TriFingerTaskEnv) and PushingMassEnv.task == "pushing"
+    assert PickingMassEnv.task == "picking" and PushingFrictionEnv.presets["ood"].train["friction"].support == (0.3, 0.6)
+    assert PushingMassEnv.default_properties == {"mass": 0.02, "friction": 0.5}
+
+
+def test_fingers_collide_with_each_other_only():
+    env = make("PickingMass-v0")
+    env.reset(seed=0)
+    c, body = env._client, env.robot.body
+    p.resetBasePositionAndOrientation(env.arena.block, [0.3, 0.3, 0.5], [0, 0, 0, 1], physicsClientId=c)  # out of the way
+    env.robot.reset(REST_POSE)
+    p.performCollisionDetection(physicsClientId=c)
+    assert p.getContactPoints(body, body, physicsClientId=c) == ()  # links of one finger never touch
+    env.robot.reset(np.tile([-0.2, 0.3, -0.9], 3))  # all three tips at the arena centre
+    p.performCollisionDetection(physicsClientId=c)
+    pairs = {(cp[3], cp[4]) for cp in p.getContactPoints(body, body, physicsClientId=c)}
+    lower = env.robot.joint_indices[2::3]
+    assert pairs == {(lower[0], lower[1]), (lower[0], lower[2]), (lower[1], lower[2])}
