@@ -41,7 +41,7 @@ def test_env_id_alone_builds_the_paper_defaults():
     assert isinstance(model.policy, SAC.policy_aliases["MlpPolicy"])
     assert model.counterfactual_ratio == 0.2 and model.rollout_length == 10 and model.real_ratio == 0.2
     assert model.gradient_steps == 5 and model.learning_rate == 1e-4 and model.buffer_size == 100_000
-    assert model.ensemble_size == 7 and model.n_elites == 5 and model.model_net_arch == [200, 200, 200]
+    assert model.ensemble_size == 7 and model.n_elites == 7 and model.model_net_arch == [200, 200, 200]
     assert model.model_train_freq == 250 and model.model_learning_rate == 3e-4 and model.model_batch_size == 256
     # N_f sized to what SAC consumes between refits: 5 * 250 * 256 * 0.8 / 10.
     assert model.n_rollouts == 25_600

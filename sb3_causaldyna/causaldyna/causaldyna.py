@@ -18,6 +18,7 @@ from torch import nn
 from sb3_causaldyna.buffers import MixedReplayView, ModelReplayBuffer, real_transitions
 from sb3_causaldyna.counterfactual import CounterfactualSpace, build_counterfactual_space
 from sb3_causaldyna.dynamics.model import DynamicsModel
+from sb3_causaldyna.sac_update import fast_path_supported, fused_sac_train, set_optimizer_impl
 from sb3_causaldyna_envs.properties import DistributionLike
 
 SelfCausalDyna = TypeVar("SelfCausalDyna", bound="CausalDyna")
@@ -66,7 +67,8 @@ class CausalDyna(SAC):
         (``gradient_steps * model_train_freq * batch_size * (1 - real_ratio) / rollout_length``).
     :param real_ratio: share of real transitions in each SAC batch, in (0, 1].
     :param ensemble_size: members of the bootstrap ensemble.
-    :param n_elites: members used in rollouts (default ``min(5, ensemble_size)``).
+    :param n_elites: members used in rollouts, the ones with the lowest holdout error (default: the
+        whole ensemble, as the paper draws one member of the ensemble per step).
     :param model_net_arch: hidden widths of each member (the paper's 3 x 200).
     :param model_activation_fn: activation of the model (Swish / SiLU, as the paper).
     :param model_learning_rate: Adam learning rate of the model.
@@ -78,6 +80,11 @@ class CausalDyna(SAC):
         smaller).
     :param model_patience: epochs without a >1% holdout improvement of any member before stopping.
     :param model_max_seconds: optional wall-clock cap per refit (makes runs non-reproducible).
+    :param fast_update: run the SAC updates with :func:`~sb3_causaldyna.sac_update.fused_sac_train`
+        (same result as SB3's ``SAC.train`` within float tolerance, checked by
+        ``tests/test_fast_update.py``: critic weight gradients skipped in the actor backward, batches
+        sampled at once, no per-step ``.item()``, fused Adam kernels); ``False``: SB3's ``SAC.train``.
+        gSDE and batch norm always use SB3's path.
     :param kwargs: everything else :class:`~stable_baselines3.SAC` accepts.
     """
 
@@ -109,6 +116,7 @@ class CausalDyna(SAC):
         model_epoch_size: int = 10_000,
         model_patience: int = 5,
         model_max_seconds: float | None = None,
+        fast_update: bool = True,
         _init_setup_model: bool = True,
         **kwargs: Any,
     ):
@@ -133,7 +141,7 @@ class CausalDyna(SAC):
         if not (isinstance(holdout_ratio, (int, float)) and 0.0 < holdout_ratio < 1.0):
             raise ValueError(f"holdout_ratio={holdout_ratio!r} must be in (0, 1)")
         if n_elites is None:
-            n_elites = min(5, ensemble_size)
+            n_elites = ensemble_size
         _check_int("n_elites", n_elites, 1)
         if n_elites > ensemble_size:
             raise ValueError(f"n_elites={n_elites!r} must be <= ensemble_size={ensemble_size!r}")
@@ -164,6 +172,7 @@ class CausalDyna(SAC):
         self.model_epoch_size = int(model_epoch_size)
         self.model_patience = int(model_patience)
         self.model_max_seconds = model_max_seconds
+        self.fast_update = bool(fast_update)
         # Resolved from the env in _setup_model (and restored from the zip on load).
         self._metadata_resolved = False
         self.counterfactual_space: CounterfactualSpace | None = None
@@ -275,7 +284,11 @@ class CausalDyna(SAC):
         self.replay_buffer = MixedReplayView(real_buffer, self.model_buffer, self.real_ratio, self.gamma)  # type: ignore[assignment]
         start = time.perf_counter()
         try:
-            super().train(gradient_steps, batch_size)
+            if getattr(self, "fast_update", False) and fast_path_supported(self)[0]:
+                set_optimizer_impl([self.actor.optimizer, self.critic.optimizer, self.ent_coef_optimizer], "fused")
+                fused_sac_train(self, gradient_steps, batch_size)
+            else:
+                super().train(gradient_steps, batch_size)
         finally:
             self.replay_buffer = real_buffer
         self.timings["policy_update"] += time.perf_counter() - start

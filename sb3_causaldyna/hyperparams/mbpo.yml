@@ -1,6 +1,66 @@
-# MBPO (rl-zoo3 format: entry = env id): CausalDyna without counterfactual property generation.
-# SAC settings as in sac.yml; model settings as in causaldyna.yml.
+# MBPO (CausalDyna without counterfactual rollouts), in rl-zoo3's format: top-level key = env id;
+# rl-zoo3 keys and MBPO constructor parameters. The default --conf-file of `causaldyna-train --algo mbpo`,
+# also read by `causaldyna-experiment`. The Unbalanced entries equal the others except n_timesteps.
 #
+# Sources (paper: Zhu, Li and Elhoseiny, CausalDyna):
+#   [5.2]  paper section 5.2, "Hyperparameters" (out-of-distribution experiments)
+#   [5.3]  paper section 5.3, "Hyperparameter" (unbalanced experiments: "the remaining hyperparameters
+#          are the same as in the previous experiment")
+#   [A]    paper Appendix A, Table 1 (architectures)
+#   [B]    paper Appendix B (buffer sizes, world-model and policy training)
+#   [ours] not given by the paper: our choice, with the reason
+#
+# The SAC settings are the same in causaldyna.yml, mbpo.yml and sac.yml (except SAC's buffer size, [B])
+# and the model settings the same in causaldyna.yml and mbpo.yml, so the three methods differ only by
+# what the paper compares.
+#
+# Settings: <Task>-v0 is the out-of-distribution preset, <Task>Unbalanced-v0 the 90/5/5 one (both
+# registered by sb3_causaldyna_envs). `--env-kwargs preset:"'unbalanced'"` also selects a preset, but the
+# entry used is still the one of the id given, so prefer the Unbalanced ids.
+
+PushingMass-v0: &paper
+  n_timesteps: !!float 6e5           # [5.2] 600k steps in Pushing Mass and Pushing Friction
+  policy: "MlpPolicy"
+  policy_kwargs: "dict(net_arch=[256, 256])"  # [A] actor and critic 2 x 256; ReLU [A] is SB3's default activation
+  learning_rate: !!float 1e-4        # [B] policy learning rate (actor, critic, entropy coefficient; Adam [5.2])
+  batch_size: 256                    # [B] policy batch size
+  train_freq: 1                      # [B] "updated for 5 iterations per real environment step"
+  gradient_steps: 5                  # [B]
+  learning_starts: 5000              # [ours] random-action warm-up of 20 episodes (250 steps each): the first model fit gets 4000 training / 1000 holdout transitions
+  gamma: 0.99                        # [ours] SB3's default (not in the paper)
+  tau: 0.005                         # [ours] SB3's default (not in the paper)
+  ent_coef: "auto"                   # [ours] SB3's default: SAC's automatic entropy tuning
+  buffer_size: 100000                # [B] real replay buffer D_r of MBPO and CausalDyna: 100k
+  real_ratio: 0.2                    # [5.2] 20% of each policy batch from the real buffer, the rest from model rollouts
+  rollout_length: 10                 # [5.2] K = 10
+  ensemble_size: 7                   # [5.2] bootstrap ensemble of 7 (Swish activation [A]: the constructor's default)
+  n_elites: 7                        # [5.2] "we randomly pick one model from the ensemble" (no elite selection is mentioned)
+  model_net_arch: [200, 200, 200]    # [A] world model 3 x 200
+  model_learning_rate: !!float 3e-4  # [B]
+  model_batch_size: 256              # [B]
+  model_train_freq: 250              # [B] "we train the model once for every 250 real environment steps"
+  holdout_ratio: 0.2                 # [B] random 80% / 20% train / holdout split of D_r
+  model_patience: 5                  # [ours] "until converge is evaluated on the holdout set" [B]: stop after 5 epochs without 1% holdout improvement (MBPO's rule)
+  model_max_epochs: 20               # [ours] bounds the time of one refit (the constructor's default)
+  # n_rollouts: not set [ours]: the constructor's default generates enough rollouts for each model transition to be drawn about once per refit
+
+PushingFriction-v0:
+  <<: *paper                         # [5.2] same settings as Pushing Mass
+
+PickingMass-v0:
+  <<: *paper
+  n_timesteps: !!float 1.2e6         # [5.2] 1.2M steps in Picking Mass
+
+PushingMassUnbalanced-v0: &unbalanced
+  <<: *paper
+  n_timesteps: !!float 6e5           # [5.3] "all the models on all the 3 settings are trained for 600 thousand steps"
+
+PushingFrictionUnbalanced-v0:
+  <<: *unbalanced
+
+PickingMassUnbalanced-v0:
+  <<: *unbalanced                    # [5.3] 600k steps for Picking Mass too in the unbalanced experiment
+
 # PuckMass: the package's fast test env (no paper counterpart); small, fast settings.
 PuckMass-v0:
   n_timesteps: !!float 3e4

@@ -1,0 +1,6 @@
+"""``python -m sb3_causaldyna.zoo train|enjoy|record-video [rl-zoo3 options]``."""
+
+from sb3_causaldyna.zoo.cli import main
+
+if __name__ == "__main__":
+    main()

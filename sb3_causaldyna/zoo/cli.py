@@ -1,0 +1,192 @@
+"""Command-line entry points: rl-zoo3's train / enjoy / record_video with the package's algorithms and envs.
+
+Each entry point registers ``causaldyna`` and ``mbpo`` with rl-zoo3 (:func:`register_algorithms`),
+imports :mod:`sb3_causaldyna_envs` (which registers the task ids), then hands over to rl-zoo3's own
+entry point with the remaining arguments, so every rl-zoo3 flag works as documented there.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import runpy
+import sys
+from collections.abc import Callable, Iterator, Sequence
+from typing import Any, NoReturn
+
+import rl_zoo3.enjoy
+import rl_zoo3.train
+
+import sb3_causaldyna_envs  # noqa: F401  (registers the task ids with Gymnasium)
+from sb3_causaldyna.zoo.exp_manager import SETUP_ERRORS, CausalDynaExperimentManager, ConfigurationError, one_line_message
+from sb3_causaldyna.zoo.registry import register_algorithms
+
+#: Set to 1 to get Python's traceback instead of the one-line error message.
+TRACEBACK_ENV_VAR = "CAUSALDYNA_TRACEBACK"
+
+DEFAULT_FINAL_EVAL_EPISODES = 10
+
+TRAIN_HELP = f"""\
+causaldyna-train: rl-zoo3's train (all its options below) with the algorithms causaldyna and mbpo.
+  - default --conf-file: the package's hyperparams/<algo>.yml (causaldyna.yml, mbpo.yml, sac.yml)
+  - --optimize: objective = mean fractional success on the env's test distribution (counterfactual_space);
+    default --storage <log-folder>/<algo>/optuna/<study>.log and --study-name <algo>_<env>,
+    so rerunning the same command resumes the study
+Extra option of causaldyna-train:
+  --final-eval-episodes N   episodes per group of the final fractional-success evaluation
+                            (default {DEFAULT_FINAL_EVAL_EPISODES}; 0 skips it)
+Errors are reported in one line; set {TRACEBACK_ENV_VAR}=1 for the traceback.
+"""
+
+
+def _fail(prog: str, message: str, exc: BaseException | None = None) -> NoReturn:
+    """Report a usage / configuration error in one line and exit with status 2 (as argparse does)."""
+    if exc is not None and os.environ.get(TRACEBACK_ENV_VAR) == "1":
+        raise exc
+    print(f"{prog}: error: {message}", file=sys.stderr)
+    raise SystemExit(2)
+
+
+@contextlib.contextmanager
+def _argv(prog: str, args: Sequence[str]) -> Iterator[None]:
+    """rl-zoo3's entry points parse ``sys.argv``: set it for the call, and restore it after."""
+    saved = sys.argv
+    sys.argv = [prog, *args]
+    try:
+        yield
+    finally:
+        sys.argv = saved
+
+
+@contextlib.contextmanager
+def _replaced(module: Any, name: str, value: Any) -> Iterator[None]:
+    saved = getattr(module, name)
+    setattr(module, name, value)
+    try:
+        yield
+    finally:
+        setattr(module, name, saved)
+
+
+def _pop_option(args: list[str], option: str, default: str) -> tuple[list[str], str]:
+    """Remove ``option VALUE`` / ``option=VALUE`` from ``args`` (an option rl-zoo3's parser does not know)."""
+    value, rest, i = default, [], 0
+    while i < len(args):
+        if args[i] == option:
+            if i + 1 >= len(args):
+                raise ConfigurationError(f"{option} expects a value")
+            value, i = args[i + 1], i + 2
+            continue
+        if args[i].startswith(option + "="):
+            value = args[i].split("=", 1)[1]
+        else:
+            rest.append(args[i])
+        i += 1
+    return rest, value
+
+
+def _with_default_folder(args: list[str]) -> list[str]:
+    """enjoy / record_video read models from ``-f``: default to ``logs``, where train writes (rl-zoo3 defaults to its hub folder)."""
+    if any(a in ("-f", "--folder") or a.startswith("--folder=") for a in args):
+        return args
+    return ["-f", "logs", *args]
+
+
+class _TrainCall:
+    """One ``train`` call: builds the manager rl-zoo3 asks for and remembers it."""
+
+    def __init__(self, final_eval_episodes: int):
+        self.final_eval_episodes = final_eval_episodes
+        self.manager: CausalDynaExperimentManager | None = None
+
+    def make_manager(self, *args: Any, **kwargs: Any) -> CausalDynaExperimentManager:
+        self.manager = CausalDynaExperimentManager(*args, final_eval_episodes=self.final_eval_episodes, **kwargs)
+        return self.manager
+
+
+def train_main(argv: Sequence[str] | None = None) -> None:
+    """``causaldyna-train``: rl-zoo3's ``train`` (training, or ``--optimize``) for causaldyna, mbpo, sac, ...
+
+    :param argv: the arguments (default: ``sys.argv[1:]``).
+    :raises SystemExit: with status 2 and a one-line message for a configuration error.
+    """
+    prog = "causaldyna-train"
+    args = list(sys.argv[1:] if argv is None else argv)
+    try:
+        args, episodes = _pop_option(args, "--final-eval-episodes", str(DEFAULT_FINAL_EVAL_EPISODES))
+        final_eval_episodes = int(episodes)
+        if final_eval_episodes < 0:
+            raise ValueError
+    except ConfigurationError as exc:
+        _fail(prog, str(exc))
+    except ValueError:
+        _fail(prog, f"--final-eval-episodes {episodes!r}: expected an integer >= 0")
+    if "-h" in args or "--help" in args:
+        print(TRAIN_HELP)
+    register_algorithms()
+    call = _TrainCall(final_eval_episodes)
+    # train() builds its ExperimentManager from a module-level name: point it at ours for this call.
+    with _argv(prog, args), _replaced(rl_zoo3.train, "ExperimentManager", call.make_manager):
+        try:
+            rl_zoo3.train.train()
+        except ConfigurationError as exc:
+            _fail(prog, str(exc), exc)
+        except (ValueError, AssertionError, ImportError) as exc:
+            # before the manager exists, train() is still checking its arguments (e.g. an unknown --env);
+            # afterwards an error is a genuine failure of training and keeps its traceback
+            if call.manager is not None:
+                raise
+            _fail(prog, one_line_message(exc), exc)
+
+
+def _run_tool(prog: str, args: Sequence[str], run: Callable[[], Any]) -> None:
+    register_algorithms()
+    with _argv(prog, _with_default_folder(list(args))):
+        try:
+            run()
+        except SETUP_ERRORS as exc:
+            _fail(prog, one_line_message(exc), exc)
+
+
+def enjoy_main(argv: Sequence[str] | None = None) -> None:
+    """``causaldyna-enjoy``: rl-zoo3's ``enjoy`` (``-f`` defaults to ``logs``).
+
+    :param argv: the arguments (default: ``sys.argv[1:]``).
+    """
+    _run_tool("causaldyna-enjoy", sys.argv[1:] if argv is None else argv, rl_zoo3.enjoy.enjoy)
+
+
+def record_video_main(argv: Sequence[str] | None = None) -> None:
+    """``causaldyna-record-video``: rl-zoo3's ``record_video`` (``-f`` defaults to ``logs``).
+
+    ``rl_zoo3.record_video`` is a script (its code runs under ``if __name__ == "__main__"``), so it
+    is run as ``__main__`` with :func:`runpy.run_module`; the algorithms registered here are visible to it
+    because it imports the same ``ALGOS`` dict.
+
+    :param argv: the arguments (default: ``sys.argv[1:]``).
+    """
+    _run_tool(
+        "causaldyna-record-video",
+        sys.argv[1:] if argv is None else argv,
+        lambda: runpy.run_module("rl_zoo3.record_video", run_name="__main__"),
+    )
+
+
+COMMANDS: dict[str, Callable[[Sequence[str] | None], None]] = {
+    "train": train_main,
+    "enjoy": enjoy_main,
+    "record-video": record_video_main,
+}
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    """``python -m sb3_causaldyna.zoo {train,enjoy,record-video} ...``."""
+    args = list(sys.argv[1:] if argv is None else argv)
+    if not args or args[0] not in COMMANDS:
+        usage = "usage: python -m sb3_causaldyna.zoo {" + ",".join(COMMANDS) + "} [rl-zoo3 options]"
+        if args and args[0] in ("-h", "--help"):
+            print(usage)
+            return
+        print(usage, file=sys.stderr)
+        raise SystemExit(2)
+    COMMANDS[args[0]](args[1:])

@@ -1,0 +1,352 @@
+"""rl-zoo3's ExperimentManager with this package's defaults, checks, tuning objective and final evaluation.
+
+:class:`CausalDynaExperimentManager` changes only what the package needs and leaves everything else
+(flags, log layout, callbacks, Optuna study, report) to rl-zoo3:
+
+- the default ``--conf-file`` is the package's ``hyperparams/<algo>.yml`` when it has one;
+- hyperparameter entries are checked before anything is built (unknown keys, keys rl-zoo3 sets
+  itself, settings the model-based algorithms cannot honour), and errors raised while setting up
+  (bad values, a missing entry, ...) become a :class:`ConfigurationError` with a one-line message;
+- ``--optimize`` persists by default in an Optuna journal file in the log folder, with a study name
+  derived from algo and env, so the same command resumes an interrupted study;
+- the evaluation env of ``--optimize`` draws the properties from the test distribution and scores
+  episodes by their fractional success (:class:`~sb3_causaldyna.zoo.wrappers.CounterfactualFSRWrapper`);
+- after training, the final model is evaluated with :mod:`sb3_causaldyna.evaluation` and the mean
+  fractional success is printed and written to ``final_fractional_success.json``.
+"""
+
+from __future__ import annotations
+
+import difflib
+import json
+import os
+import shutil
+import threading
+import time
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import optuna
+import yaml
+from rl_zoo3.exp_manager import ExperimentManager
+from rl_zoo3.utils import ALGOS
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.vec_env import VecEnv
+
+from sb3_causaldyna.evaluation import evaluate_plan, infer_protocol, learning_curve_plan, make_eval_env
+from sb3_causaldyna.experiments.config import HYPERPARAMS_DIR, NOT_APPLICABLE, RUNNER_KWARGS, constructor_parameters
+from sb3_causaldyna.zoo.registry import ZOO_ALGOS
+from sb3_causaldyna.zoo.wrappers import CounterfactualFSRWrapper
+
+#: Keys of an rl-zoo3 entry that rl-zoo3 consumes itself (everything else goes to the constructor).
+ZOO_ENTRY_KEYS = frozenset(
+    {
+        "n_timesteps",
+        "n_envs",
+        "normalize",
+        "frame_stack",
+        "env_wrapper",
+        "vec_env_wrapper",
+        "callback",
+        "env_kwargs",
+        "monitor_kwargs",
+        "noise_type",
+        "noise_std",
+    }
+)
+
+#: Entry keys the model-based algorithms cannot honour, with the reason.
+MODEL_BASED_REJECTED: dict[str, str] = {
+    "normalize": "the dynamics model, the env reward of model transitions and the counterfactual property values "
+    "work in the env's own observation units",
+    "frame_stack": "it changes the observation layout that the property interventions and the model rely on",
+}
+
+#: What goes wrong while reading, checking and building a configuration (reported in one line).
+SETUP_ERRORS: tuple[type[BaseException], ...] = (
+    ValueError,
+    TypeError,
+    KeyError,
+    AssertionError,
+    SyntaxError,
+    NameError,
+    ImportError,
+    OSError,
+    yaml.YAMLError,
+)
+
+#: Seed of the final evaluation: fixed, so that every model (method, training seed) meets the same
+#: episodes and property draws (common random numbers, as the evaluation callback does).
+FINAL_EVAL_SEED = 0
+
+FINAL_EVAL_FILE = "final_fractional_success.json"
+
+#: How the groups of :func:`~sb3_causaldyna.evaluation.learning_curve_plan` are printed.
+GROUP_NAMES = {
+    "train": "training distribution",
+    "test": "test distribution",
+    "head": "head value",
+    "tail": "tail values",
+    "all": "all values, equally weighted",
+}
+
+
+class ConfigurationError(ValueError):
+    """A problem with the command line or a hyperparameter file, with a message meant for the user."""
+
+
+def default_conf_file(algo: str) -> str | None:
+    """The package's hyperparameter file for ``algo`` (``None`` when it has none: rl-zoo3's default then)."""
+    path = HYPERPARAMS_DIR / f"{algo}.yml"
+    return str(path) if path.is_file() else None
+
+
+def default_study_name(algo: str, env_name: str) -> str:
+    """Study name used when ``--study-name`` is not given: one study per algo and env."""
+    return f"{algo}_{env_name}"
+
+
+def default_storage(log_folder: str, algo: str, study_name: str) -> str:
+    """Journal file used when ``--storage`` is not given (rl-zoo3 opens a ``.log`` path as a JournalStorage)."""
+    return os.path.join(log_folder, algo, "optuna", f"{study_name}.log")
+
+
+def open_storage(storage: str, attempts: int = 5) -> optuna.storages.BaseStorage:
+    """The Optuna storage for a ``--storage`` value, as rl-zoo3 opens it (``*.log``: journal file, else an RDB URL).
+
+    Workers started together on a new database all try to create its tables, and all but one fail
+    ("table ... already exists"): opening is retried, by which time the tables exist.
+
+    :param storage: the ``--storage`` value.
+    :param attempts: tries for an RDB URL.
+    """
+    if storage.endswith(".log"):
+        Path(storage).parent.mkdir(parents=True, exist_ok=True)
+        return optuna.storages.JournalStorage(optuna.storages.journal.JournalFileBackend(storage))
+    from sqlalchemy.exc import IntegrityError, OperationalError
+
+    for attempt in range(attempts - 1):
+        try:
+            return optuna.storages.RDBStorage(storage)
+        except (OperationalError, IntegrityError):
+            time.sleep(0.2 * (attempt + 1))
+    return optuna.storages.RDBStorage(storage)
+
+
+def check_hyperparameters(algo: str, hyperparams: Mapping[str, Any], where: str) -> None:
+    """Check the keys of an rl-zoo3 entry (after ``-params`` and ``--trial-id`` were merged in).
+
+    :param algo: the rl-zoo3 algorithm name (``ALGOS[algo]`` is the class).
+    :param hyperparams: the entry.
+    :param where: where the entry comes from, for the message.
+    :raises ConfigurationError: for a key that is neither an rl-zoo3 key nor a constructor parameter,
+        a key rl-zoo3 sets itself, or a setting the algorithm cannot honour.
+    """
+    parameters = constructor_parameters(ALGOS[algo]) - NOT_APPLICABLE.get(algo, frozenset())
+    allowed = (parameters - RUNNER_KWARGS) | ZOO_ENTRY_KEYS
+    for key, value in hyperparams.items():
+        if key in RUNNER_KWARGS:
+            raise ConfigurationError(f"{where}: key {key!r} is set by rl-zoo3 itself (use its command-line flag instead)")
+        if key in NOT_APPLICABLE.get(algo, ()):
+            raise ConfigurationError(f"{where}: key {key!r} does not apply to {algo}")
+        if key not in allowed:
+            close = difflib.get_close_matches(key, sorted(allowed), n=1)
+            hint = f"; did you mean {close[0]!r}?" if close else ""
+            raise ConfigurationError(
+                f"{where}: unknown key {key!r}: neither an rl-zoo3 key nor a parameter of {ALGOS[algo].__name__}{hint}"
+            )
+        if algo in ZOO_ALGOS and key in MODEL_BASED_REJECTED and value not in (None, False):
+            raise ConfigurationError(f"{where}: {key}={value!r} is not supported by {algo}: {MODEL_BASED_REJECTED[key]}")
+
+
+def one_line_message(exc: BaseException) -> str:
+    """The message of an exception on one line, prefixed by its type unless it is a ``ValueError``."""
+    text = str(exc).strip() or repr(exc)
+    if isinstance(exc, KeyError) and exc.args:
+        text = f"missing key {exc.args[0]!r}"
+    if not isinstance(exc, ValueError):
+        text = f"{type(exc).__name__}: {text}"
+    return " ".join(text.split())
+
+
+class CausalDynaExperimentManager(ExperimentManager):
+    """rl-zoo3's :class:`~rl_zoo3.exp_manager.ExperimentManager` for this package (see the module docstring).
+
+    It takes rl-zoo3's arguments unchanged (``rl_zoo3.train.train()`` builds it), plus:
+
+    :param final_eval_episodes: episodes per value (finite distributions) or draws (continuous ones)
+        of the final FSR evaluation, per group; 0 skips it.
+
+    After training, :attr:`final_fractional_success` holds the final evaluation (group -> mean FSR).
+    """
+
+    def __init__(self, *args: Any, final_eval_episodes: int = 10, **kwargs: Any):
+        super().__init__(*args, **kwargs)
+        if kwargs.get("config") is None:
+            conf = default_conf_file(self.algo)
+            if conf is not None:
+                self.config = conf
+                # args.yml then says which file was used, so the run can be reproduced
+                self.args.conf_file = conf
+        if self.optimize_hyperparameters:
+            self.study_name = self.study_name or default_study_name(self.algo, self.env_name)
+            self.storage = self.storage or default_storage(self.log_folder, self.algo, self.study_name)
+        self.final_eval_episodes = int(final_eval_episodes)
+        self.final_fractional_success: dict[str, float] | None = None
+        # --n-jobs runs trials in threads: create_envs swaps env_wrapper for the optimisation eval env
+        # (under the lock), and each thread collects the test episodes of its own trial.
+        self._env_lock = threading.RLock()
+        self._trial_local = threading.local()
+        self._test_distribution: dict[str, Any] | None = None
+
+    # ------------------------------------------------------------------------------ setting up
+    @property
+    def _entry_description(self) -> str:
+        extra = " with -params" if self.custom_hyperparams else ""
+        return f"{self.config} [{self.env_name.gym_id}]{extra}"
+
+    def read_hyperparameters(self) -> tuple[dict[str, Any], dict[str, Any]]:
+        hyperparams, saved_hyperparams = super().read_hyperparameters()
+        check_hyperparameters(self.algo, hyperparams, self._entry_description)
+        if self.n_timesteps <= 0 and "n_timesteps" not in hyperparams:
+            raise ConfigurationError(f"{self._entry_description}: no n_timesteps; add it to the entry or pass -n")
+        return hyperparams, saved_hyperparams
+
+    def setup_experiment(self) -> tuple[BaseAlgorithm, dict[str, Any]] | None:
+        new_run_folder = not os.path.exists(self.save_path)
+        try:
+            results = super().setup_experiment()
+            if results is None:
+                self._check_construction()
+                self._test_distribution = self._read_test_distribution()
+        except BaseException as exc:
+            # a run that never started leaves no empty run folder behind (it would shift the run ids
+            # and show up in rl_zoo3.plots)
+            if new_run_folder:
+                shutil.rmtree(self.save_path, ignore_errors=True)
+            if isinstance(exc, SETUP_ERRORS) and not isinstance(exc, ConfigurationError):
+                where = f"(hyperparameters: {self._entry_description})"
+                raise ConfigurationError(f"{self.algo} on {self.env_name.gym_id}: {one_line_message(exc)} {where}") from exc
+            raise
+        return results
+
+    def _check_construction(self) -> None:
+        """Build the algorithm once with the file's values: a bad value fails now, not as a pruned trial each time.
+
+        rl-zoo3's objective turns the ``ValueError`` of a bad fixed value into a pruned trial, so without
+        this check a study would run (and prune) every trial with it.
+        """
+        env = self.create_envs(1, no_log=True)
+        try:
+            # on the CPU: only the checks of the constructors matter here, not where the networks live
+            ALGOS[self.algo](env=env, seed=None, verbose=0, device="cpu", **self._hyperparams)
+        finally:
+            env.close()
+
+    def _preprocess_hyperparams(self, hyperparams: dict[str, Any]) -> tuple[dict[str, Any], Any, list, Any]:
+        result = super()._preprocess_hyperparams(hyperparams)
+        if self._eval_env_kwargs_args is None:
+            # rl-zoo3 means "eval env kwargs = env kwargs unless --eval-env-kwargs is given", but leaves the
+            # eval env without the entry's env_kwargs when none are given on the command line: the
+            # evaluation (and the tuning objective) must see the same env as training.
+            self.eval_env_kwargs = self.env_kwargs
+        return result
+
+    def _make_single_eval_env(self) -> gym.Env:
+        env = make_eval_env(self.env_name.gym_id, self.eval_env_kwargs)
+        return self.env_wrapper(env) if self.env_wrapper is not None else env
+
+    def _read_test_distribution(self) -> dict[str, Any] | None:
+        env = make_eval_env(self.env_name.gym_id, self.eval_env_kwargs)
+        try:
+            space = getattr(env.unwrapped, "counterfactual_space", None)
+            return dict(space) if space else None
+        finally:
+            env.close()
+
+    # ------------------------------------------------------------------------------ envs
+    def create_envs(self, n_envs: int, eval_env: bool = False, no_log: bool = False) -> VecEnv:
+        with self._env_lock:
+            if not (eval_env and self.optimize_hyperparameters and self._test_distribution):
+                return super().create_envs(n_envs, eval_env, no_log)
+            user_wrapper = self.env_wrapper
+            records = getattr(self._trial_local, "records", None)
+
+            def wrap(env: gym.Env) -> gym.Env:
+                return CounterfactualFSRWrapper(user_wrapper(env) if user_wrapper is not None else env, records=records)
+
+            self.env_wrapper = wrap
+            try:
+                return super().create_envs(n_envs, eval_env, no_log)
+            finally:
+                self.env_wrapper = user_wrapper
+
+    # ------------------------------------------------------------------------------ tuning
+    def objective(self, trial: optuna.Trial) -> float:
+        records: list[dict[str, float]] = []
+        self._trial_local.records = records
+        try:
+            return super().objective(trial)
+        finally:
+            self._trial_local.records = None
+            if records:
+                # the evidence of what the objective measured: property values and FSR of every test episode
+                trial.set_user_attr("test_episodes", records)
+
+    def hyperparameters_optimization(self) -> None:
+        try:
+            study = optuna.create_study(
+                storage=open_storage(self.storage), study_name=self.study_name, load_if_exists=True, direction="maximize"
+            )
+        except Exception as exc:  # optuna / SQLAlchemy raise many types for a bad URL or file
+            raise ConfigurationError(f"--storage {self.storage!r}: {one_line_message(exc)}") from exc
+        if self._test_distribution:
+            objective = f"mean fractional success on the test distribution (counterfactual_space) {self._test_distribution}"
+        else:
+            objective = "mean episode return (the env declares no counterfactual_space)"
+        if "objective" not in study.user_attrs:
+            study.set_user_attr("objective", objective)
+        print(f"Optuna study {self.study_name!r} in {self.storage} (the same command resumes it); objective: {objective}")
+        super().hyperparameters_optimization()
+        best = optuna.load_study(storage=open_storage(self.storage), study_name=self.study_name).best_trial
+        print(f"Best trial {best.number}: objective {best.value:.3f} ({objective}); params {best.params}")
+
+    # ------------------------------------------------------------------------------ final evaluation
+    def save_trained_model(self, model: BaseAlgorithm) -> None:
+        super().save_trained_model(model)
+        if self.final_eval_episodes > 0:
+            self.final_fractional_success = self.evaluate_final_model(model)
+        print(f"Saved model: {self.save_path}/{self.env_name}.zip")
+
+    def evaluate_final_model(self, model: BaseAlgorithm) -> dict[str, float] | None:
+        """FSR of ``model`` on the training distribution and on the test distribution(s) of the env's protocol.
+
+        Uses :func:`~sb3_causaldyna.evaluation.learning_curve_plan` (the groups of the learning
+        curves: ``train`` and ``test`` for out-of-distribution presets; ``train``, ``head``, ``tail``
+        and ``all`` for unbalanced ones), prints the results and writes them to
+        ``<save_path>/final_fractional_success.json``.
+
+        :return: group -> mean FSR, or ``None`` when the env has no FSR (it is not a property env).
+        """
+        if self.normalize or self.frame_stack:
+            print("Final fractional success: skipped (normalize / frame_stack: the model expects transformed observations)")
+            return None
+        env = self._make_single_eval_env()
+        try:
+            if not hasattr(env.unwrapped, "property_distributions"):
+                print(f"Final fractional success: skipped ({self.env_name.gym_id} is not a property env)")
+                return None
+            protocol = infer_protocol(env)
+            plan = learning_curve_plan(env, protocol, self.final_eval_episodes, seed=FINAL_EVAL_SEED)
+            fsr = evaluate_plan(model, env, plan, deterministic=self.deterministic_eval, seed=FINAL_EVAL_SEED)
+        finally:
+            env.close()
+        for group, value in fsr.items():
+            n_episodes = sum(n for n, weight in zip(plan.episodes, plan.groups[group], strict=True) if weight > 0)
+            print(f"Final mean fractional success ({n_episodes} episodes, {GROUP_NAMES.get(group, group)}): {value:.2f}")
+        result = {"protocol": protocol, "n_episodes": plan.n_episodes, "seed": FINAL_EVAL_SEED, "fractional_success": fsr}
+        with open(os.path.join(self.save_path, FINAL_EVAL_FILE), "w") as f:
+            json.dump(result, f, indent=2)
+        return fsr

@@ -1,0 +1,455 @@
+"""rl-zoo3 training / enjoy / record-video / plots and Optuna tuning through the package's command line.
+
+Runs on PuckMass-v0 (the fast numpy env) with tiny networks and a few hundred steps; the hyperparameter
+files are additionally checked by constructing every entry (TriFinger ids included) without learning.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pickle
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import optuna
+import pytest
+import torch as th
+import yaml
+from stable_baselines3 import SAC
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.evaluation import evaluate_policy
+
+import sb3_causaldyna_envs
+from sb3_causaldyna import MBPO, CausalDyna
+from sb3_causaldyna.evaluation import episode_fractional_success
+from sb3_causaldyna.experiments.config import HYPERPARAMS_DIR
+from sb3_causaldyna.zoo import (
+    CausalDynaExperimentManager,
+    CounterfactualFSRWrapper,
+    register_algorithms,
+    sample_causaldyna_params,
+    train_main,
+)
+
+th.set_num_threads(1)
+
+ENV_ID = "PuckMass-v0"
+#: PuckMass-v0 trains on mass U[0.5, 1.5]; its test distribution (counterfactual_space) is U[1.5, 4.0].
+TEST_MASS_RANGE = (1.5, 4.0)
+TINY_MODEL = [
+    "learning_starts:200",
+    "gradient_steps:1",
+    "ensemble_size:2",
+    "n_elites:2",
+    "model_net_arch:[16,16]",
+    "n_rollouts:100",
+    "rollout_length:2",
+    "policy_kwargs:dict(net_arch=[16])",
+]
+TINY_SAC = ["learning_starts:200", "gradient_steps:1", "policy_kwargs:dict(net_arch=[16])"]
+TINY = {"causaldyna": TINY_MODEL, "mbpo": TINY_MODEL, "sac": TINY_SAC}
+CLASSES = {"causaldyna": CausalDyna, "mbpo": MBPO, "sac": SAC}
+ALGOS = tuple(CLASSES)
+BIN = Path(sys.executable).parent
+
+
+def cli(command: str, *args: str, cwd: Path, timeout: float = 120) -> subprocess.CompletedProcess:
+    """Run a console script of the package (``python -m sb3_causaldyna.zoo <command>`` if it is not installed)."""
+    script = BIN / f"causaldyna-{command}"
+    prefix = [str(script)] if script.exists() else [sys.executable, "-m", "sb3_causaldyna.zoo", command]
+    env = {**os.environ, "MPLBACKEND": "Agg", "PYTHONUNBUFFERED": "1"}
+    env.pop("CAUSALDYNA_TRACEBACK", None)
+    return subprocess.run([*prefix, *args], cwd=cwd, capture_output=True, text=True, timeout=timeout, env=env)
+
+
+def train_args(algo: str, *extra: str, n: int = 400) -> list[str]:
+    return [
+        "--algo",
+        algo,
+        "--env",
+        ENV_ID,
+        "-n",
+        str(n),
+        "--num-threads",
+        "1",
+        "-f",
+        "logs",
+        *extra,
+        "-params",
+        *TINY[algo],
+    ]
+
+
+def check_ok(result: subprocess.CompletedProcess) -> None:
+    assert result.returncode == 0, f"exit {result.returncode}\nstdout:\n{result.stdout[-3000:]}\nstderr:\n{result.stderr[-3000:]}"
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[Path, subprocess.CompletedProcess]]:
+    """One tiny training run per algorithm, in one log folder (causaldyna through the console script,
+    mbpo through ``python -m sb3_causaldyna.zoo train``, sac through the console script)."""
+    root = tmp_path_factory.mktemp("zoo")
+    runs = {}
+    for algo in ALGOS:
+        args = train_args(
+            algo, "--seed", "0", "--eval-freq", "200", "--eval-episodes", "2", "--final-eval-episodes", "3", "--progress"
+        )
+        if algo == "mbpo":
+            env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+            result = subprocess.run(
+                [sys.executable, "-m", "sb3_causaldyna.zoo", "train", *args],
+                cwd=root,
+                capture_output=True,
+                text=True,
+                timeout=120,
+                env=env,
+            )
+        else:
+            result = cli("train", *args, cwd=root)
+        check_ok(result)
+        runs[algo] = (root, result)
+    return runs
+
+
+# ------------------------------------------------------------------------------------ training
+@pytest.mark.parametrize("algo", ALGOS)
+def test_train_writes_zoo_layout_and_model_loads(trained, algo: str) -> None:
+    root, result = trained[algo]
+    run = root / "logs" / algo / f"{ENV_ID}_1"
+    for name in (f"{ENV_ID}.zip", "evaluations.npz", "best_model.zip", "0.monitor.csv", "final_fractional_success.json"):
+        assert (run / name).is_file(), name
+    for name in ("config.yml", "args.yml", "command.txt"):
+        assert (run / ENV_ID / name).is_file(), name
+    # the package's file is the default --conf-file, chosen per algo, and -params went on top of it
+    args = yaml.load((run / ENV_ID / "args.yml").read_text(), Loader=yaml.UnsafeLoader)
+    assert Path(args["conf_file"]) == HYPERPARAMS_DIR / f"{algo}.yml"
+    config = dict(yaml.load((run / ENV_ID / "config.yml").read_text(), Loader=yaml.UnsafeLoader))
+    assert config["learning_starts"] == 200
+    evaluations = np.load(run / "evaluations.npz")
+    assert list(evaluations["timesteps"]) == [200, 400]
+
+    model = CLASSES[algo].load(run / f"{ENV_ID}.zip", device="cpu")
+    if algo == "causaldyna":
+        assert model.rollout_length == 2 and model.counterfactual_ratio == pytest.approx(0.2)  # -params / YAML
+    if algo == "mbpo":
+        assert model.counterfactual_ratio == 0.0
+    env = gym.make(ENV_ID)
+    obs, _ = env.reset(seed=0)
+    action, _ = model.predict(obs, deterministic=True)
+    assert env.action_space.contains(action)
+
+    assert "400/400" in result.stdout  # --progress: rl-zoo3's progress bar
+    # the run ends with the final FSR evaluation and the model path
+    lines = result.stdout.strip().splitlines()
+    assert lines[-1] == f"Saved model: logs/{algo}/{ENV_ID}_1/{ENV_ID}.zip"
+    train_line = next(
+        line for line in lines if line.startswith("Final mean fractional success (3 episodes, training distribution): ")
+    )
+    final = json.loads((run / "final_fractional_success.json").read_text())
+    assert final["protocol"] == "ood" and set(final["fractional_success"]) == {"train", "test"}
+    assert float(train_line.rsplit(":", 1)[1]) == pytest.approx(final["fractional_success"]["train"], abs=0.005)
+    assert all(0.0 <= v <= 1.0 for v in final["fractional_success"].values())
+
+
+def test_enjoy_record_video_and_plots(trained) -> None:
+    root, _ = trained["causaldyna"]
+    enjoy = cli("enjoy", "--algo", "causaldyna", "--env", ENV_ID, "--no-render", "-n", "90", "--num-threads", "1", cwd=root)
+    check_ok(enjoy)
+    assert "Mean reward" in enjoy.stdout and f"logs/causaldyna/{ENV_ID}_1/{ENV_ID}.zip" in enjoy.stdout
+
+    video = cli("record-video", "--algo", "causaldyna", "--env", ENV_ID, "-n", "20", cwd=root)
+    check_ok(video)
+    assert list((root / "logs" / "causaldyna" / f"{ENV_ID}_1" / "videos").glob("*.mp4"))
+
+    pytest.importorskip("scipy", reason="rl_zoo3.plots.all_plots imports scipy")
+    out = root / "all_plots"
+    plots = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "rl_zoo3.plots.all_plots",
+            "-a",
+            *ALGOS,
+            "-e",
+            ENV_ID,
+            "-f",
+            "logs",
+            "--no-display",
+            "-o",
+            str(out),
+        ],
+        cwd=root,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env={**os.environ, "MPLBACKEND": "Agg"},
+    )
+    check_ok(plots)
+    with open(f"{out}.pkl", "rb") as f:
+        results = pickle.load(f)
+    assert {f"{algo.upper()}-logs" for algo in ALGOS} <= set(results[ENV_ID])
+
+
+# ------------------------------------------------------------------------------------ hyperparameter files
+def _entries() -> list[tuple[str, str]]:
+    return [(algo, env_id) for algo in ALGOS for env_id in yaml.safe_load((HYPERPARAMS_DIR / f"{algo}.yml").read_text())]
+
+
+def test_hyperparameter_files_cover_every_task() -> None:
+    expected = set(sb3_causaldyna_envs.ENV_IDS)
+    paper = {"counterfactual_ratio": {"": 0.2, "Unbalanced": 0.667}}
+    for algo in ALGOS:
+        entries = yaml.safe_load((HYPERPARAMS_DIR / f"{algo}.yml").read_text())
+        assert set(entries) == expected, algo
+        for env_id in expected - {"PuckMass-v0", "PuckMassUnbalanced-v0"}:
+            entry = entries[env_id]
+            unbalanced = "Unbalanced" in env_id
+            assert entry["n_timesteps"] == (1.2e6 if env_id == "PickingMass-v0" else 6e5), env_id
+            assert entry["buffer_size"] == (1_000_000 if algo == "sac" else 100_000)
+            assert (entry["learning_rate"], entry["batch_size"], entry["gradient_steps"]) == (1e-4, 256, 5)
+            assert entry["policy_kwargs"] == "dict(net_arch=[256, 256])"
+            if algo != "sac":
+                assert entry["model_net_arch"] == [200, 200, 200] and entry["ensemble_size"] == 7
+                assert (entry["model_learning_rate"], entry["model_batch_size"], entry["model_train_freq"]) == (3e-4, 256, 250)
+                assert (entry["rollout_length"], entry["real_ratio"]) == (10, 0.2)
+            if algo == "causaldyna":
+                assert entry["counterfactual_ratio"] == paper["counterfactual_ratio"]["Unbalanced" if unbalanced else ""]
+            else:
+                assert "counterfactual_ratio" not in entry
+
+
+@pytest.mark.parametrize(("algo", "env_id"), _entries())
+def test_every_entry_constructs_its_algorithm(algo: str, env_id: str, tmp_path: Path) -> None:
+    """rl-zoo3's own reading and preprocessing of the entry, then construction (no learning)."""
+    register_algorithms()
+    manager = CausalDynaExperimentManager(argparse.Namespace(conf_file=None), algo, env_id, str(tmp_path), verbose=0)
+    hyperparams, _ = manager.read_hyperparameters()
+    hyperparams, *_ = manager._preprocess_hyperparams(hyperparams)
+    env = manager.create_envs(1, no_log=True)
+    try:
+        model = CLASSES[algo](env=env, device="cpu", verbose=0, **hyperparams)
+    finally:
+        env.close()
+    assert (model.buffer_size, model.gradient_steps, model.learning_starts) == (
+        hyperparams["buffer_size"],
+        hyperparams["gradient_steps"],
+        hyperparams["learning_starts"],
+    )
+    assert model.policy.net_args["net_arch"] == hyperparams["policy_kwargs"]["net_arch"]
+    if algo != "sac":
+        assert model.ensemble_size == hyperparams["ensemble_size"] and model.model_net_arch == hyperparams["model_net_arch"]
+        assert model.rollout_length == hyperparams["rollout_length"]
+    if algo == "causaldyna":
+        assert model.counterfactual_space is not None, "the env's counterfactual space was not found"
+        assert model.counterfactual_ratio == hyperparams["counterfactual_ratio"]
+
+
+# ------------------------------------------------------------------------------------ tuning objective
+def push_to_goal(obs: np.ndarray, state=None, episode_start=None, deterministic: bool = True):
+    """A scripted PD controller of PuckMass (obs: time, position, velocity, goal, mass) that reaches some goals."""
+    position, velocity, goal = obs[..., 1:3], obs[..., 3:5], obs[..., 5:7]
+    return np.clip(3.0 * (goal - position) - 1.5 * velocity, -1, 1).astype(np.float32), None
+
+
+class Controller:
+    """``push_to_goal`` as an SB3-style predictor."""
+
+    predict = staticmethod(push_to_goal)
+
+
+@pytest.mark.parametrize(("env_id", "check"), [("PuckMass-v0", "range"), ("PuckMassUnbalanced-v0", "tail")])
+def test_tuning_eval_env_draws_test_distribution_and_scores_fsr(env_id: str, check: str) -> None:
+    wrapped = CounterfactualFSRWrapper(gym.make(env_id))
+    reference = gym.make(env_id)
+    test_distribution = reference.unwrapped.counterfactual_space
+    for seed in range(8):
+        obs, _ = wrapped.reset(seed=seed)
+        rewards, done = [], False
+        while not done:
+            obs, reward, terminated, truncated, _ = wrapped.step(push_to_goal(obs)[0])
+            rewards.append(reward)
+            done = terminated or truncated
+        # the same episode without the wrapper, scored by the evaluation tools
+        obs, _ = reference.reset(seed=seed, options=dict(test_distribution))
+        assert reference.unwrapped.properties["mass"] == wrapped.records[-1]["mass"]
+        successes, done = [], False
+        while not done:
+            obs, _, terminated, truncated, info = reference.step(push_to_goal(obs)[0])
+            successes.append(info["fractional_success"])
+            done = terminated or truncated
+        expected = episode_fractional_success(successes)
+        assert wrapped.records[-1]["fsr"] == pytest.approx(expected)
+        assert sum(rewards) == pytest.approx(expected) and all(r == 0 for r in rewards[:-1])
+    masses = [r["mass"] for r in wrapped.records]
+    if check == "range":  # out of the training range U[0.5, 1.5]
+        assert all(TEST_MASS_RANGE[0] <= m <= TEST_MASS_RANGE[1] for m in masses)
+    else:  # only the tail values, never the head 1.0
+        assert set(masses) <= {0.25, 3.0} and len(set(masses)) == 2
+    assert any(r["fsr"] > 0 for r in wrapped.records), "the controller should reach some goals, or the check is vacuous"
+
+    # through SB3's evaluate_policy with rl-zoo3's Monitor inside: the mean "reward" is the mean FSR
+    venv = make_vec_env(env_id, n_envs=1, seed=0, wrapper_class=CounterfactualFSRWrapper)
+    mean, _ = evaluate_policy(Controller(), venv, n_eval_episodes=4, deterministic=True)
+    records = venv.envs[0].records
+    assert mean == pytest.approx(np.mean([r["fsr"] for r in records[:4]]))
+
+
+def _manager(tmp_path: Path, conf: str, optimize: bool) -> CausalDynaExperimentManager:
+    register_algorithms()
+    return CausalDynaExperimentManager(
+        argparse.Namespace(conf_file=conf),
+        "causaldyna",
+        ENV_ID,
+        str(tmp_path / "logs"),
+        n_timesteps=100,
+        optimize_hyperparameters=optimize,
+        config=conf,
+        verbose=0,
+    )
+
+
+@pytest.mark.parametrize("optimize", [True, False])
+def test_only_the_tuning_eval_env_is_on_the_test_distribution(tmp_path: Path, optimize: bool) -> None:
+    """The entry's env_kwargs (here: the unbalanced preset) reach the eval env, and only --optimize wraps it."""
+    conf = _conf_with(tmp_path, env_kwargs={"preset": "unbalanced"}, ensemble_size=2, n_elites=2, model_net_arch=[8])
+    manager = _manager(tmp_path, conf, optimize)
+    manager.setup_experiment()
+    eval_env = manager.create_envs(1, eval_env=True).envs[0]
+    train_env = manager.create_envs(1, no_log=True).envs[0]
+    assert eval_env.unwrapped.preset == train_env.unwrapped.preset == "unbalanced"
+    assert not isinstance(train_env, CounterfactualFSRWrapper)
+    assert isinstance(eval_env, CounterfactualFSRWrapper) == optimize
+    if optimize:
+        assert eval_env.test_distribution == {"mass": sb3_causaldyna_envs.Choice((0.25, 3.0))}
+
+
+def test_sampler_returns_constructor_kwargs() -> None:
+    study = optuna.create_study()
+    trial = study.ask()
+    params = sample_causaldyna_params(trial, 2, 1, {})
+    assert set(params) == {"counterfactual_ratio", "rollout_length"}
+    assert trial.distributions["counterfactual_ratio"] == optuna.distributions.FloatDistribution(0.0, 1.0)
+    assert trial.distributions["rollout_length"] == optuna.distributions.IntDistribution(1, 20)
+    CausalDyna(ENV_ID, learning_starts=10, ensemble_size=2, model_net_arch=[8], **params)  # valid values
+
+
+# ------------------------------------------------------------------------------------ --optimize
+OPTIMIZE = ["--optimize", "--n-evaluations", "2", "--eval-episodes", "3", "--sampler", "random"]
+
+
+def optimize_args(n_trials: int, *extra: str, n: int = 300) -> list[str]:
+    return train_args("causaldyna", *OPTIMIZE, "--n-trials", str(n_trials), *extra, n=n)
+
+
+def test_optimize_default_storage_objective_on_test_distribution_and_resume(tmp_path: Path) -> None:
+    check_ok(result := cli("train", *optimize_args(2, "--pruner", "median", "--seed", "1"), cwd=tmp_path))
+    journal = tmp_path / "logs" / "causaldyna" / "optuna" / f"causaldyna_{ENV_ID}.log"
+    assert journal.is_file(), result.stdout[-2000:]
+    reports = list((tmp_path / "logs" / "causaldyna").glob(f"report_{ENV_ID}_2-trials-300-random-median_*.csv"))
+    assert len(reports) == 1 and (reports[0].with_suffix(".pkl")).is_file()
+    assert "Best trial" in result.stdout
+
+    # the same command resumes the study (here: one more trial)
+    check_ok(cli("train", *optimize_args(1, "--pruner", "median", "--seed", "2"), cwd=tmp_path))
+    storage = optuna.storages.JournalStorage(optuna.storages.journal.JournalFileBackend(str(journal)))
+    study = optuna.load_study(study_name=f"causaldyna_{ENV_ID}", storage=storage)
+    trials = study.get_trials()
+    assert [t.number for t in trials] == [0, 1, 2]
+    assert "counterfactual_space" in study.user_attrs["objective"]
+    for trial in trials:
+        assert trial.state == optuna.trial.TrialState.COMPLETE
+        assert set(trial.params) == {"counterfactual_ratio", "rollout_length"}
+        assert 0.0 <= trial.params["counterfactual_ratio"] <= 1.0 and 1 <= trial.params["rollout_length"] <= 20
+        # pruning sees the intermediate evaluations: 2 of them, each a mean FSR
+        assert sorted(trial.intermediate_values) == [1, 2]
+        episodes = trial.user_attrs["test_episodes"]
+        assert len(episodes) == 2 * 3
+        # every evaluation episode's property came from counterfactual_space, outside the training range
+        assert all(TEST_MASS_RANGE[0] <= e["mass"] <= TEST_MASS_RANGE[1] for e in episodes)
+        # the objective is the mean FSR of the last evaluation (not the return, which is negative here)
+        assert trial.value == pytest.approx(np.mean([e["fsr"] for e in episodes[-3:]]))
+        assert trial.intermediate_values[1] == pytest.approx(np.mean([e["fsr"] for e in episodes[:3]]))
+        assert 0.0 <= trial.value <= 1.0
+
+
+def test_two_workers_share_one_study(tmp_path: Path) -> None:
+    url = f"sqlite:///{tmp_path / 'study.db'}"
+    base = optimize_args(2, "--pruner", "none", "--storage", url, "--study-name", "shared", n=200)
+    script = BIN / "causaldyna-train"
+    prefix = [str(script)] if script.exists() else [sys.executable, "-m", "sb3_causaldyna.zoo", "train"]
+    workers = [
+        subprocess.Popen(
+            [*prefix, *base, "--seed", str(seed)], cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+        )
+        for seed in (11, 12)
+    ]
+    outputs = [w.communicate(timeout=180)[0] for w in workers]
+    for worker, output in zip(workers, outputs, strict=True):
+        assert worker.returncode == 0, output[-3000:]
+    study = optuna.load_study(study_name="shared", storage=url)
+    trials = study.get_trials()
+    assert sorted(t.number for t in trials) == [0, 1, 2, 3]
+    assert len({t._trial_id for t in trials}) == 4
+    assert all(t.state == optuna.trial.TrialState.COMPLETE for t in trials)
+    # each worker finished its own two trials: every trial is recorded once, by one worker
+    finished = [{int(n) for n in re.findall(r"Trial (\d+) finished", out)} for out in outputs]
+    assert [len(f) for f in finished] == [2, 2] and finished[0].isdisjoint(finished[1])
+
+
+# ------------------------------------------------------------------------------------ errors
+def run_train_main(args: list[str], capsys: pytest.CaptureFixture) -> str:
+    with pytest.raises(SystemExit) as info:
+        train_main(args)
+    assert info.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1, err
+    assert err.startswith("causaldyna-train: error: ")
+    return err
+
+
+def _conf_with(tmp_path: Path, **changes) -> str:
+    entries = yaml.safe_load((HYPERPARAMS_DIR / "causaldyna.yml").read_text())
+    entries[ENV_ID].update(changes)
+    path = tmp_path / "bad.yml"
+    path.write_text(yaml.safe_dump(entries))
+    return str(path)
+
+
+def test_bad_values_end_with_one_line_error(
+    tmp_path: Path, capsys: pytest.CaptureFixture, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.chdir(tmp_path)
+    base = ["--algo", "causaldyna", "--env", ENV_ID, "-n", "100", "--num-threads", "1", "-f", "logs"]
+    err = run_train_main([*base, "-params", "counterfactual_ratio:1.5"], capsys)
+    assert "counterfactual_ratio=1.5" in err and "[0, 1]" in err
+    err = run_train_main([*base, "-conf", _conf_with(tmp_path, counterfactual_ratio=1.5)], capsys)
+    assert "counterfactual_ratio=1.5" in err and "bad.yml" in err
+    err = run_train_main([*base, "-conf", _conf_with(tmp_path, rollout_lenght=3)], capsys)
+    assert "'rollout_lenght'" in err and "bad.yml" in err and "'rollout_length'" in err  # names it, suggests the fix
+    err = run_train_main(["--algo", "causaldyna", "--env", "NoSuchEnv-v0", "-n", "100"], capsys)
+    assert "NoSuchEnv-v0" in err
+    err = run_train_main(["--algo", "mbpo", "--env", ENV_ID, "-n", "100", "-params", "counterfactual_ratio:0.5"], capsys)
+    assert "counterfactual_ratio" in err and "mbpo" in err
+    # with --optimize the fixed values are checked before any trial runs (not pruned trial after trial)
+    err = run_train_main([*base, "--optimize", "--n-trials", "1", "-params", "real_ratio:0"], capsys)
+    assert "real_ratio=0" in err
+    assert not (tmp_path / "logs" / "causaldyna" / "optuna").exists()
+    # a run that never started leaves no run folder behind
+    assert not list((tmp_path / "logs" / "causaldyna").glob(f"{ENV_ID}_*"))
+
+
+def test_console_script_error_has_no_traceback(tmp_path: Path) -> None:
+    result = cli("train", *train_args("causaldyna", "-conf", _conf_with(tmp_path, counterfactual_ratio=1.5)), cwd=tmp_path)
+    assert result.returncode == 2
+    assert "Traceback" not in result.stderr
+    assert (
+        result.stderr.strip()
+        .splitlines()[-1]
+        .startswith("causaldyna-train: error: causaldyna on PuckMass-v0: counterfactual_ratio=1.5")
+    )
