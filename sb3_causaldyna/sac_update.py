@@ -81,7 +81,7 @@ def sample_batches(buffer, gradient_steps: int, batch_size: int, env=None) -> li
             return real
         model = _chunks(buffer.model.sample(n_model * gradient_steps, env=env), gradient_steps)
         out = []
-        for r, m in zip(real, model):
+        for r, m in zip(real, model, strict=True):
             discounts = None
             if r.discounts is not None:
                 discounts = th.cat([r.discounts, th.full((n_model, 1), buffer.gamma, device=r.discounts.device)])

@@ -76,8 +76,8 @@ class CausalDyna(SAC):
     :param model_batch_size: minibatch size per member.
     :param holdout_ratio: share of the real buffer held out for early stopping, in (0, 1).
     :param model_max_epochs: cap on epochs per refit.
-    :param model_epoch_size: samples per member in one epoch (one pass when the training split is
-        smaller).
+    :param model_epoch_size: samples per member in one epoch (minibatches drawn with replacement
+        from its bootstrap resample).
     :param model_patience: epochs without a >1% holdout improvement of any member before stopping.
     :param model_max_seconds: optional wall-clock cap per refit (makes runs non-reproducible).
     :param fast_update: run the SAC updates with :func:`~sb3_causaldyna.sac_update.fused_sac_train`
@@ -112,9 +112,9 @@ class CausalDyna(SAC):
         model_weight_decay: float = 1e-5,
         model_batch_size: int = 256,
         holdout_ratio: float = 0.2,
-        model_max_epochs: int = 20,
-        model_epoch_size: int = 10_000,
-        model_patience: int = 5,
+        model_max_epochs: int = 6,
+        model_epoch_size: int = 4000,
+        model_patience: int = 2,
         model_max_seconds: float | None = None,
         fast_update: bool = True,
         _init_setup_model: bool = True,

@@ -37,9 +37,9 @@ def fit_ensemble(
     holdout_ratio: float = 0.2,
     max_holdout: int = 5000,
     batch_size: int = 256,
-    epoch_size: int = 10_000,
-    max_epochs: int = 20,
-    patience: int = 5,
+    epoch_size: int = 4000,
+    max_epochs: int = 6,
+    patience: int = 2,
     min_improvement: float = 0.01,
     max_seconds: float | None = None,
 ) -> FitResult:
@@ -47,8 +47,8 @@ def fit_ensemble(
 
     The data is split at random into a training part and a holdout of ``holdout_ratio`` (at most
     ``max_holdout`` samples). Each member trains on its own bootstrap resample of the training part.
-    After every epoch (``epoch_size`` samples per member, or one pass if the training part is
-    smaller) each member's holdout MSE is measured; a member that improved by more than
+    After every epoch (``epoch_size`` samples per member, drawn with replacement from its bootstrap
+    resample) each member's holdout MSE is measured; a member that improved by more than
     ``min_improvement`` (relative) is snapshotted. Training stops after ``patience`` epochs in
     which no member improved, or at ``max_epochs`` / ``max_seconds``; then every member is restored
     to its best snapshot and the ``n_elites`` best become the elites.
@@ -74,7 +74,10 @@ def fit_ensemble(
     # Every parameter has the member dimension first, so a member's snapshot is a slice of it.
     snapshot = {k: p.detach().clone() for k, p in model.named_parameters()}
     epochs_since_improvement, updates, epoch, train_loss = 0, 0, 0, float("nan")
-    steps_per_epoch = max(1, math.ceil(min(n_train, epoch_size) / batch_size))
+    # Minibatches are drawn with replacement from each member's bootstrap, so an epoch is a fixed
+    # number of updates: with a small buffer, a "pass over the data" would be a handful of updates
+    # and early stopping would end the fit before the model has learned anything.
+    steps_per_epoch = max(1, math.ceil(epoch_size / batch_size))
     for epoch in range(1, max_epochs + 1):
         losses = []
         for _ in range(steps_per_epoch):

@@ -1,0 +1,292 @@
+"""Training throughput of SB3 SAC, MBPO and CausalDyna side by side (issue 3 / issue 4).
+
+Usage::
+
+    # short run
+    python benchmarks/bench_training.py --steps 3000 --learning-starts 1000 --label before
+    # issue 4's goal: 20k random-policy transitions pre-filled, then 20 refit intervals timed
+    python benchmarks/bench_training.py --learning-starts 20000 --steps 25250 --label after
+
+Paper settings for all three: batch 256, 5 gradient steps per env step, actor/critic 2 x 256,
+lr 1e-4, buffer 100k; MBPO/CausalDyna refit every 250 env steps, K = 10, 7 members 3 x 200.
+``--steps`` is the total number of env steps of ``learn()``, the first ``--learning-starts`` of
+which are SB3's random-action warm-up (that is the pre-fill of the real buffer). Every algorithm
+runs in its own fresh process (``OMP_NUM_THREADS=1``, ``torch.set_num_threads(1)``), one after
+the other, never two at once. The timed window starts right after the first ``train()`` call
+(for MBPO/CausalDyna that call holds the cold first model fit on the pre-filled buffer, reported
+separately as ``first_train_s``) and ends with ``learn()``; it therefore holds
+``(steps - learning_starts - 1) / model_train_freq`` refits.
+
+Reported per algorithm: env steps/s over the timed window and its split: env stepping
+(``env.step``/``reset``, timed by a wrapper), SAC updates, model fit, rollouts (CausalDyna's
+``timings``) and the rest (action selection, replay buffer writes, callbacks, logging).
+
+Writes ``results/bench_training_<label>.json`` and ``.md`` (command, machine, load average before
+and after every process, versions, date).
+
+Two seeds in parallel on this 2-core machine: one thread each, e.g.::
+
+    OMP_NUM_THREADS=1 python benchmarks/bench_training.py --algos causaldyna --seed 0 --label s0 &
+    OMP_NUM_THREADS=1 python benchmarks/bench_training.py --algos causaldyna --seed 1 --label s1 &
+    wait
+
+(the worker calls ``torch.set_num_threads(1)`` itself; never give torch 2 threads while anything
+else runs: on 2 shared cores that is many times slower). Ratios are only comparable within one
+invocation (same load); do not compare numbers of parallel runs with those of a quiet machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import platform
+import shlex
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+ALGOS = ("sac", "mbpo", "causaldyna")
+
+
+def loadavg() -> list[float]:
+    try:
+        with open("/proc/loadavg") as f:
+            return [float(x) for x in f.read().split()[:3]]
+    except OSError:
+        return []
+
+
+def machine() -> dict:
+    info = {"cpu": platform.processor() or None, "logical_cpus": os.cpu_count()}
+    try:
+        out = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
+        fields = {k.strip(): v.strip() for k, v in (ln.split(":", 1) for ln in out.splitlines() if ":" in ln)}
+        info["cpu"] = fields.get("Model name", info["cpu"])
+    except (OSError, subprocess.CalledProcessError):
+        pass
+    return info
+
+
+# ---------------------------------------------------------------------------------- worker
+def worker(args: argparse.Namespace) -> dict:
+    import gymnasium as gym
+    import numpy as np
+    import torch as th
+    from stable_baselines3 import SAC
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    import sb3_causaldyna
+    from sb3_causaldyna import MBPO, CausalDyna
+
+    th.set_num_threads(1)
+
+    class TimedEnv(gym.Wrapper):
+        seconds = 0.0
+
+        def step(self, action):
+            t = time.perf_counter()
+            try:
+                return self.env.step(action)
+            finally:
+                TimedEnv.seconds += time.perf_counter() - t
+
+        def reset(self, **kwargs):
+            t = time.perf_counter()
+            try:
+                return self.env.reset(**kwargs)
+            finally:
+                TimedEnv.seconds += time.perf_counter() - t
+
+    class TimedSAC(SAC):
+        def train(self, gradient_steps: int, batch_size: int = 64) -> None:
+            t = time.perf_counter()
+            super().train(gradient_steps, batch_size)
+            self.timings["policy_update"] += time.perf_counter() - t
+
+    common = dict(
+        learning_rate=1e-4,
+        buffer_size=100_000,
+        learning_starts=args.learning_starts,
+        batch_size=256,
+        gradient_steps=5,
+        policy_kwargs={"net_arch": [256, 256]},
+        seed=args.seed,
+        device="cpu",
+        verbose=0,
+    )
+    model_kw = dict(model_train_freq=250, rollout_length=10, ensemble_size=7, model_net_arch=(200, 200, 200))
+    if args.fast_update is not None:
+        model_kw["fast_update"] = bool(args.fast_update)
+    for item in args.model_kwargs or []:
+        key, value = item.split("=", 1)
+        model_kw[key] = json.loads(value)
+    env = TimedEnv(gym.make(args.env))
+    if args.worker == "sac":
+        model = TimedSAC("MlpPolicy", env, **common)
+        model.timings = {"policy_update": 0.0}
+    elif args.worker == "mbpo":
+        model = MBPO("MlpPolicy", env, **common, **model_kw)
+    else:
+        model = CausalDyna("MlpPolicy", env, **common, **model_kw)
+
+    fits: list[dict] = []
+
+    class Probe(BaseCallback):
+        snap: dict | None = None
+
+        def _on_step(self) -> bool:
+            m = self.model
+            if self.snap is None and m.num_timesteps >= args.learning_starts + 2:
+                Probe.snap = {"t": time.perf_counter(), "steps": m.num_timesteps, "env_s": TimedEnv.seconds, "timings": dict(m.timings)}
+            if getattr(m, "n_model_fits", 0) > len(fits):
+                fits.append({k: v for k, v in m.model_stats.items() if isinstance(v, (int, float))})
+            return True
+
+    t_start = time.perf_counter()
+    model.learn(total_timesteps=args.steps, callback=Probe(), log_interval=10**9)
+    t_end = time.perf_counter()
+    snap = Probe.snap
+    steps = model.num_timesteps - snap["steps"]
+    wall = t_end - snap["t"]
+    split = {
+        "env_step_s": TimedEnv.seconds - snap["env_s"],
+        "sac_update_s": model.timings["policy_update"] - snap["timings"]["policy_update"],
+        "model_fit_s": model.timings.get("model_fit", 0.0) - snap["timings"].get("model_fit", 0.0),
+        "rollout_s": model.timings.get("rollout", 0.0) - snap["timings"].get("rollout", 0.0),
+    }
+    split["other_s"] = wall - sum(split.values())
+    timed_fits = fits[1:]
+    out = {
+        "algo": args.worker,
+        "timed_env_steps": steps,
+        "timed_wall_s": wall,
+        "env_steps_per_s": steps / wall,
+        "gradient_steps_timed": 5 * steps,
+        "split_s": split,
+        "split_share": {k: v / wall for k, v in split.items()},
+        "model_share": (split["model_fit_s"] + split["rollout_s"]) / wall,
+        "first_train_s": snap["t"] - t_start,
+        "total_wall_s": t_end - t_start,
+        "torch_threads": th.get_num_threads(),
+        "versions": {
+            "python": platform.python_version(),
+            "torch": th.__version__,
+            "stable_baselines3": __import__("stable_baselines3").__version__,
+            "gymnasium": gym.__version__,
+            "numpy": np.__version__,
+            "sb3_causaldyna": sb3_causaldyna.__version__,
+        },
+    }
+    if args.worker != "sac":
+        out["refits_total"] = model.n_model_fits
+        out["refits_timed"] = len(timed_fits)
+        out["fast_update"] = getattr(model, "fast_update", None)
+        out["model_settings"] = {
+            k: getattr(model, k)
+            for k in ("model_epoch_size", "model_max_epochs", "model_patience", "n_rollouts", "model_batch_size", "real_ratio")
+        }
+        if fits:
+            out["first_fit"] = fits[0]
+        if timed_fits:
+            keys = ("holdout_mse", "epochs", "updates", "fit_seconds", "transitions", "invalid_share")
+            out["timed_fits_mean"] = {k: float(np.mean([f[k] for f in timed_fits if k in f])) for k in keys if any(k in f for f in timed_fits)}
+            out["holdout_mse_last"] = timed_fits[-1].get("holdout_mse")
+            out["holdout_mse_per_fit"] = [round(f.get("holdout_mse", float("nan")), 6) for f in timed_fits]
+    return out
+
+
+# ---------------------------------------------------------------------------------- driver
+def render_md(res: dict) -> str:
+    lines = [
+        f"# Training throughput: {res['label']}",
+        "",
+        f"- command: `{res['command']}`",
+        f"- date: {res['date']}",
+        f"- machine: {res['machine']['cpu']}, {res['machine']['logical_cpus']} logical CPUs; 1 torch thread per process, OMP_NUM_THREADS=1",
+        f"- env: {res['args']['env']}, {res['args']['steps']} env steps per algorithm, learning_starts {res['args']['learning_starts']} "
+        "(random-policy pre-fill); timed window: after the first train() call to the end of learn()",
+        f"- versions: {json.dumps(res['runs'][0]['versions']) if res['runs'] else ''}",
+        "- processes run one after the other; load average (1/5/15 min) before / after each is in the table",
+        "",
+        "| algo | env steps/s | vs SAC | timed steps | wall (s) | env step | SAC updates | model fit | rollouts | other | model share | first train() (s) | load before -> after |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|",
+    ]
+    sac = next((r for r in res["runs"] if r["algo"] == "sac"), None)
+    for r in res["runs"]:
+        s = r["split_s"]
+        ratio = f"{r['env_steps_per_s'] / sac['env_steps_per_s']:.3f}" if sac else "-"
+        lines.append(
+            f"| {r['algo']} | {r['env_steps_per_s']:.2f} | {ratio} | {r['timed_env_steps']} | {r['timed_wall_s']:.1f} | "
+            f"{s['env_step_s']:.1f} | {s['sac_update_s']:.1f} | {s['model_fit_s']:.1f} | {s['rollout_s']:.1f} | {s['other_s']:.1f} | "
+            f"{100 * r['model_share']:.1f}% | {r['first_train_s']:.1f} | {r['load_before']} -> {r['load_after']} |"
+        )
+    lines += ["", "Time split in seconds of the timed window. SAC updates = the `train()` SAC part (sampling included).", ""]
+    for r in res["runs"]:
+        if r["algo"] == "sac":
+            continue
+        lines.append(
+            f"- {r['algo']}: fast_update={r.get('fast_update')}, refits timed {r.get('refits_timed')} (total {r.get('refits_total')}), "
+            f"model settings {json.dumps(r.get('model_settings'))}"
+        )
+        if "timed_fits_mean" in r:
+            lines.append(f"  - per timed refit (mean): {json.dumps({k: round(v, 5) for k, v in r['timed_fits_mean'].items()})}; "
+                         f"holdout MSE of the last refit {r['holdout_mse_last']:.5f}")
+        if "first_fit" in r:
+            lines.append(f"  - first (cold) fit: {json.dumps({k: round(v, 5) for k, v in r['first_fit'].items()})}")
+    return "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--env", default="PushingMass-v0")
+    ap.add_argument("--steps", type=int, default=3000, help="total env steps of learn() per algorithm")
+    ap.add_argument("--learning-starts", type=int, default=1000)
+    ap.add_argument("--algos", default=",".join(ALGOS))
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--label", default="run")
+    ap.add_argument("--fast-update", type=int, choices=(0, 1), default=None, help="CausalDyna/MBPO fast_update (default: the class default)")
+    ap.add_argument("--model-kwargs", nargs="*", help="extra MBPO/CausalDyna kwargs as key=json, e.g. model_max_epochs=5")
+    ap.add_argument("--worker", choices=ALGOS, help=argparse.SUPPRESS)
+    ap.add_argument("--out", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.worker:
+        result = worker(args)
+        Path(args.out).write_text(json.dumps(result))
+        return
+
+    command = "python benchmarks/bench_training.py " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    res = {
+        "label": args.label,
+        "command": command,
+        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "machine": machine(),
+        "args": vars(args),
+        "runs": [],
+    }
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    for algo in args.algos.split(","):
+        with tempfile.NamedTemporaryFile(suffix=".json", delete=False) as tmp:
+            out_path = tmp.name
+        cmd = [sys.executable, __file__, *sys.argv[1:], "--worker", algo, "--out", out_path]
+        before = loadavg()
+        print(f"[bench] {algo}: load {before}", flush=True)
+        subprocess.run(cmd, check=True, env=env, cwd=ROOT)
+        run = json.loads(Path(out_path).read_text())
+        os.unlink(out_path)
+        run["load_before"], run["load_after"] = before, loadavg()
+        print(f"[bench] {algo}: {run['env_steps_per_s']:.2f} env steps/s, split {json.dumps({k: round(v, 1) for k, v in run['split_s'].items()})}", flush=True)
+        res["runs"].append(run)
+    results = ROOT / "results"
+    results.mkdir(exist_ok=True)
+    (results / f"bench_training_{args.label}.json").write_text(json.dumps(res, indent=1))
+    (results / f"bench_training_{args.label}.md").write_text(render_md(res))
+    print(render_md(res))
+
+
+if __name__ == "__main__":
+    main()

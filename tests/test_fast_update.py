@@ -1,0 +1,162 @@
+"""The fused SAC update (sb3_causaldyna.sac_update) against SB3's SAC.train: from identical weights,
+batches and noise, 100 updates give the same parameters within float tolerance."""
+
+import copy
+
+import numpy as np
+import pytest
+import torch as th
+from gymnasium import spaces
+from stable_baselines3 import SAC
+from stable_baselines3.common.logger import configure
+from stable_baselines3.common.type_aliases import ReplayBufferSamples
+
+from sb3_causaldyna import CausalDyna
+from sb3_causaldyna.sac_update import fast_path_supported, fused_sac_train, sample_batches, set_optimizer_impl
+
+th.set_num_threads(1)
+
+OBS_DIM, ACT_DIM, BATCH = 12, 4, 64
+
+
+def _model(ent_coef, target_update_interval=1, seed=0) -> SAC:
+    import gymnasium as gym
+
+    class Dummy(gym.Env):
+        observation_space = spaces.Box(-5, 5, (OBS_DIM,), np.float32)
+        action_space = spaces.Box(-1, 1, (ACT_DIM,), np.float32)
+
+        def reset(self, seed=None, options=None):
+            return np.zeros(OBS_DIM, np.float32), {}
+
+        def step(self, action):
+            return np.zeros(OBS_DIM, np.float32), 0.0, False, False, {}
+
+    model = SAC(
+        "MlpPolicy",
+        Dummy(),
+        learning_rate=1e-3,
+        batch_size=BATCH,
+        ent_coef=ent_coef,
+        target_update_interval=target_update_interval,
+        policy_kwargs={"net_arch": [64, 64]},
+        seed=seed,
+        device="cpu",
+    )
+    model.set_logger(configure(None, [""]))
+    return model
+
+
+def _batches(n, nstep, seed=1):
+    g = th.Generator().manual_seed(seed)
+    out = []
+    for _ in range(n):
+        disc = None
+        if nstep:
+            disc = 0.99 ** th.randint(1, 4, (BATCH, 1), generator=g).float()
+        out.append(
+            ReplayBufferSamples(
+                th.randn(BATCH, OBS_DIM, generator=g),
+                th.rand(BATCH, ACT_DIM, generator=g) * 2 - 1,
+                th.randn(BATCH, OBS_DIM, generator=g),
+                (th.rand(BATCH, 1, generator=g) < 0.05).float(),
+                th.randn(BATCH, 1, generator=g),
+                disc,
+            )
+        )
+    return out
+
+
+class _ListBuffer:
+    def __init__(self, batches):
+        self.batches, self.i = batches, 0
+
+    def sample(self, batch_size, env=None):
+        self.i += 1
+        return self.batches[self.i - 1]
+
+
+def _state(model):
+    params = {f"policy.{k}": v.detach().clone() for k, v in model.policy.state_dict().items()}
+    if model.log_ent_coef is not None:
+        params["log_ent_coef"] = model.log_ent_coef.detach().clone()
+    return params
+
+
+@pytest.mark.parametrize(
+    "ent_coef, interval, nstep, optimizer_impl",
+    [
+        ("auto", 1, False, "default"),
+        ("auto", 1, False, "fused"),
+        (0.1, 1, False, "default"),
+        (0.1, 1, False, "fused"),
+        ("auto_0.5", 2, True, "fused"),
+    ],
+)
+def test_fused_update_matches_sb3(ent_coef, interval, nstep, optimizer_impl):
+    ref = _model(ent_coef, interval)
+    fast = copy.deepcopy(ref)
+    fast.set_logger(ref.logger)
+    assert fast_path_supported(fast)[0]
+    set_optimizer_impl([fast.actor.optimizer, fast.critic.optimizer, fast.ent_coef_optimizer], optimizer_impl)
+    batches = _batches(100, nstep)
+    before = _state(ref)
+    assert all(th.equal(before[k], v) for k, v in _state(fast).items())
+
+    ref.replay_buffer = _ListBuffer(batches)
+    th.manual_seed(7)
+    for _ in range(20):  # 20 train() calls of 5 gradient steps: the local target_update_interval index
+        SAC.train(ref, 5, BATCH)
+    th.manual_seed(7)
+    for call in range(20):
+        fused_sac_train(fast, 5, BATCH, batches=batches[5 * call : 5 * call + 5])
+    a, b = _state(ref), _state(fast)
+    moved = max(float((a[k] - before[k]).abs().max()) for k in a)
+    assert moved > 1e-2, "the updates must actually change the parameters"
+    for key in a:
+        th.testing.assert_close(b[key], a[key], rtol=1e-4, atol=1e-5, msg=lambda m, k=key: f"{k}: {m}")
+    assert fast._n_updates == ref._n_updates == 100
+
+
+def test_freezing_critic_leaves_its_gradients_untouched():
+    """After a fused step the critic's params require grad again and the critic update matches."""
+    model = _model("auto")
+    fused_sac_train(model, 3, BATCH, batches=_batches(3, False))
+    assert all(p.requires_grad for p in model.critic.parameters())
+
+
+def test_sample_batches_shapes_and_mixed_split():
+    model = _model("auto")
+    model.replay_buffer.observations[:500] = np.random.randn(500, 1, OBS_DIM)
+    model.replay_buffer.pos = 500
+    out = sample_batches(model.replay_buffer, 5, BATCH)
+    assert len(out) == 5 and all(b.observations.shape == (BATCH, OBS_DIM) for b in out)
+
+
+def test_causaldyna_uses_fast_path_and_routes_sde_to_sb3(monkeypatch):
+    calls = {"fused": 0, "sb3": 0}
+    import sb3_causaldyna.causaldyna.causaldyna as cd
+
+    real_fused, real_sb3 = cd.fused_sac_train, SAC.train
+
+    def count_fused(*a, **k):
+        calls["fused"] += 1
+        return real_fused(*a, **k)
+
+    def count_sb3(*a, **k):
+        calls["sb3"] += 1
+        return real_sb3(*a, **k)
+
+    monkeypatch.setattr(cd, "fused_sac_train", count_fused)
+    monkeypatch.setattr(SAC, "train", count_sb3)
+    kw = dict(learning_starts=150, gradient_steps=1, batch_size=32, ensemble_size=2, n_elites=1, model_net_arch=(16,),
+              model_train_freq=50, rollout_length=2, n_rollouts=50, model_max_epochs=1, model_epoch_size=64,
+              policy_kwargs=dict(net_arch=[16]))
+    model = CausalDyna("MlpPolicy", "PuckMass-v0", **kw)
+    assert model.fast_update
+    model.learn(170)
+    assert calls["fused"] > 0 and calls["sb3"] == 0
+    calls.update(fused=0, sb3=0)
+    model = CausalDyna("MlpPolicy", "PuckMass-v0", use_sde=True, **kw)
+    model.learn(170)
+    assert calls["fused"] == 0 and calls["sb3"] > 0
