@@ -142,7 +142,12 @@ def worker(args: argparse.Namespace) -> dict:
         def _on_step(self) -> bool:
             m = self.model
             if self.snap is None and m.num_timesteps >= args.learning_starts + 2:
-                Probe.snap = {"t": time.perf_counter(), "steps": m.num_timesteps, "env_s": TimedEnv.seconds, "timings": dict(m.timings)}
+                Probe.snap = {
+                    "t": time.perf_counter(),
+                    "steps": m.num_timesteps,
+                    "env_s": TimedEnv.seconds,
+                    "timings": dict(m.timings),
+                }
             if getattr(m, "n_model_fits", 0) > len(fits):
                 fits.append({k: v for k, v in m.model_stats.items() if isinstance(v, (int, float))})
             return True
@@ -194,7 +199,9 @@ def worker(args: argparse.Namespace) -> dict:
             out["first_fit"] = fits[0]
         if timed_fits:
             keys = ("holdout_mse", "epochs", "updates", "fit_seconds", "transitions", "invalid_share")
-            out["timed_fits_mean"] = {k: float(np.mean([f[k] for f in timed_fits if k in f])) for k in keys if any(k in f for f in timed_fits)}
+            out["timed_fits_mean"] = {
+                k: float(np.mean([f[k] for f in timed_fits if k in f])) for k in keys if any(k in f for f in timed_fits)
+            }
             out["holdout_mse_last"] = timed_fits[-1].get("holdout_mse")
             out["holdout_mse_per_fit"] = [round(f.get("holdout_mse", float("nan")), 6) for f in timed_fits]
     return out
@@ -234,8 +241,10 @@ def render_md(res: dict) -> str:
             f"model settings {json.dumps(r.get('model_settings'))}"
         )
         if "timed_fits_mean" in r:
-            lines.append(f"  - per timed refit (mean): {json.dumps({k: round(v, 5) for k, v in r['timed_fits_mean'].items()})}; "
-                         f"holdout MSE of the last refit {r['holdout_mse_last']:.5f}")
+            lines.append(
+                f"  - per timed refit (mean): {json.dumps({k: round(v, 5) for k, v in r['timed_fits_mean'].items()})}; "
+                f"holdout MSE of the last refit {r['holdout_mse_last']:.5f}"
+            )
         if "first_fit" in r:
             lines.append(f"  - first (cold) fit: {json.dumps({k: round(v, 5) for k, v in r['first_fit'].items()})}")
     return "\n".join(lines) + "\n"
@@ -249,7 +258,9 @@ def main() -> None:
     ap.add_argument("--algos", default=",".join(ALGOS))
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--label", default="run")
-    ap.add_argument("--fast-update", type=int, choices=(0, 1), default=None, help="CausalDyna/MBPO fast_update (default: the class default)")
+    ap.add_argument(
+        "--fast-update", type=int, choices=(0, 1), default=None, help="CausalDyna/MBPO fast_update (default: the class default)"
+    )
     ap.add_argument("--model-kwargs", nargs="*", help="extra MBPO/CausalDyna kwargs as key=json, e.g. model_max_epochs=5")
     ap.add_argument("--worker", choices=ALGOS, help=argparse.SUPPRESS)
     ap.add_argument("--out", help=argparse.SUPPRESS)
@@ -279,7 +290,10 @@ def main() -> None:
         run = json.loads(Path(out_path).read_text())
         os.unlink(out_path)
         run["load_before"], run["load_after"] = before, loadavg()
-        print(f"[bench] {algo}: {run['env_steps_per_s']:.2f} env steps/s, split {json.dumps({k: round(v, 1) for k, v in run['split_s'].items()})}", flush=True)
+        print(
+            f"[bench] {algo}: {run['env_steps_per_s']:.2f} env steps/s, split {json.dumps({k: round(v, 1) for k, v in run['split_s'].items()})}",
+            flush=True,
+        )
         res["runs"].append(run)
     results = ROOT / "results"
     results.mkdir(exist_ok=True)

@@ -71,8 +71,18 @@ def main() -> None:
     env = gym.make("PushingMass-v0")
     settings = [tuple(int(v) for v in s.split(",")) for s in args.settings]
     e0, m0, p0 = settings[0]
-    base = CausalDyna("MlpPolicy", env, learning_starts=0, batch_size=256, gradient_steps=5, seed=args.seed, device="cpu",
-                      model_epoch_size=e0, model_max_epochs=m0, model_patience=p0)
+    base = CausalDyna(
+        "MlpPolicy",
+        env,
+        learning_starts=0,
+        batch_size=256,
+        gradient_steps=5,
+        seed=args.seed,
+        device="cpu",
+        model_epoch_size=e0,
+        model_max_epochs=m0,
+        model_patience=p0,
+    )
     from stable_baselines3.common.logger import configure
 
     base.set_logger(configure(None, [""]))
@@ -81,7 +91,11 @@ def main() -> None:
     extra = [collect(env, 250, rng) for _ in range(args.refits)]
     t = time.perf_counter()
     base.refit_and_rollout()
-    cold = {"seconds": time.perf_counter() - t, **{k: base.model_stats[k] for k in ("epochs", "holdout_mse", "fit_seconds")}, "test_mse": test_mse(base, test_rows)}
+    cold = {
+        "seconds": time.perf_counter() - t,
+        **{k: base.model_stats[k] for k in ("epochs", "holdout_mse", "fit_seconds")},
+        "test_mse": test_mse(base, test_rows),
+    }
     print("cold fit", json.dumps(cold), flush=True)
     out = {"cold_fit": cold, "settings": {}}
     for e, m, p in settings:
@@ -96,8 +110,16 @@ def main() -> None:
             model.refit_and_rollout()
             dt = time.perf_counter() - t
             s = model.model_stats
-            stats.append({"refit_and_rollout_s": dt, "fit_s": s["fit_seconds"], "epochs": s["epochs"], "updates": s["updates"],
-                          "holdout_mse": s["holdout_mse"], "test_mse": test_mse(model, test_rows)})
+            stats.append(
+                {
+                    "refit_and_rollout_s": dt,
+                    "fit_s": s["fit_seconds"],
+                    "epochs": s["epochs"],
+                    "updates": s["updates"],
+                    "holdout_mse": s["holdout_mse"],
+                    "test_mse": test_mse(model, test_rows),
+                }
+            )
         mean = {k: float(np.mean([x[k] for x in stats])) for k in stats[0]}
         mean["test_mse_last"] = stats[-1]["test_mse"]
         out["settings"][f"{e},{m},{p}"] = mean

@@ -28,7 +28,16 @@ from sb3_causaldyna.sac_update import fused_sac_train, set_optimizer_impl
 
 def make_model(env_id: str, fill: int, seed: int = 0) -> SAC:
     env = gym.make(env_id)
-    model = SAC("MlpPolicy", env, learning_rate=1e-4, batch_size=256, buffer_size=100_000, policy_kwargs={"net_arch": [256, 256]}, seed=seed, device="cpu")
+    model = SAC(
+        "MlpPolicy",
+        env,
+        learning_rate=1e-4,
+        batch_size=256,
+        buffer_size=100_000,
+        policy_kwargs={"net_arch": [256, 256]},
+        seed=seed,
+        device="cpu",
+    )
     rng = np.random.default_rng(seed)
     obs, _ = env.reset(seed=seed)
     for _ in range(fill):
@@ -77,7 +86,14 @@ def main() -> None:
             times[v].append((time.perf_counter() - t) / args.steps * 1e3)
     with open("/proc/loadavg") as f:
         load = f.read().split()[:3]
-    out = {v: {"ms_per_step_median": float(np.median(t)), "ms_per_step_min": float(np.min(t)), "ms_per_step_all": [round(x, 2) for x in t]} for v, t in times.items()}
+    out = {
+        v: {
+            "ms_per_step_median": float(np.median(t)),
+            "ms_per_step_min": float(np.min(t)),
+            "ms_per_step_all": [round(x, 2) for x in t],
+        }
+        for v, t in times.items()
+    }
     ref = out["sb3"]["ms_per_step_median"] if "sb3" in out else None
     for v in variants:
         if ref:

@@ -64,7 +64,9 @@ class PropertyEnv(gym.Env):
     presets: ClassVar[Mapping[str, PropertyPreset]] = {}
     default_preset: ClassVar[str | None] = None
 
-    def __init__(self, preset: str | None = None, counterfactual_space: Mapping[str, DistributionLike] | None = None, **properties: Any):
+    def __init__(
+        self, preset: str | None = None, counterfactual_space: Mapping[str, DistributionLike] | None = None, **properties: Any
+    ):
         super().__init__()
         preset = self.default_preset if preset == "default" else preset
         if preset is not None and preset not in self.presets:

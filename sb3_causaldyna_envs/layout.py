@@ -46,7 +46,9 @@ class ObservationLayout:
                 raise ValueError(f"properties: {n!r} must also be listed as constant")
 
     @classmethod
-    def build(cls, fields: Sequence[tuple[str, int]], constant: Iterable[str] = (), properties: Iterable[str] = ()) -> ObservationLayout:
+    def build(
+        cls, fields: Sequence[tuple[str, int]], constant: Iterable[str] = (), properties: Iterable[str] = ()
+    ) -> ObservationLayout:
         """Build a layout; properties are added to the constant set automatically."""
         properties = tuple(properties)
         return cls(tuple(fields), frozenset(constant) | frozenset(properties), properties)

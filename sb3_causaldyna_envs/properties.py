@@ -18,7 +18,7 @@ import math
 from abc import ABC, abstractmethod
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any, Union
+from typing import Any
 
 import numpy as np
 
@@ -155,7 +155,7 @@ class Choice(PropertyDistribution):
         return self.values
 
 
-DistributionLike = Union[PropertyDistribution, float, int, Mapping[str, Any]]
+DistributionLike = PropertyDistribution | float | int | Mapping[str, Any]
 
 
 def as_distribution(spec: DistributionLike, name: str = "property", parameter: str | None = None) -> PropertyDistribution:

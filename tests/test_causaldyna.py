@@ -165,7 +165,9 @@ def test_save_load_gives_identical_predictions_and_continues(tmp_path):
     a1, _ = model.predict(obs, deterministic=True)
     a2, _ = loaded.predict(obs, deterministic=True)
     np.testing.assert_allclose(a1, a2)
-    for (k1, v1), (k2, v2) in zip(model.dynamics_model.state_dict().items(), loaded.dynamics_model.state_dict().items()):
+    for (k1, v1), (k2, v2) in zip(
+        model.dynamics_model.state_dict().items(), loaded.dynamics_model.state_dict().items(), strict=True
+    ):
         assert k1 == k2 and th.equal(v1, v2)
     x = th.as_tensor(np.concatenate([obs, np.zeros((16, 2), np.float32)], 1))
     m1, _ = model.dynamics_model.ensemble(model.dynamics_model.ensemble.normalize_inputs(x).expand(3, -1, -1))
@@ -184,9 +186,10 @@ def test_seeded_runs_repeat_exactly():
     for _ in range(2):
         model = learned(tiny(seed=7), 420)
         params.append(
-            [p.detach().clone() for p in model.policy.parameters()] + [p.detach().clone() for p in model.dynamics_model.parameters()]
+            [p.detach().clone() for p in model.policy.parameters()]
+            + [p.detach().clone() for p in model.dynamics_model.parameters()]
         )
-    for a, b in zip(*params):
+    for a, b in zip(*params, strict=True):
         assert th.equal(a, b)
 
 
@@ -217,7 +220,12 @@ def test_env_without_metadata_trains_as_mbpo_with_a_warning():
 
 
 def test_explicit_property_indices_and_space_on_a_plain_env():
-    model = tiny(env=NoMetadataEnv(), property_indices={"gain": 1}, counterfactual_space={"gain": Choice((2.0, 3.0))}, counterfactual_ratio=0.5)
+    model = tiny(
+        env=NoMetadataEnv(),
+        property_indices={"gain": 1},
+        counterfactual_space={"gain": Choice((2.0, 3.0))},
+        counterfactual_ratio=0.5,
+    )
     learned(model, 400)
     buf = model.model_buffer
     n = buf.size()
@@ -233,5 +241,7 @@ def test_vec_env_with_two_envs():
     model = tiny(env=env, counterfactual_ratio=0.667)
     learned(model, 400)
     assert model.counterfactual_space.distributions["mass"] == Choice((0.25, 3.0))
-    cf_values = model.model_buffer.observations[: model.model_buffer.size()][model.model_buffer.counterfactual[: model.model_buffer.size()], 7]
+    cf_values = model.model_buffer.observations[: model.model_buffer.size()][
+        model.model_buffer.counterfactual[: model.model_buffer.size()], 7
+    ]
     assert set(np.round(cf_values.numpy(), 4).tolist()) <= {0.25, 3.0}

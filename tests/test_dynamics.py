@@ -82,7 +82,9 @@ def test_model_fits_known_dynamics_and_copies_constants(learn_reward):
 def test_invalid_predictions_are_flagged():
     rng = np.random.default_rng(0)
     obs, act, nxt, rew = known_system(600, rng)
-    model = DynamicsModel(4, 2, np.array([False, False, False, True]), learn_reward=False, n_members=2, n_elites=2, net_arch=(16,))
+    model = DynamicsModel(
+        4, 2, np.array([False, False, False, True]), learn_reward=False, n_members=2, n_elites=2, net_arch=(16,)
+    )
     model.fit(obs, act, nxt, rew, th.optim.Adam(model.parameters(), lr=1e-3), rng, max_epochs=2)
     far = obs[:10].clone()
     far[:, 0] = 1e6  # far outside the data: the prediction leaves the plausible range
@@ -94,7 +96,9 @@ def test_invalid_predictions_are_flagged():
 def test_early_stopping_restores_best_members():
     rng = np.random.default_rng(0)
     obs, act, nxt, rew = known_system(1000, rng)
-    model = DynamicsModel(4, 2, np.array([False, False, False, True]), learn_reward=False, n_members=3, n_elites=2, net_arch=(32,))
+    model = DynamicsModel(
+        4, 2, np.array([False, False, False, True]), learn_reward=False, n_members=3, n_elites=2, net_arch=(32,)
+    )
     opt = th.optim.Adam(model.parameters(), lr=1e-3)
     fit = model.fit(obs, act, nxt, rew, opt, rng, max_epochs=200, epoch_size=256, patience=3)
     assert fit.epochs < 200, "early stopping never triggered"

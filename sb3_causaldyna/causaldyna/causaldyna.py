@@ -120,9 +120,9 @@ class CausalDyna(SAC):
         _init_setup_model: bool = True,
         **kwargs: Any,
     ):
-        if env is None and isinstance(policy, str) and policy not in self.policy_aliases:
-            policy, env = "MlpPolicy", policy
-        elif env is None and not isinstance(policy, (str, type)):
+        # CausalDyna("PickingMass-v0") or CausalDyna(env): the first argument is the env.
+        is_env_id = isinstance(policy, str) and policy not in self.policy_aliases
+        if env is None and (is_env_id or not isinstance(policy, (str, type))):
             policy, env = "MlpPolicy", policy
         if env is not None and isinstance(env, str):
             import sb3_causaldyna_envs  # noqa: F401  (registers the task ids)
@@ -299,7 +299,9 @@ class CausalDyna(SAC):
         """Refit the ensemble on the real buffer, then replace the model buffer with fresh rollouts."""
         start = time.perf_counter()
         dev = self.device
-        obs, actions, next_obs, rewards = (th.as_tensor(a, device=dev, dtype=th.float32) for a in real_transitions(self.replay_buffer))
+        obs, actions, next_obs, rewards = (
+            th.as_tensor(a, device=dev, dtype=th.float32) for a in real_transitions(self.replay_buffer)
+        )
         fit = self.dynamics_model.fit(
             obs,
             actions,
@@ -369,7 +371,9 @@ class CausalDyna(SAC):
             actions = self._rollout_actions(state)
             if step == 0:
                 probe = slice(0, 1024)
-                stats["disagreement_counterfactual"] = self.dynamics_model.disagreement(state[:n_cf][probe], actions[:n_cf][probe])
+                stats["disagreement_counterfactual"] = self.dynamics_model.disagreement(
+                    state[:n_cf][probe], actions[:n_cf][probe]
+                )
                 stats["disagreement_factual"] = self.dynamics_model.disagreement(state[n_cf:][probe], actions[n_cf:][probe])
             next_state, reward, valid = self.dynamics_model.sample(state, actions)
             if reward is None:

@@ -66,7 +66,7 @@ class ProbabilisticEnsemble(nn.Module):
         super().__init__()
         self.input_dim, self.output_dim, self.n_members = int(input_dim), int(output_dim), int(n_members)
         widths = [self.input_dim, *[int(w) for w in net_arch]]
-        self.hidden = nn.ModuleList(EnsembleLinear(n_members, a, b) for a, b in zip(widths[:-1], widths[1:]))
+        self.hidden = nn.ModuleList(EnsembleLinear(n_members, a, b) for a, b in zip(widths[:-1], widths[1:], strict=True))
         self.activation = activation_fn()
         self.head = EnsembleLinear(n_members, widths[-1], 2 * self.output_dim)
         self.max_logvar = nn.Parameter(th.full((n_members, 1, self.output_dim), 0.5))

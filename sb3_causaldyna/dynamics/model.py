@@ -67,7 +67,14 @@ class DynamicsModel(nn.Module):
         return th.cat([delta, reward.reshape(-1, 1)], 1) if self.learn_reward else delta
 
     def fit(
-        self, obs: th.Tensor, actions: th.Tensor, next_obs: th.Tensor, rewards: th.Tensor, optimizer: th.optim.Optimizer, rng: np.random.Generator, **kwargs
+        self,
+        obs: th.Tensor,
+        actions: th.Tensor,
+        next_obs: th.Tensor,
+        rewards: th.Tensor,
+        optimizer: th.optim.Optimizer,
+        rng: np.random.Generator,
+        **kwargs,
     ) -> FitResult:
         """Fit the ensemble on real transitions (see :func:`~sb3_causaldyna.dynamics.trainer.fit_ensemble`)."""
         dyn = next_obs[:, self.dynamic_idx]
@@ -94,7 +101,7 @@ class DynamicsModel(nn.Module):
         order = th.cat([perm, perm[:pad]]) if pad else perm
         x = self.ensemble.normalize_inputs(th.cat([obs, actions], 1)[order]).view(n_el, per, -1)
         mean, logvar = self.ensemble(x, elites)
-        draw = (mean + th.randn_like(mean) * th.exp(0.5 * logvar)).reshape(n_el * per, -1)[: n]
+        draw = (mean + th.randn_like(mean) * th.exp(0.5 * logvar)).reshape(n_el * per, -1)[:n]
         out = th.empty_like(draw)
         out[perm] = draw
         out = out * self.ensemble.target_std + self.ensemble.target_mean

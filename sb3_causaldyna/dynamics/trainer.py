@@ -73,12 +73,13 @@ def fit_ensemble(
     best = model.mse(x_hold, y_hold).clone()
     # Every parameter has the member dimension first, so a member's snapshot is a slice of it.
     snapshot = {k: p.detach().clone() for k, p in model.named_parameters()}
-    epochs_since_improvement, updates, epoch, train_loss = 0, 0, 0, float("nan")
+    epochs_since_improvement, updates, epochs, train_loss = 0, 0, 0, float("nan")
     # Minibatches are drawn with replacement from each member's bootstrap, so an epoch is a fixed
     # number of updates: with a small buffer, a "pass over the data" would be a handful of updates
     # and early stopping would end the fit before the model has learned anything.
     steps_per_epoch = max(1, math.ceil(epoch_size / batch_size))
-    for epoch in range(1, max_epochs + 1):
+    while epochs < max_epochs:
+        epochs += 1
         losses = []
         for _ in range(steps_per_epoch):
             pick = th.as_tensor(rng.integers(0, n_train, size=(n_members, batch_size)), device=inputs.device)
@@ -108,7 +109,7 @@ def fit_ensemble(
     order = th.argsort(best)
     model.elites.copy_(th.sort(order[:n_elites]).values)
     return FitResult(
-        epochs=epoch,
+        epochs=epochs,
         updates=updates,
         train_loss=train_loss,
         holdout_mse=float(best[model.elites].mean()),
