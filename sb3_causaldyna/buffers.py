@@ -102,18 +102,24 @@ class MixedReplayView:
         real = self.real.sample(n_real, env=env)
         if n_model == 0:
             return real
-        model = self.model.sample(n_model, env=env)
-        discounts = None
-        if real.discounts is not None:
-            discounts = th.cat([real.discounts, th.full((n_model, 1), self.gamma, device=real.discounts.device)])
-        return ReplayBufferSamples(
-            th.cat([real.observations, model.observations]),
-            th.cat([real.actions, model.actions]),
-            th.cat([real.next_observations, model.next_observations]),
-            th.cat([real.dones, model.dones]),
-            th.cat([real.rewards, model.rewards]),
-            discounts,
-        )
+        return concat_samples(real, self.model.sample(n_model, env=env), self.gamma)
+
+
+def concat_samples(real: ReplayBufferSamples, model: ReplayBufferSamples, gamma: float) -> ReplayBufferSamples:
+    """One batch of real rows followed by model rows. Model transitions are one-step, so where the
+    real buffer is n-step (``discounts`` set) their discount is ``gamma``."""
+    discounts = None
+    if real.discounts is not None:
+        n_model = model.observations.shape[0]
+        discounts = th.cat([real.discounts, th.full((n_model, 1), gamma, device=real.discounts.device)])
+    return ReplayBufferSamples(
+        th.cat([real.observations, model.observations]),
+        th.cat([real.actions, model.actions]),
+        th.cat([real.next_observations, model.next_observations]),
+        th.cat([real.dones, model.dones]),
+        th.cat([real.rewards, model.rewards]),
+        discounts,
+    )
 
 
 def real_transitions(buffer: ReplayBuffer) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

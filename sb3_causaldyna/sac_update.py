@@ -37,7 +37,7 @@ from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.type_aliases import ReplayBufferSamples
 from torch.nn import functional as F
 
-from sb3_causaldyna.buffers import MixedReplayView
+from sb3_causaldyna.buffers import MixedReplayView, concat_samples
 
 OPTIMIZER_IMPLS = ("default", "foreach", "fused")
 
@@ -80,22 +80,7 @@ def sample_batches(buffer, gradient_steps: int, batch_size: int, env=None) -> li
         if n_model == 0:
             return real
         model = _chunks(buffer.model.sample(n_model * gradient_steps, env=env), gradient_steps)
-        out = []
-        for r, m in zip(real, model, strict=True):
-            discounts = None
-            if r.discounts is not None:
-                discounts = th.cat([r.discounts, th.full((n_model, 1), buffer.gamma, device=r.discounts.device)])
-            out.append(
-                ReplayBufferSamples(
-                    th.cat([r.observations, m.observations]),
-                    th.cat([r.actions, m.actions]),
-                    th.cat([r.next_observations, m.next_observations]),
-                    th.cat([r.dones, m.dones]),
-                    th.cat([r.rewards, m.rewards]),
-                    discounts,
-                )
-            )
-        return out
+        return [concat_samples(r, m, buffer.gamma) for r, m in zip(real, model, strict=True)]
     if type(buffer) is ReplayBuffer or type(buffer).__name__ == "NStepReplayBuffer":
         return _chunks(buffer.sample(batch_size * gradient_steps, env=env), gradient_steps)
     return [buffer.sample(batch_size, env=env) for _ in range(gradient_steps)]

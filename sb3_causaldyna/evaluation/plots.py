@@ -46,6 +46,21 @@ def _spread_label(spread: str) -> str:
     return "mean ± std over seeds" if spread == "std" else "mean, min-max over seeds"
 
 
+def _style_fsr_axes(ax, spread: str) -> None:
+    """FSR on the y axis, a light grid, and a legend titled by the spread shown."""
+    ax.set_ylabel("fractional success rate")
+    ax.set_ylim(-0.02, 1.02)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, title=_spread_label(spread), title_fontsize=7)
+
+
+def _save(fig, out_path: str | os.PathLike) -> str:
+    fig.tight_layout()
+    fig.savefig(out_path, dpi=120)
+    plt.close(fig)
+    return str(out_path)
+
+
 def plot_fsr_sweep(
     sweep: pd.DataFrame,
     out_path: str | os.PathLike,
@@ -97,16 +112,10 @@ def plot_fsr_sweep(
     if property_name is None:
         property_name = str(sweep["property"].iloc[0]) if "property" in sweep else "property value"
     ax.set_xlabel(property_name)
-    ax.set_ylabel("fractional success rate")
-    ax.set_ylim(-0.02, 1.02)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8, title=_spread_label(spread), title_fontsize=7)
+    _style_fsr_axes(ax, spread)
     if title:
         ax.set_title(title)
-    fig.tight_layout()
-    fig.savefig(out_path, dpi=120)
-    plt.close(fig)
-    return str(out_path)
+    return _save(fig, out_path)
 
 
 def plot_learning_curves(
@@ -147,16 +156,10 @@ def plot_learning_curves(
             ax.fill_between(mean.index, low.values, high.values, color=color, alpha=0.2)
         ax.set_title((titles or {}).get(column, column))
         ax.set_xlabel("env steps")
-        ax.set_ylabel("fractional success rate")
-        ax.set_ylim(-0.02, 1.02)
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8, title=_spread_label(spread), title_fontsize=7)
+        _style_fsr_axes(ax, spread)
     if suptitle:
         fig.suptitle(suptitle)
-    fig.tight_layout()
-    fig.savefig(out_path, dpi=120)
-    plt.close(fig)
-    return str(out_path)
+    return _save(fig, out_path)
 
 
 def plot_head_tail(
@@ -201,7 +204,4 @@ def plot_head_tail(
     ax.legend(fontsize=8, title=_spread_label(spread), title_fontsize=7)
     if title:
         ax.set_title(title)
-    fig.tight_layout()
-    fig.savefig(out_path, dpi=120)
-    plt.close(fig)
-    return str(out_path)
+    return _save(fig, out_path)
