@@ -9,7 +9,6 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 import torch as th
@@ -38,9 +37,6 @@ class CounterfactualSpace:
             values = np.asarray(dist.sample(rng, size=obs.shape[0]), dtype=np.float32)
             out[:, self.indices[name]] = th.as_tensor(values, device=obs.device, dtype=obs.dtype)
         return out
-
-    def describe(self) -> dict[str, Any]:
-        return {name: {"index": int(self.indices[name]), "distribution": repr(d)} for name, d in self.distributions.items()}
 
 
 def build_counterfactual_space(

@@ -6,13 +6,13 @@ import math
 import time
 import warnings
 from collections.abc import Mapping, Sequence
-from typing import Any, TypeVar
+from typing import Any
 
 import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3 import SAC
-from stable_baselines3.common.type_aliases import GymEnv, Schedule  # noqa: F401
+from stable_baselines3.common.type_aliases import GymEnv, Schedule
 from torch import nn
 
 from sb3_causaldyna.buffers import MixedReplayView, ModelReplayBuffer, real_transitions
@@ -20,8 +20,6 @@ from sb3_causaldyna.counterfactual import CounterfactualSpace, build_counterfact
 from sb3_causaldyna.dynamics.model import DynamicsModel
 from sb3_causaldyna.sac_update import fast_path_supported, fused_sac_train, set_optimizer_impl
 from sb3_causaldyna_envs.properties import DistributionLike
-
-SelfCausalDyna = TypeVar("SelfCausalDyna", bound="CausalDyna")
 
 _REWARD_METHOD = "compute_transition_reward"
 
@@ -124,8 +122,6 @@ class CausalDyna(SAC):
         is_env_id = isinstance(policy, str) and policy not in self.policy_aliases
         if env is None and (is_env_id or not isinstance(policy, (str, type))):
             policy, env = "MlpPolicy", policy
-        if env is not None and isinstance(env, str):
-            import sb3_causaldyna_envs  # noqa: F401  (registers the task ids)
         _check_range("counterfactual_ratio", counterfactual_ratio, 0.0, 1.0, "in [0, 1]")
         _check_int("rollout_length", rollout_length, 1)
         _check_int("model_train_freq", model_train_freq, 1)
@@ -284,7 +280,7 @@ class CausalDyna(SAC):
         self.replay_buffer = MixedReplayView(real_buffer, self.model_buffer, self.real_ratio, self.gamma)  # type: ignore[assignment]
         start = time.perf_counter()
         try:
-            if getattr(self, "fast_update", False) and fast_path_supported(self)[0]:
+            if self.fast_update and fast_path_supported(self)[0]:
                 set_optimizer_impl([self.actor.optimizer, self.critic.optimizer, self.ent_coef_optimizer], "fused")
                 fused_sac_train(self, gradient_steps, batch_size)
             else:
