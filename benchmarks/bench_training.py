@@ -12,7 +12,8 @@ lr 1e-4, buffer 100k; MBPO/CausalDyna refit every 250 env steps, K = 10, 7 membe
 ``--steps`` is the total number of env steps of ``learn()``, the first ``--learning-starts`` of
 which are SB3's random-action warm-up (that is the pre-fill of the real buffer). Every algorithm
 runs in its own fresh process (``OMP_NUM_THREADS=1``, ``torch.set_num_threads(1)``), one after
-the other, never two at once. The timed window starts right after the first ``train()`` call
+the other, or with ``--parallel`` all at the same time, one core each (at most one process per
+core), so that each runs under the same load. The timed window starts right after the first ``train()`` call
 (for MBPO/CausalDyna that call holds the cold first model fit on the pre-filled buffer, reported
 separately as ``first_train_s``) and ends with ``learn()``; it therefore holds
 ``(steps - learning_starts - 1) / model_train_freq`` refits.
@@ -218,7 +219,12 @@ def render_md(res: dict) -> str:
         f"- env: {res['args']['env']}, {res['args']['steps']} env steps per algorithm, learning_starts {res['args']['learning_starts']} "
         "(random-policy pre-fill); timed window: after the first train() call to the end of learn()",
         f"- versions: {json.dumps(res['runs'][0]['versions']) if res['runs'] else ''}",
-        "- processes run one after the other; load average (1/5/15 min) before / after each is in the table",
+        (
+            "- processes run at the same time, one core each (same load for all)"
+            if res["args"].get("parallel")
+            else "- processes run one after the other"
+        )
+        + "; load average (1/5/15 min) before / after each is in the table",
         "",
         "| algo | env steps/s | vs SAC | timed steps | wall (s) | env step | SAC updates | model fit | rollouts | other | model share | first train() (s) | load before -> after |",
         "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|",
@@ -262,6 +268,7 @@ def main() -> None:
         "--fast-update", type=int, choices=(0, 1), default=None, help="CausalDyna/MBPO fast_update (default: the class default)"
     )
     ap.add_argument("--model-kwargs", nargs="*", help="extra MBPO/CausalDyna kwargs as key=json, e.g. model_max_epochs=5")
+    ap.add_argument("--parallel", action="store_true", help="run the algorithms at the same time, one core each")
     ap.add_argument("--worker", choices=ALGOS, help=argparse.SUPPRESS)
     ap.add_argument("--out", help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -280,21 +287,33 @@ def main() -> None:
         "runs": [],
     }
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
-    for algo in args.algos.split(","):
-        with tempfile.NamedTemporaryFile(suffix=".json", delete=False) as tmp:
-            out_path = tmp.name
-        cmd = [sys.executable, __file__, *sys.argv[1:], "--worker", algo, "--out", out_path]
-        before = loadavg()
-        print(f"[bench] {algo}: load {before}", flush=True)
-        subprocess.run(cmd, check=True, env=env, cwd=ROOT)
-        run = json.loads(Path(out_path).read_text())
-        os.unlink(out_path)
-        run["load_before"], run["load_after"] = before, loadavg()
-        print(
-            f"[bench] {algo}: {run['env_steps_per_s']:.2f} env steps/s, split {json.dumps({k: round(v, 1) for k, v in run['split_s'].items()})}",
-            flush=True,
-        )
-        res["runs"].append(run)
+    algos = args.algos.split(",")
+    if args.parallel and len(algos) > (os.cpu_count() or 1):
+        raise SystemExit(f"--parallel: {len(algos)} algorithms but only {os.cpu_count()} CPUs (one process per core)")
+    # One after the other, or (--parallel) all at once, one core each: then every process runs
+    # under the same load by construction, and the ratios compare like with like.
+    groups = [algos] if args.parallel else [[a] for a in algos]
+    for group in groups:
+        procs = []
+        for algo in group:
+            with tempfile.NamedTemporaryFile(suffix=".json", delete=False) as tmp:
+                out_path = tmp.name
+            cmd = [sys.executable, __file__, *sys.argv[1:], "--worker", algo, "--out", out_path]
+            before = loadavg()
+            print(f"[bench] {algo}: load {before}", flush=True)
+            procs.append((algo, out_path, before, subprocess.Popen(cmd, env=env, cwd=ROOT)))
+        for algo, out_path, before, proc in procs:
+            if proc.wait() != 0:
+                raise SystemExit(f"[bench] {algo} failed with exit code {proc.returncode}")
+            run = json.loads(Path(out_path).read_text())
+            os.unlink(out_path)
+            run["load_before"], run["load_after"] = before, loadavg()
+            print(
+                f"[bench] {algo}: {run['env_steps_per_s']:.2f} env steps/s, "
+                f"split {json.dumps({k: round(v, 1) for k, v in run['split_s'].items()})}",
+                flush=True,
+            )
+            res["runs"].append(run)
     results = ROOT / "results"
     results.mkdir(exist_ok=True)
     (results / f"bench_training_{args.label}.json").write_text(json.dumps(res, indent=1))

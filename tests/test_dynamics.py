@@ -79,6 +79,32 @@ def test_model_fits_known_dynamics_and_copies_constants(learn_reward):
     assert model.disagreement(test_obs, test_act) > 0
 
 
+@pytest.mark.parametrize("learn_reward", [False, True])
+def test_elite_predictor_equals_the_ensemble_with_normalisation(learn_reward):
+    """The rollout predictor folds the normalisers into the weights: same means as forward() + de-normalisation."""
+    rng = np.random.default_rng(0)
+    obs, act, nxt, rew = known_system(1500, rng)
+    model = DynamicsModel(4, 2, np.array([False, False, False, True]), learn_reward, n_members=4, n_elites=3, net_arch=(32, 32))
+    model.fit(obs, act, nxt, rew, th.optim.Adam(model.parameters(), lr=1e-3), rng, max_epochs=3)
+    assert model.ensemble.input_std.sub(1).abs().max() > 0.1, "non-trivial normalisers, or the folding is not exercised"
+    n = 10  # not a multiple of 3 elites: rows 0-3 -> elite 0, 4-7 -> elite 1, 8-9 -> elite 2
+    next_obs, reward, valid = model.predictor().step(obs[:n], act[:n], deterministic=True)
+    ens = model.ensemble
+    for rows, member in ((slice(0, 4), 0), (slice(4, 8), 1), (slice(8, 10), 2)):
+        elite = ens.elites[member : member + 1]
+        mean, _ = ens(ens.normalize_inputs(th.cat([obs[rows], act[rows]], 1))[None], elite)
+        target = mean[0] * ens.target_std + ens.target_mean
+        assert th.allclose(next_obs[rows, :3], obs[rows, :3] + target[:, :3], atol=1e-5)
+        if learn_reward:
+            assert th.allclose(reward[rows], target[:, 3], atol=1e-5)
+    assert th.equal(next_obs[:, 3], obs[:n, 3])
+    assert valid.all() and (reward is None) != learn_reward
+    # Sampling: the draws scatter around the means with the predicted spread.
+    th.manual_seed(0)
+    draws = th.stack([model.predictor().step(obs[:1].expand(3000, -1), act[:1].expand(3000, -1))[0][:, 0] for _ in range(2)])
+    assert draws.std() > 0 and th.isfinite(draws).all()
+
+
 def test_invalid_predictions_are_flagged():
     rng = np.random.default_rng(0)
     obs, act, nxt, rew = known_system(600, rng)
@@ -94,13 +120,16 @@ def test_invalid_predictions_are_flagged():
 
 
 def test_early_stopping_restores_best_members():
+    th.manual_seed(0)
     rng = np.random.default_rng(0)
     obs, act, nxt, rew = known_system(1000, rng)
     model = DynamicsModel(
         4, 2, np.array([False, False, False, True]), learn_reward=False, n_members=3, n_elites=2, net_arch=(32,)
     )
     opt = th.optim.Adam(model.parameters(), lr=1e-3)
-    fit = model.fit(obs, act, nxt, rew, opt, rng, max_epochs=200, epoch_size=256, patience=3)
+    # 16 updates per epoch: the fit converges and stops after 70-100 epochs (seeds 0-5); with
+    # one update per epoch it kept improving by >1% somewhere within 3 epochs until the cap.
+    fit = model.fit(obs, act, nxt, rew, opt, rng, max_epochs=200, epoch_size=4000, patience=3)
     assert fit.epochs < 200, "early stopping never triggered"
     # The elites are the members with the lowest recorded holdout error.
     order = np.argsort(fit.holdout_mse_per_member)[:2]

@@ -86,6 +86,9 @@ class CausalDyna(SAC):
     :param kwargs: everything else :class:`~stable_baselines3.SAC` accepts.
     """
 
+    #: Rollouts run through their K steps this many at a time (activations stay in the CPU cache).
+    rollout_chunk_size: int = 4096
+
     def __init__(
         self,
         policy: str | type = "MlpPolicy",
@@ -213,8 +216,13 @@ class CausalDyna(SAC):
             net_arch=self.model_net_arch,
             activation_fn=self.model_activation_fn,
         ).to(self.device)
+        # The fused Adam kernel: the same update rule as the default one, ~4x cheaper per step on
+        # the CPU here for the ensemble's [members, in, out] tensors.
         self.model_optimizer = th.optim.Adam(
-            self.dynamics_model.parameters(), lr=self.model_learning_rate, weight_decay=self.model_weight_decay
+            self.dynamics_model.parameters(),
+            lr=self.model_learning_rate,
+            weight_decay=self.model_weight_decay,
+            fused=True if self.device.type in ("cpu", "cuda") else None,
         )
         self.model_buffer = ModelReplayBuffer(self.n_rollouts * self.rollout_length, obs_dim, act_dim, self.device)
         self._model_rng = np.random.default_rng(self.seed)
@@ -351,37 +359,38 @@ class CausalDyna(SAC):
         them with their properties replaced by draws from ``M``.
 
         A branch ends at its first non-finite or out-of-range prediction, which is not stored.
+        Branches run in chunks of ``rollout_chunk_size`` through all K steps, so that a chunk's
+        activations stay in the CPU cache; at every step a chunk's rows are shuffled, which gives
+        each sample a random elite (see :meth:`ElitePredictor.step`).
         """
         n = self.n_rollouts
-        state = start_pool[th.as_tensor(self._model_rng.integers(0, start_pool.shape[0], n), device=self.device)]
+        start = start_pool[th.as_tensor(self._model_rng.integers(0, start_pool.shape[0], n), device=self.device)]
         n_cf = int(round(self.counterfactual_ratio * n)) if self.counterfactual_space else 0
-        is_cf = th.zeros(n, dtype=th.bool, device=self.device)
         if n_cf:
-            state[:n_cf] = self.counterfactual_space.intervene(state[:n_cf], self._model_rng)
-            is_cf[:n_cf] = True
+            start[:n_cf] = self.counterfactual_space.intervene(start[:n_cf], self._model_rng)
         self.model_buffer.reset()
-        alive = th.ones(n, dtype=th.bool, device=self.device)
-        branch = th.arange(n, device=self.device)
         stats = {"rollouts": float(n), "counterfactual_rollout_share": n_cf / n}
-        for step in range(self.rollout_length):
-            actions = self._rollout_actions(state)
-            if step == 0:
-                probe = slice(0, 1024)
-                stats["disagreement_counterfactual"] = self.dynamics_model.disagreement(
-                    state[:n_cf][probe], actions[:n_cf][probe]
-                )
-                stats["disagreement_factual"] = self.dynamics_model.disagreement(state[n_cf:][probe], actions[n_cf:][probe])
-            next_state, reward, valid = self.dynamics_model.sample(state, actions)
-            if reward is None:
-                reward = self._env_rewards(state, actions, next_state)
-            keep = alive & valid & th.isfinite(reward)
-            self.model_buffer.add_batch(
-                state[keep], actions[keep], next_state[keep], reward[keep], th.zeros_like(reward[keep]), is_cf[keep], branch[keep]
-            )
-            alive = keep
-            if not bool(alive.any()):
-                break
-            state = next_state
+        probe = 1024
+        for name, states in (("counterfactual", start[:n_cf][:probe]), ("factual", start[n_cf:][:probe])):
+            stats[f"disagreement_{name}"] = self.dynamics_model.disagreement(states, self._rollout_actions(states))
+        predictor = self.dynamics_model.predictor()
+        for lo in range(0, n, self.rollout_chunk_size):
+            state = start[lo : lo + self.rollout_chunk_size]
+            branch = th.arange(lo, lo + state.shape[0], device=self.device)
+            for _ in range(self.rollout_length):
+                order = th.randperm(state.shape[0], device=self.device)
+                state, branch = state[order], branch[order]
+                actions = self._rollout_actions(state)
+                next_state, reward, valid = predictor.step(state, actions)
+                if reward is None:
+                    reward = self._env_rewards(state, actions, next_state)
+                keep = valid & th.isfinite(reward)
+                if not bool(keep.all()):
+                    state, actions, next_state, reward, branch = (t[keep] for t in (state, actions, next_state, reward, branch))
+                self.model_buffer.add_batch(state, actions, next_state, reward, th.zeros_like(reward), branch < n_cf, branch)
+                if state.shape[0] == 0:
+                    break
+                state = next_state
         stored = self.model_buffer.size()
         stats["transitions"] = float(stored)
         stats["invalid_share"] = 1.0 - stored / float(n * self.rollout_length)

@@ -14,6 +14,7 @@ from collections.abc import Sequence
 import numpy as np
 import torch as th
 from torch import nn
+from torch.nn import functional as F
 
 from sb3_causaldyna.dynamics.ensemble import ProbabilisticEnsemble
 from sb3_causaldyna.dynamics.trainer import FitResult, fit_ensemble
@@ -84,6 +85,10 @@ class DynamicsModel(nn.Module):
         inputs = th.cat([obs, actions], 1)
         return fit_ensemble(self.ensemble, optimizer, inputs, self.targets(obs, next_obs, rewards), rng, self.n_elites, **kwargs)
 
+    def predictor(self) -> ElitePredictor:
+        """The current elites prepared for many sampling steps (see :class:`ElitePredictor`)."""
+        return ElitePredictor(self)
+
     @th.no_grad()
     def sample(self, obs: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, th.Tensor | None, th.Tensor]:
         """Sample one step for a batch: each sample is assigned one elite at random, and each elite
@@ -92,25 +97,11 @@ class DynamicsModel(nn.Module):
         :return: ``(next_obs, reward or None, valid)``; ``valid`` is False where the prediction is
             non-finite or wildly outside the range of the training data.
         """
-        n = obs.shape[0]
-        elites = self.ensemble.elites
-        n_el = elites.numel()
-        per = -(-n // n_el)
-        perm = th.randperm(n, device=obs.device)
-        pad = per * n_el - n
-        order = th.cat([perm, perm[:pad]]) if pad else perm
-        x = self.ensemble.normalize_inputs(th.cat([obs, actions], 1)[order]).view(n_el, per, -1)
-        mean, logvar = self.ensemble(x, elites)
-        draw = (mean + th.randn_like(mean) * th.exp(0.5 * logvar)).reshape(n_el * per, -1)[:n]
-        out = th.empty_like(draw)
-        out[perm] = draw
-        out = out * self.ensemble.target_std + self.ensemble.target_mean
-        next_obs = obs.clone()
-        next_obs[:, self.dynamic_idx] = obs[:, self.dynamic_idx] + out[:, : self.n_dynamic]
-        dyn = next_obs[:, self.dynamic_idx]
-        valid = th.isfinite(out).all(1) & ((dyn >= self.obs_low) & (dyn <= self.obs_high)).all(1)
-        reward = out[:, self.n_dynamic] if self.learn_reward else None
-        return next_obs, reward, valid
+        perm = th.randperm(obs.shape[0], device=obs.device)
+        next_obs, reward, valid = self.predictor().step(obs[perm], actions[perm])
+        inverse = th.empty_like(perm)
+        inverse[perm] = th.arange(perm.numel(), device=perm.device)
+        return next_obs[inverse], None if reward is None else reward[inverse], valid[inverse]
 
     @th.no_grad()
     def disagreement(self, obs: th.Tensor, actions: th.Tensor) -> float:
@@ -122,3 +113,69 @@ class DynamicsModel(nn.Module):
         x = self.ensemble.normalize_inputs(th.cat([obs, actions], 1)).expand(elites.numel(), -1, -1)
         mean, _ = self.ensemble(x, elites)
         return float(mean.std(0).mean()) if elites.numel() > 1 else 0.0
+
+
+class ElitePredictor:
+    """The elites of a :class:`DynamicsModel`, prepared once for the many steps of a rollout.
+
+    The elites' weights are gathered once (not at every step), the input normalisation is folded
+    into the first layer (``((x - mu) / sd) @ W + b = x @ (W / sd) + (b - (mu / sd) @ W)``) and the
+    target de-normalisation into the mean head, so a step is the matrix products, the activations
+    and the Gaussian draw. Predictions equal :meth:`ProbabilisticEnsemble.forward` followed by the
+    de-normalisation up to float rounding. It is a snapshot: build a new one after each fit.
+
+    :param model: the fitted dynamics model.
+    """
+
+    def __init__(self, model: DynamicsModel):
+        ens = model.ensemble
+        elites = ens.elites
+        self.n_members = int(elites.numel())
+        self.dynamic_idx, self.n_dynamic, self.learn_reward = model.dynamic_idx, model.n_dynamic, model.learn_reward
+        self.obs_low, self.obs_high = model.obs_low, model.obs_high
+        self.activation = ens.activation
+        out = ens.output_dim
+        with th.no_grad():
+            inv_std = 1.0 / ens.input_std
+            w0, b0 = ens.hidden[0].weight[elites], ens.hidden[0].bias[elites]
+            self.layers = [(w0 * inv_std[:, None], b0 - ((ens.input_mean * inv_std) @ w0).unsqueeze(1))]
+            self.layers += [(layer.weight[elites], layer.bias[elites]) for layer in ens.hidden[1:]]
+            wh, bh = ens.head.weight[elites], ens.head.bias[elites]
+            t_std, t_mean = ens.target_std, ens.target_mean
+            self.head_weight = th.cat([wh[..., :out] * t_std, wh[..., out:]], -1)
+            self.head_bias = th.cat([bh[..., :out] * t_std + t_mean, bh[..., out:]], -1)
+            self.max_logvar, self.min_logvar = ens.max_logvar[elites], ens.min_logvar[elites]
+            self.log_target_std = th.log(t_std)
+        self.out_dim = out
+
+    def step(
+        self, obs: th.Tensor, actions: th.Tensor, deterministic: bool = False
+    ) -> tuple[th.Tensor, th.Tensor | None, th.Tensor]:
+        """One sampled step; row ``i`` of ``n`` uses elite ``i // ceil(n / n_elites)``, so callers
+        that want a random elite per sample pass the rows in random order.
+
+        :param deterministic: return the elites' mean predictions instead of a Gaussian draw.
+
+        :return: ``(next_obs, reward or None, valid)`` as :meth:`DynamicsModel.sample`.
+        """
+        n, m = obs.shape[0], self.n_members
+        per = -(-n // m)
+        x = th.cat([obs, actions], 1)
+        if per * m != n:
+            x = th.cat([x, x.new_zeros(per * m - n, x.shape[1])])
+        h = x.view(m, per, -1)
+        for weight, bias in self.layers:
+            h = self.activation(th.baddbmm(bias, h, weight))
+        out = th.baddbmm(self.head_bias, h, self.head_weight)
+        mean, raw_logvar = out[..., : self.out_dim], out[..., self.out_dim :]
+        logvar = self.max_logvar - F.softplus(self.max_logvar - raw_logvar)
+        logvar = self.min_logvar + F.softplus(logvar - self.min_logvar)
+        if not deterministic:
+            mean = mean + th.randn_like(mean).mul_(th.exp(0.5 * logvar + self.log_target_std))
+        draw = mean.reshape(per * m, -1)[:n]
+        dyn = obs[:, self.dynamic_idx] + draw[:, : self.n_dynamic]
+        valid = th.isfinite(draw).all(1) & ((dyn >= self.obs_low) & (dyn <= self.obs_high)).all(1)
+        next_obs = obs.clone()
+        next_obs[:, self.dynamic_idx] = dyn
+        reward = draw[:, self.n_dynamic] if self.learn_reward else None
+        return next_obs, reward, valid
