@@ -70,6 +70,7 @@ def test_env_id_alone_builds_the_paper_defaults():
         (dict(counterfactual_space="test"), "counterfactual_space='test'"),
         (dict(holdout_ratio=1.0), "holdout_ratio"),
         (dict(optimize_memory_usage=True), "optimize_memory_usage"),
+        (dict(precision="float16"), "precision='float16' must be one of \\['bfloat16', 'float32'\\]"),
     ],
 )
 def test_bad_parameters_raise_value_error_naming_them(kwargs, match):
@@ -191,6 +192,20 @@ def test_seeded_runs_repeat_exactly():
         )
     for a, b in zip(*params, strict=True):
         assert th.equal(a, b)
+
+
+def test_bfloat16_precision_computes_in_bf16_keeps_float32_state_and_is_saved(tmp_path):
+    fp32 = learned(tiny(seed=3), 420)
+    bf16 = learned(tiny(seed=3, precision="bfloat16"), 420)
+    assert bf16.compute_dtype == th.bfloat16 and fp32.compute_dtype is None
+    tensors = [*bf16.policy.parameters(), *bf16.dynamics_model.parameters(), bf16.model_buffer.observations]
+    assert all(t.dtype == th.float32 for t in tensors), "parameters and buffers stay float32"
+    assert bf16.n_model_fits >= 2 and np.isfinite(bf16.model_stats["holdout_mse"])
+    # Same seed, same data up to the first update: only the compute precision differs, and it shows.
+    diff = max(float((a - b).abs().max()) for a, b in zip(fp32.actor.parameters(), bf16.actor.parameters(), strict=True))
+    assert 0 < diff < 0.5, diff
+    bf16.save(tmp_path / "bf16.zip")
+    assert CausalDyna.load(tmp_path / "bf16.zip", env=gym.make("PuckMass-v0")).precision == "bfloat16"
 
 
 class NoMetadataEnv(gym.Env):

@@ -105,6 +105,19 @@ def test_elite_predictor_equals_the_ensemble_with_normalisation(learn_reward):
     assert draws.std() > 0 and th.isfinite(draws).all()
 
 
+def test_elite_predictor_in_bfloat16_is_close_to_float32():
+    rng = np.random.default_rng(0)
+    obs, act, nxt, rew = known_system(1500, rng)
+    model = DynamicsModel(4, 2, np.array([False, False, False, True]), False, n_members=3, n_elites=3, net_arch=(64, 64))
+    model.fit(obs, act, nxt, rew, th.optim.Adam(model.parameters(), lr=1e-3), rng, max_epochs=5)
+    full, _, _ = model.predictor().step(obs[:300], act[:300], deterministic=True)
+    half, _, valid = model.predictor(th.bfloat16).step(obs[:300], act[:300], deterministic=True)
+    assert half.dtype == th.float32 and valid.all()
+    assert th.equal(half[:, 3], obs[:300, 3]), "constants are still copied exactly"
+    err = (half[:, :3] - full[:, :3]).abs().max()
+    assert 0 < err < 0.05 * (full[:, :3] - obs[:300, :3]).std(), err
+
+
 def test_invalid_predictions_are_flagged():
     rng = np.random.default_rng(0)
     obs, act, nxt, rew = known_system(600, rng)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 import warnings
@@ -22,6 +23,8 @@ from sb3_causaldyna.sac_update import fast_path_supported, fused_sac_train, set_
 from sb3_causaldyna_envs.properties import DistributionLike
 
 _REWARD_METHOD = "compute_transition_reward"
+#: Allowed values of ``precision`` and the compute dtype each stands for (None: no autocast).
+PRECISIONS = {"float32": None, "bfloat16": th.bfloat16}
 
 
 class CausalDyna(SAC):
@@ -83,6 +86,10 @@ class CausalDyna(SAC):
         ``tests/test_fast_update.py``: critic weight gradients skipped in the actor backward, batches
         sampled at once, no per-step ``.item()``, fused Adam kernels); ``False``: SB3's ``SAC.train``.
         gSDE and batch norm always use SB3's path.
+    :param precision: ``"float32"`` (default) or ``"bfloat16"``: run the matrix products of the SAC
+        update, the model fit and the rollouts in bfloat16 (``torch.autocast``; parameters, optimiser
+        states, buffers and the model's output layer stay float32). Reduced precision, off by
+        default: see ``results/bf16_comparison/`` for its speed and its effect on learning.
     :param kwargs: everything else :class:`~stable_baselines3.SAC` accepts.
     """
 
@@ -118,6 +125,7 @@ class CausalDyna(SAC):
         model_patience: int = 2,
         model_max_seconds: float | None = None,
         fast_update: bool = True,
+        precision: str = "float32",
         _init_setup_model: bool = True,
         **kwargs: Any,
     ):
@@ -148,6 +156,8 @@ class CausalDyna(SAC):
             raise ValueError(f"model_learning_rate={model_learning_rate!r} must be > 0")
         if model_max_seconds is not None and not model_max_seconds > 0:
             raise ValueError(f"model_max_seconds={model_max_seconds!r} must be > 0 or None")
+        if precision not in PRECISIONS:
+            raise ValueError(f"precision={precision!r} must be one of {sorted(PRECISIONS)}")
         if kwargs.get("optimize_memory_usage"):
             raise ValueError("optimize_memory_usage=True is not supported: the model is fit on (obs, next_obs) pairs")
 
@@ -172,6 +182,7 @@ class CausalDyna(SAC):
         self.model_patience = int(model_patience)
         self.model_max_seconds = model_max_seconds
         self.fast_update = bool(fast_update)
+        self.precision = precision
         # Resolved from the env in _setup_model (and restored from the zip on load).
         self._metadata_resolved = False
         self.counterfactual_space: CounterfactualSpace | None = None
@@ -288,16 +299,27 @@ class CausalDyna(SAC):
         self.replay_buffer = MixedReplayView(real_buffer, self.model_buffer, self.real_ratio, self.gamma)  # type: ignore[assignment]
         start = time.perf_counter()
         try:
-            if self.fast_update and fast_path_supported(self)[0]:
-                set_optimizer_impl([self.actor.optimizer, self.critic.optimizer, self.ent_coef_optimizer], "fused")
-                fused_sac_train(self, gradient_steps, batch_size)
-            else:
-                super().train(gradient_steps, batch_size)
+            with self._autocast():
+                if self.fast_update and fast_path_supported(self)[0]:
+                    set_optimizer_impl([self.actor.optimizer, self.critic.optimizer, self.ent_coef_optimizer], "fused")
+                    fused_sac_train(self, gradient_steps, batch_size)
+                else:
+                    super().train(gradient_steps, batch_size)
         finally:
             self.replay_buffer = real_buffer
         self.timings["policy_update"] += time.perf_counter() - start
         for key, seconds in self.timings.items():
             self.logger.record(f"time/{key}_s", seconds)
+
+    @property
+    def compute_dtype(self) -> th.dtype | None:
+        """The reduced-precision compute dtype of ``precision`` (``None`` for float32)."""
+        return PRECISIONS[getattr(self, "precision", "float32")]
+
+    def _autocast(self) -> contextlib.AbstractContextManager:
+        """``torch.autocast`` to :attr:`compute_dtype`, or nothing for float32."""
+        dtype = self.compute_dtype
+        return contextlib.nullcontext() if dtype is None else th.autocast(self.device.type, dtype=dtype)
 
     def refit_and_rollout(self) -> None:
         """Refit the ensemble on the real buffer, then replace the model buffer with fresh rollouts."""
@@ -319,6 +341,7 @@ class CausalDyna(SAC):
             max_epochs=self.model_max_epochs,
             patience=self.model_patience,
             max_seconds=self.model_max_seconds,
+            compute_dtype=self.compute_dtype,
         )
         self.timings["model_fit"] += time.perf_counter() - start
         self._last_model_fit = self.num_timesteps
@@ -345,7 +368,8 @@ class CausalDyna(SAC):
         """Actions of the current (stochastic) policy, in the buffer's [-1, 1] scale."""
         if self._vec_normalize_env is not None:
             obs = th.as_tensor(self._vec_normalize_env.normalize_obs(obs.cpu().numpy()), device=self.device, dtype=th.float32)
-        return self.actor(obs, deterministic=False)
+        with self._autocast():
+            return self.actor(obs, deterministic=False).float()
 
     def _env_rewards(self, obs: th.Tensor, actions: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
         env_actions = self.policy.unscale_action(actions.cpu().numpy())
@@ -373,7 +397,7 @@ class CausalDyna(SAC):
         probe = 1024
         for name, states in (("counterfactual", start[:n_cf][:probe]), ("factual", start[n_cf:][:probe])):
             stats[f"disagreement_{name}"] = self.dynamics_model.disagreement(states, self._rollout_actions(states))
-        predictor = self.dynamics_model.predictor()
+        predictor = self.dynamics_model.predictor(self.compute_dtype)
         for lo in range(0, n, self.rollout_chunk_size):
             state = start[lo : lo + self.rollout_chunk_size]
             branch = th.arange(lo, lo + state.shape[0], device=self.device)

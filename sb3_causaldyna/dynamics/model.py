@@ -85,9 +85,9 @@ class DynamicsModel(nn.Module):
         inputs = th.cat([obs, actions], 1)
         return fit_ensemble(self.ensemble, optimizer, inputs, self.targets(obs, next_obs, rewards), rng, self.n_elites, **kwargs)
 
-    def predictor(self) -> ElitePredictor:
+    def predictor(self, compute_dtype: th.dtype | None = None) -> ElitePredictor:
         """The current elites prepared for many sampling steps (see :class:`ElitePredictor`)."""
-        return ElitePredictor(self)
+        return ElitePredictor(self, compute_dtype)
 
     @th.no_grad()
     def sample(self, obs: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, th.Tensor | None, th.Tensor]:
@@ -125,9 +125,11 @@ class ElitePredictor:
     de-normalisation up to float rounding. It is a snapshot: build a new one after each fit.
 
     :param model: the fitted dynamics model.
+    :param compute_dtype: run the hidden layers in this dtype (e.g. ``torch.bfloat16``; reduced
+        precision); the output layer, the draw and the state stay float32. ``None``: float32.
     """
 
-    def __init__(self, model: DynamicsModel):
+    def __init__(self, model: DynamicsModel, compute_dtype: th.dtype | None = None):
         ens = model.ensemble
         elites = ens.elites
         self.n_members = int(elites.numel())
@@ -140,6 +142,8 @@ class ElitePredictor:
             w0, b0 = ens.hidden[0].weight[elites], ens.hidden[0].bias[elites]
             self.layers = [(w0 * inv_std[:, None], b0 - ((ens.input_mean * inv_std) @ w0).unsqueeze(1))]
             self.layers += [(layer.weight[elites], layer.bias[elites]) for layer in ens.hidden[1:]]
+            if compute_dtype is not None:
+                self.layers = [(w.to(compute_dtype), b.to(compute_dtype)) for w, b in self.layers]
             wh, bh = ens.head.weight[elites], ens.head.bias[elites]
             t_std, t_mean = ens.target_std, ens.target_mean
             self.head_weight = th.cat([wh[..., :out] * t_std, wh[..., out:]], -1)
@@ -147,6 +151,7 @@ class ElitePredictor:
             self.max_logvar, self.min_logvar = ens.max_logvar[elites], ens.min_logvar[elites]
             self.log_target_std = th.log(t_std)
         self.out_dim = out
+        self.compute_dtype = compute_dtype
 
     def step(
         self, obs: th.Tensor, actions: th.Tensor, deterministic: bool = False
@@ -164,9 +169,11 @@ class ElitePredictor:
         if per * m != n:
             x = th.cat([x, x.new_zeros(per * m - n, x.shape[1])])
         h = x.view(m, per, -1)
+        if self.compute_dtype is not None:
+            h = h.to(self.compute_dtype)
         for weight, bias in self.layers:
             h = self.activation(th.baddbmm(bias, h, weight))
-        out = th.baddbmm(self.head_bias, h, self.head_weight)
+        out = th.baddbmm(self.head_bias, h.float(), self.head_weight)
         mean, raw_logvar = out[..., : self.out_dim], out[..., self.out_dim :]
         logvar = self.max_logvar - F.softplus(self.max_logvar - raw_logvar)
         logvar = self.min_logvar + F.softplus(logvar - self.min_logvar)

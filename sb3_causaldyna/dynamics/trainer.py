@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 from dataclasses import dataclass
@@ -42,6 +43,7 @@ def fit_ensemble(
     patience: int = 2,
     min_improvement: float = 0.01,
     max_seconds: float | None = None,
+    compute_dtype: th.dtype | None = None,
 ) -> FitResult:
     """Fit ``model`` on ``(inputs, targets)`` (raw ``[N, dim]`` tensors on the model's device).
 
@@ -51,8 +53,15 @@ def fit_ensemble(
     resample) each member's holdout MSE is measured; a member that improved by more than
     ``min_improvement`` (relative) is snapshotted. Training stops after ``patience`` epochs in
     which no member improved, or at ``max_epochs`` / ``max_seconds``; then every member is restored
-    to its best snapshot and the ``n_elites`` best become the elites.
+    to its best snapshot and the ``n_elites`` best become the elites. ``compute_dtype`` (e.g.
+    ``torch.bfloat16``) runs the forward passes under ``torch.autocast`` (reduced precision).
     """
+
+    def autocast() -> contextlib.AbstractContextManager:
+        if compute_dtype is None:
+            return contextlib.nullcontext()
+        return th.autocast(inputs.device.type, dtype=compute_dtype)
+
     start = time.perf_counter()
     n = inputs.shape[0]
     n_holdout = min(int(n * holdout_ratio), max_holdout) if n > 1 else 0
@@ -70,7 +79,8 @@ def fit_ensemble(
 
     # "best" starts at the current (warm-started) model's holdout error: a finite value, so the
     # relative-improvement test never divides inf by inf.
-    best = model.mse(x_hold, y_hold).clone()
+    with autocast():
+        best = model.mse(x_hold, y_hold).float()
     # Every parameter has the member dimension first, so a member's snapshot is a slice of it.
     snapshot = {k: p.detach().clone() for k, p in model.named_parameters()}
     epochs_since_improvement, updates, epochs, train_loss = 0, 0, 0, float("nan")
@@ -84,14 +94,16 @@ def fit_ensemble(
         for _ in range(steps_per_epoch):
             pick = th.as_tensor(rng.integers(0, n_train, size=(n_members, batch_size)), device=inputs.device)
             rows = th.gather(bootstrap, 1, pick)
-            loss = model.nll_loss(x_train[rows], y_train[rows])
+            with autocast():
+                loss = model.nll_loss(x_train[rows], y_train[rows])
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
             losses.append(loss.detach())
             updates += 1
         train_loss = float(th.stack(losses).mean()) / n_members
-        current = model.mse(x_hold, y_hold)
+        with autocast():
+            current = model.mse(x_hold, y_hold).float()
         improved = (best - current) / best.abs().clamp_min(1e-12) > min_improvement
         if bool(improved.any()):
             best = th.where(improved, current, best)
