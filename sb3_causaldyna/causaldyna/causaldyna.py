@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import contextlib
 import math
 import time
 import warnings
@@ -19,12 +18,11 @@ from torch import nn
 from sb3_causaldyna.buffers import MixedReplayView, ModelReplayBuffer, real_transitions
 from sb3_causaldyna.counterfactual import CounterfactualSpace, build_counterfactual_space
 from sb3_causaldyna.dynamics.model import DynamicsModel
+from sb3_causaldyna.precision import PRECISIONS, autocast, float32_layers, sac_output_layers
 from sb3_causaldyna.sac_update import fast_path_supported, fused_sac_train, set_optimizer_impl
 from sb3_causaldyna_envs.properties import DistributionLike
 
 _REWARD_METHOD = "compute_transition_reward"
-#: Allowed values of ``precision`` and the compute dtype each stands for (None: no autocast).
-PRECISIONS = {"float32": None, "bfloat16": th.bfloat16}
 
 
 class CausalDyna(SAC):
@@ -86,10 +84,11 @@ class CausalDyna(SAC):
         ``tests/test_fast_update.py``: critic weight gradients skipped in the actor backward, batches
         sampled at once, no per-step ``.item()``, fused Adam kernels); ``False``: SB3's ``SAC.train``.
         gSDE and batch norm always use SB3's path.
-    :param precision: ``"float32"`` (default) or ``"bfloat16"``: run the matrix products of the SAC
-        update, the model fit and the rollouts in bfloat16 (``torch.autocast``; parameters, optimiser
-        states, buffers and the model's output layer stay float32). Reduced precision, off by
-        default: see ``results/bf16_comparison/`` for its speed and its effect on learning.
+    :param precision: ``"float32"`` (default) or ``"bfloat16"``: run the hidden layers' matrix
+        products of the SAC update, the model fit and the rollouts in bfloat16 (``torch.autocast``);
+        output layers, parameters, optimiser states and buffers stay float32 (see
+        :mod:`sb3_causaldyna.precision`). Reduced precision, off by default: see
+        ``results/bf16_comparison/`` for its speed and its effect on learning.
     :param kwargs: everything else :class:`~stable_baselines3.SAC` accepts.
     """
 
@@ -299,7 +298,7 @@ class CausalDyna(SAC):
         self.replay_buffer = MixedReplayView(real_buffer, self.model_buffer, self.real_ratio, self.gamma)  # type: ignore[assignment]
         start = time.perf_counter()
         try:
-            with self._autocast():
+            with self._autocast(), self._float32_outputs():
                 if self.fast_update and fast_path_supported(self)[0]:
                     set_optimizer_impl([self.actor.optimizer, self.critic.optimizer, self.ent_coef_optimizer], "fused")
                     fused_sac_train(self, gradient_steps, batch_size)
@@ -316,10 +315,13 @@ class CausalDyna(SAC):
         """The reduced-precision compute dtype of ``precision`` (``None`` for float32)."""
         return PRECISIONS[getattr(self, "precision", "float32")]
 
-    def _autocast(self) -> contextlib.AbstractContextManager:
+    def _autocast(self):
         """``torch.autocast`` to :attr:`compute_dtype`, or nothing for float32."""
-        dtype = self.compute_dtype
-        return contextlib.nullcontext() if dtype is None else th.autocast(self.device.type, dtype=dtype)
+        return autocast(self.device, self.compute_dtype)
+
+    def _float32_outputs(self):
+        """Keep the policy's output layers in float32 under :meth:`_autocast`."""
+        return float32_layers(sac_output_layers(self.policy) if self.compute_dtype is not None else [])
 
     def refit_and_rollout(self) -> None:
         """Refit the ensemble on the real buffer, then replace the model buffer with fresh rollouts."""
@@ -368,7 +370,7 @@ class CausalDyna(SAC):
         """Actions of the current (stochastic) policy, in the buffer's [-1, 1] scale."""
         if self._vec_normalize_env is not None:
             obs = th.as_tensor(self._vec_normalize_env.normalize_obs(obs.cpu().numpy()), device=self.device, dtype=th.float32)
-        with self._autocast():
+        with self._autocast(), self._float32_outputs():
             return self.actor(obs, deterministic=False).float()
 
     def _env_rewards(self, obs: th.Tensor, actions: th.Tensor, next_obs: th.Tensor) -> th.Tensor:

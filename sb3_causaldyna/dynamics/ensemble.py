@@ -14,6 +14,8 @@ import torch as th
 from torch import nn
 from torch.nn import functional as F
 
+from sb3_causaldyna.precision import float32_forward
+
 
 class EnsembleLinear(nn.Module):
     """A linear layer with an independent weight matrix per ensemble member.
@@ -84,7 +86,8 @@ class ProbabilisticEnsemble(nn.Module):
         h = x
         for layer in self.hidden:
             h = self.activation(layer(h, members))
-        out = self.head(h, members)
+        # The output layer in float32 even under autocast (see sb3_causaldyna.precision).
+        out = float32_forward(h, lambda v: self.head(v, members))
         mean, raw_logvar = out[..., : self.output_dim], out[..., self.output_dim :]
         max_lv = self.max_logvar if members is None else self.max_logvar[members]
         min_lv = self.min_logvar if members is None else self.min_logvar[members]

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import contextlib
 import math
 import time
 from dataclasses import dataclass
@@ -11,6 +10,7 @@ import numpy as np
 import torch as th
 
 from sb3_causaldyna.dynamics.ensemble import ProbabilisticEnsemble
+from sb3_causaldyna.precision import autocast
 
 
 @dataclass
@@ -57,11 +57,6 @@ def fit_ensemble(
     ``torch.bfloat16``) runs the forward passes under ``torch.autocast`` (reduced precision).
     """
 
-    def autocast() -> contextlib.AbstractContextManager:
-        if compute_dtype is None:
-            return contextlib.nullcontext()
-        return th.autocast(inputs.device.type, dtype=compute_dtype)
-
     start = time.perf_counter()
     n = inputs.shape[0]
     n_holdout = min(int(n * holdout_ratio), max_holdout) if n > 1 else 0
@@ -79,7 +74,7 @@ def fit_ensemble(
 
     # "best" starts at the current (warm-started) model's holdout error: a finite value, so the
     # relative-improvement test never divides inf by inf.
-    with autocast():
+    with autocast(inputs.device, compute_dtype):
         best = model.mse(x_hold, y_hold).float()
     # Every parameter has the member dimension first, so a member's snapshot is a slice of it.
     snapshot = {k: p.detach().clone() for k, p in model.named_parameters()}
@@ -94,7 +89,7 @@ def fit_ensemble(
         for _ in range(steps_per_epoch):
             pick = th.as_tensor(rng.integers(0, n_train, size=(n_members, batch_size)), device=inputs.device)
             rows = th.gather(bootstrap, 1, pick)
-            with autocast():
+            with autocast(inputs.device, compute_dtype):
                 loss = model.nll_loss(x_train[rows], y_train[rows])
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
@@ -102,7 +97,7 @@ def fit_ensemble(
             losses.append(loss.detach())
             updates += 1
         train_loss = float(th.stack(losses).mean()) / n_members
-        with autocast():
+        with autocast(inputs.device, compute_dtype):
             current = model.mse(x_hold, y_hold).float()
         improved = (best - current) / best.abs().clamp_min(1e-12) > min_improvement
         if bool(improved.any()):
