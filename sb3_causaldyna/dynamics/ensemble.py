@@ -17,6 +17,12 @@ from torch.nn import functional as F
 from sb3_causaldyna.precision import float32_forward
 
 
+def soft_bound_logvar(raw_logvar: th.Tensor, min_logvar: th.Tensor, max_logvar: th.Tensor) -> th.Tensor:
+    """Clamp a raw log-variance softly (and differentiably) between ``min_logvar`` and ``max_logvar``."""
+    logvar = max_logvar - F.softplus(max_logvar - raw_logvar)
+    return min_logvar + F.softplus(logvar - min_logvar)
+
+
 class EnsembleLinear(nn.Module):
     """A linear layer with an independent weight matrix per ensemble member.
 
@@ -91,9 +97,7 @@ class ProbabilisticEnsemble(nn.Module):
         mean, raw_logvar = out[..., : self.output_dim], out[..., self.output_dim :]
         max_lv = self.max_logvar if members is None else self.max_logvar[members]
         min_lv = self.min_logvar if members is None else self.min_logvar[members]
-        logvar = max_lv - F.softplus(max_lv - raw_logvar)
-        logvar = min_lv + F.softplus(logvar - min_lv)
-        return mean, logvar
+        return mean, soft_bound_logvar(raw_logvar, min_lv, max_lv)
 
     def set_normalizers(self, inputs: th.Tensor, targets: th.Tensor) -> None:
         """Standardise inputs and targets by the statistics of ``inputs``/``targets`` (``[N, dim]``).

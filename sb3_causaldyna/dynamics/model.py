@@ -14,9 +14,8 @@ from collections.abc import Sequence
 import numpy as np
 import torch as th
 from torch import nn
-from torch.nn import functional as F
 
-from sb3_causaldyna.dynamics.ensemble import ProbabilisticEnsemble
+from sb3_causaldyna.dynamics.ensemble import ProbabilisticEnsemble, soft_bound_logvar
 from sb3_causaldyna.dynamics.trainer import FitResult, fit_ensemble
 
 
@@ -175,8 +174,7 @@ class ElitePredictor:
             h = self.activation(th.baddbmm(bias, h, weight))
         out = th.baddbmm(self.head_bias, h.float(), self.head_weight)
         mean, raw_logvar = out[..., : self.out_dim], out[..., self.out_dim :]
-        logvar = self.max_logvar - F.softplus(self.max_logvar - raw_logvar)
-        logvar = self.min_logvar + F.softplus(logvar - self.min_logvar)
+        logvar = soft_bound_logvar(raw_logvar, self.min_logvar, self.max_logvar)
         if not deterministic:
             mean = mean + th.randn_like(mean).mul_(th.exp(0.5 * logvar + self.log_target_std))
         draw = mean.reshape(per * m, -1)[:n]

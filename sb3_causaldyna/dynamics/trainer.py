@@ -56,7 +56,6 @@ def fit_ensemble(
     to its best snapshot and the ``n_elites`` best become the elites. ``compute_dtype`` (e.g.
     ``torch.bfloat16``) runs the forward passes under ``torch.autocast`` (reduced precision).
     """
-
     start = time.perf_counter()
     n = inputs.shape[0]
     n_holdout = min(int(n * holdout_ratio), max_holdout) if n > 1 else 0
