@@ -10,6 +10,10 @@ n-step ``discounts``) and performs the same floating-point operations on the par
   gradients. SB3 computes those and discards them: ``critic.optimizer.zero_grad()`` clears them
   before the next critic backward, and the critic optimiser never steps on them;
 - the batches of all gradient steps are sampled at once (one index draw per buffer);
+- the actor samples through :func:`~sb3_causaldyna.squashed_gaussian.actor_sample` (SB3's
+  operations without its distribution objects and argument validation: bit-identical);
+- the entropy coefficient's gradient, ``-mean(log_prob + target_entropy)``, is set directly
+  rather than computed by an autograd pass over one scalar (SB3's optimiser still steps on it);
 - losses are kept as tensors and logged once per call (no per-step ``.item()``);
 - the target update is one ``torch._foreach`` multiply-add over all parameters (the same two
   operations per tensor as ``polyak_update``).
@@ -38,6 +42,7 @@ from stable_baselines3.common.type_aliases import ReplayBufferSamples
 from torch.nn import functional as F
 
 from sb3_causaldyna.buffers import MixedReplayView, concat_samples
+from sb3_causaldyna.squashed_gaussian import actor_sample
 
 OPTIMIZER_IMPLS = ("default", "foreach", "fused")
 
@@ -137,22 +142,23 @@ def fused_sac_train(
         data = batches[gradient_step]
         discounts = data.discounts if data.discounts is not None else gamma
 
-        actions_pi, log_prob = actor.action_log_prob(data.observations)
+        actions_pi, log_prob = actor_sample(actor, data.observations)
         log_prob = log_prob.reshape(-1, 1)
 
         if ent_opt is not None and log_ent_coef is not None:
             ent_coef = th.exp(log_ent_coef.detach())
-            ent_coef_loss = -(log_ent_coef * (log_prob + target_entropy).detach()).mean()
-            ent_coef_losses.append(ent_coef_loss.detach())
-            ent_opt.zero_grad()
-            ent_coef_loss.backward()
+            # SB3's loss -(log_ent_coef * c).mean(), c = (log_prob + target_entropy).detach(), has the
+            # gradient -mean(c): set it directly instead of running autograd for one scalar.
+            grad = -(log_prob.detach() + target_entropy).mean().reshape(log_ent_coef.shape)
+            ent_coef_losses.append(log_ent_coef.detach() * grad)
+            log_ent_coef.grad = grad
             ent_opt.step()
         else:
             ent_coef = model.ent_coef_tensor
         ent_coefs.append(ent_coef.detach())
 
         with th.no_grad():
-            next_actions, next_log_prob = actor.action_log_prob(data.next_observations)
+            next_actions, next_log_prob = actor_sample(actor, data.next_observations)
             next_q_values = th.cat(critic_target(data.next_observations, next_actions), dim=1)
             next_q_values, _ = th.min(next_q_values, dim=1, keepdim=True)
             next_q_values = next_q_values - ent_coef * next_log_prob.reshape(-1, 1)

@@ -46,6 +46,20 @@ def test_logvar_is_bounded_softly():
     assert (logvar >= ens.min_logvar - 1e-4).all()
 
 
+def test_holdout_mse_equals_the_full_forward_per_member():
+    """mse() runs only the mean half of the output layer, in chunks: same per-member error as the
+    mean of the full forward (chunk size not dividing the set, every member different)."""
+    th.manual_seed(0)
+    ens = ProbabilisticEnsemble(5, 3, n_members=4, net_arch=(16, 16))
+    x, y = th.randn(1000, 5), th.randn(1000, 3)
+    with th.no_grad():
+        mean, _ = ens(x.expand(4, -1, -1))
+        expected = ((mean - y) ** 2).mean(-1).mean(-1)
+    got = ens.mse(x, y, chunk=300)
+    th.testing.assert_close(got, expected, rtol=1e-5, atol=1e-6)
+    assert got.unique().numel() == 4
+
+
 @pytest.mark.parametrize("learn_reward", [False, True])
 def test_model_fits_known_dynamics_and_copies_constants(learn_reward):
     rng = np.random.default_rng(0)

@@ -171,3 +171,29 @@ def test_causaldyna_uses_fast_path_and_routes_sde_to_sb3(monkeypatch):
     model = CausalDyna("MlpPolicy", "PuckMass-v0", use_sde=True, **kw)
     model.learn(170)
     assert calls["fused"] == 0 and calls["sb3"] > 0
+
+
+def test_actor_sample_is_bit_identical_to_sb3_and_falls_back_for_sde():
+    from sb3_causaldyna.squashed_gaussian import actor_sample, direct_sampling_supported
+
+    model = _model("auto")
+    obs = th.randn(BATCH, OBS_DIM)
+    th.manual_seed(3)
+    ref_actions, ref_log_prob = model.actor.action_log_prob(obs)
+    th.manual_seed(3)
+    actions, log_prob = actor_sample(model.actor, obs)
+    assert th.equal(actions, ref_actions) and th.equal(log_prob, ref_log_prob)
+    # Gradients flow through both outputs as in SB3's graph.
+    th.autograd.grad(log_prob.sum() + actions.sum(), list(model.actor.parameters()))
+    th.manual_seed(4)
+    ref = model.actor(obs, deterministic=False)
+    th.manual_seed(4)
+    assert th.equal(actor_sample(model.actor, obs, with_log_prob=False)[0], ref)
+
+    sde = SAC("MlpPolicy", model.env, use_sde=True, policy_kwargs={"net_arch": [8]}, device="cpu")
+    assert direct_sampling_supported(model.actor) and not direct_sampling_supported(sde.actor)
+    th.manual_seed(5)
+    ref_actions, ref_log_prob = sde.actor.action_log_prob(obs)
+    th.manual_seed(5)
+    actions, log_prob = actor_sample(sde.actor, obs)
+    assert th.equal(actions, ref_actions) and th.equal(log_prob, ref_log_prob)

@@ -87,11 +87,15 @@ class ProbabilisticEnsemble(nn.Module):
         self.register_buffer("target_std", th.ones(self.output_dim))
         self.register_buffer("elites", th.arange(n_members if n_elites is None else n_elites))
 
-    def forward(self, x: th.Tensor, members: th.Tensor | None = None) -> tuple[th.Tensor, th.Tensor]:
-        """Mean and log-variance of the normalised target for normalised inputs ``x: [n, batch, in]``."""
+    def _features(self, x: th.Tensor, members: th.Tensor | None = None) -> th.Tensor:
         h = x
         for layer in self.hidden:
             h = self.activation(layer(h, members))
+        return h
+
+    def forward(self, x: th.Tensor, members: th.Tensor | None = None) -> tuple[th.Tensor, th.Tensor]:
+        """Mean and log-variance of the normalised target for normalised inputs ``x: [n, batch, in]``."""
+        h = self._features(x, members)
         # The output layer in float32 even under autocast (see sb3_causaldyna.precision).
         out = float32_forward(h, lambda v: self.head(v, members))
         mean, raw_logvar = out[..., : self.output_dim], out[..., self.output_dim :]
@@ -125,15 +129,18 @@ class ProbabilisticEnsemble(nn.Module):
         return nll + 0.01 * (self.max_logvar.sum() - self.min_logvar.sum())
 
     @th.no_grad()
-    def mse(self, x: th.Tensor, y: th.Tensor, chunk: int = 1024) -> th.Tensor:
+    def mse(self, x: th.Tensor, y: th.Tensor, chunk: int = 512) -> th.Tensor:
         """Per-member mean squared error of the mean prediction on one shared normalised set ``[N, dim]``.
 
-        Chunks of 1024 keep the ``[members, chunk, width]`` activations in the CPU cache (a third
-        faster than chunks of 8192 for a 5000-sample holdout here).
+        Chunks keep the ``[members, chunk, width]`` activations in the CPU cache, and only the mean
+        half of the output layer runs: 74 ms for a 5000-sample holdout x 7 members here, against
+        131 ms for the full forward in chunks of 1024 (and 125 ms in chunks of 8192 before that).
         """
         total = th.zeros(self.n_members, device=x.device)
+        # Only the mean half of the output layer: the log-variance is not needed here.
+        weight, bias = self.head.weight[..., : self.output_dim], self.head.bias[..., : self.output_dim]
         for start in range(0, x.shape[0], chunk):
-            xb = x[start : start + chunk].expand(self.n_members, -1, -1)
-            mean, _ = self(xb)
+            h = self._features(x[start : start + chunk].expand(self.n_members, -1, -1))
+            mean = float32_forward(h, lambda v: th.baddbmm(bias, v, weight))
             total += ((mean - y[start : start + chunk]) ** 2).mean(-1).sum(-1)
         return total / max(x.shape[0], 1)
