@@ -72,6 +72,83 @@ def set_optimizer_impl(optimizers: Sequence[th.optim.Optimizer], impl: str) -> N
                 group["fused"] = True if impl == "fused" else None
 
 
+class AdamKernelStep:
+    """``optimizer.step()`` / ``zero_grad()`` of a fused ``torch.optim.Adam``, calling its kernel
+    directly on the optimiser's own parameters and state.
+
+    ``Optimizer.step`` spends about as long in Python (grouping the tensors, hooks, profiler
+    ranges) as the fused kernel takes: 0.23 vs 0.13 ms per step for SAC's critic here. This runs
+    the same two operations as ``torch.optim.adam._fused_adam`` (increment the step counters, one
+    ``torch._fused_adam_`` call), so the parameters and the state are exactly those ``step()``
+    gives. Anything else (another optimiser, several parameter groups, amsgrad, maximize,
+    decoupled weight decay, a tensor learning rate, hooks, state not initialised yet, a missing
+    gradient, a torch whose kernel signature differs) goes through the optimiser's own ``step()``.
+
+    :param optimizer: the optimiser; its learning rate and hyperparameters are read at every step.
+    """
+
+    def __init__(self, optimizer: th.optim.Optimizer):
+        self.optimizer = optimizer
+        self.params: list[th.Tensor] = [p for group in optimizer.param_groups for p in group["params"]]
+        self._state: tuple[list[th.Tensor], list[th.Tensor], list[th.Tensor]] | None = None
+        if _kernel_step_possible(optimizer, self.params):
+            states = [optimizer.state[p] for p in self.params]
+            self._state = tuple([st[k] for st in states] for k in ("exp_avg", "exp_avg_sq", "step"))
+
+    def zero_grad(self) -> None:
+        if self._state is None:
+            self.optimizer.zero_grad()
+        else:
+            for p in self.params:
+                p.grad = None
+
+    def step(self) -> None:
+        grads = [p.grad for p in self.params]
+        if self._state is None or any(g is None for g in grads):
+            self.optimizer.step()
+            return
+        group = self.optimizer.param_groups[0]
+        exp_avgs, exp_avg_sqs, steps = self._state
+        beta1, beta2 = group["betas"]
+        th._foreach_add_(steps, 1)
+        try:
+            th._fused_adam_(
+                self.params, grads, exp_avgs, exp_avg_sqs, [], steps, amsgrad=False, lr=group["lr"],
+                beta1=beta1, beta2=beta2, weight_decay=group["weight_decay"], eps=group["eps"],
+                maximize=False, grad_scale=None, found_inf=None,
+            )  # fmt: skip
+        except (TypeError, RuntimeError):  # another torch's kernel signature: undo, use step()
+            th._foreach_sub_(steps, 1)
+            self._state = None
+            self.optimizer.step()
+
+
+def _kernel_step_possible(optimizer: th.optim.Optimizer, params: list[th.Tensor]) -> bool:
+    if type(optimizer) is not th.optim.Adam or len(optimizer.param_groups) != 1 or not hasattr(th, "_fused_adam_"):
+        return False
+    group = optimizer.param_groups[0]
+    if not group.get("fused") or group.get("amsgrad") or group.get("maximize") or group.get("differentiable"):
+        return False
+    if group.get("capturable") or group.get("decoupled_weight_decay") or isinstance(group["lr"], th.Tensor):
+        return False
+    if getattr(optimizer, "grad_scale", None) is not None or getattr(optimizer, "found_inf", None) is not None:
+        return False
+    from torch.optim import optimizer as optim_module
+
+    hooks = (optimizer._optimizer_step_pre_hooks, optimizer._optimizer_step_post_hooks)
+    global_hooks = (optim_module._global_optimizer_pre_hooks, optim_module._global_optimizer_post_hooks)
+    if any(len(h) for h in (*hooks, *global_hooks)):
+        return False
+    first = params[0] if params else None
+    for p in params:
+        st = optimizer.state.get(p)
+        if not st or not {"exp_avg", "exp_avg_sq", "step"} <= st.keys() or not isinstance(st["step"], th.Tensor):
+            return False
+        if p.device != first.device or p.dtype != first.dtype or p.is_complex():
+            return False
+    return bool(params)
+
+
 def sample_batches(buffer, gradient_steps: int, batch_size: int, env=None) -> list[ReplayBufferSamples]:
     """``gradient_steps`` batches of ``batch_size``, drawn with one index draw per buffer.
 
@@ -126,6 +203,8 @@ def fused_sac_train(
     elif callable(batches):
         batches = batches(gradient_steps, batch_size)
 
+    actor_opt, critic_opt = AdamKernelStep(actor.optimizer), AdamKernelStep(critic.optimizer)
+    ent_step = AdamKernelStep(ent_opt) if ent_opt is not None else None
     actor_ids = {id(p) for p in actor.parameters()}
     # With a shared features extractor, the actor loss must still reach the extractor.
     frozen = [p for p in critic.parameters() if id(p) not in actor_ids and p.requires_grad] if freeze_critic else []
@@ -152,7 +231,7 @@ def fused_sac_train(
             grad = -(log_prob.detach() + target_entropy).mean().reshape(log_ent_coef.shape)
             ent_coef_losses.append(log_ent_coef.detach() * grad)
             log_ent_coef.grad = grad
-            ent_opt.step()
+            ent_step.step()
         else:
             ent_coef = model.ent_coef_tensor
         ent_coefs.append(ent_coef.detach())
@@ -167,9 +246,9 @@ def fused_sac_train(
         current_q_values = critic(data.observations, data.actions)
         critic_loss = 0.5 * sum(F.mse_loss(current_q, target_q_values) for current_q in current_q_values)
         critic_losses.append(critic_loss.detach())
-        critic.optimizer.zero_grad()
+        critic_opt.zero_grad()
         critic_loss.backward()
-        critic.optimizer.step()
+        critic_opt.step()
 
         for p in frozen:
             p.requires_grad_(False)
@@ -178,12 +257,12 @@ def fused_sac_train(
             min_qf_pi, _ = th.min(q_values_pi, dim=1, keepdim=True)
             actor_loss = (ent_coef * log_prob - min_qf_pi).mean()
             actor_losses.append(actor_loss.detach())
-            actor.optimizer.zero_grad()
+            actor_opt.zero_grad()
             actor_loss.backward()
         finally:
             for p in frozen:
                 p.requires_grad_(True)
-        actor.optimizer.step()
+        actor_opt.step()
 
         if gradient_step % interval == 0:
             with th.no_grad():
@@ -200,4 +279,4 @@ def fused_sac_train(
         logger.record("train/ent_coef_loss", float(th.stack(ent_coef_losses).mean()))
 
 
-__all__ = ["OPTIMIZER_IMPLS", "fast_path_supported", "fused_sac_train", "sample_batches", "set_optimizer_impl"]
+__all__ = ["OPTIMIZER_IMPLS", "AdamKernelStep", "fast_path_supported", "fused_sac_train", "sample_batches", "set_optimizer_impl"]

@@ -197,3 +197,55 @@ def test_actor_sample_is_bit_identical_to_sb3_and_falls_back_for_sde():
     th.manual_seed(5)
     actions, log_prob = actor_sample(sde.actor, obs)
     assert th.equal(actions, ref_actions) and th.equal(log_prob, ref_log_prob)
+
+
+def _adam_pair(**kwargs):
+    th.manual_seed(0)
+    net = th.nn.Sequential(th.nn.Linear(6, 8), th.nn.ReLU(), th.nn.Linear(8, 2))
+    twin = copy.deepcopy(net)
+    return [(m, th.optim.Adam(m.parameters(), lr=1e-2, fused=True, **kwargs)) for m in (net, twin)]
+
+
+def _adam_steps(net, step, zero_grad, n=5, g=None):
+    g = th.Generator().manual_seed(1) if g is None else g
+    for _ in range(n):
+        zero_grad()
+        net(th.randn(16, 6, generator=g)).square().mean().backward()
+        step()
+
+
+@pytest.mark.parametrize("kwargs", [{}, {"weight_decay": 0.1}])
+def test_adam_kernel_step_equals_optimizer_step(kwargs):
+    from sb3_causaldyna.sac_update import AdamKernelStep
+
+    (ref, ref_opt), (net, opt) = _adam_pair(**kwargs)
+    _adam_steps(ref, ref_opt.step, ref_opt.zero_grad, 6)
+    g = th.Generator().manual_seed(1)  # the same 6 batches as the reference
+    _adam_steps(net, opt.step, opt.zero_grad, 1, g)  # the optimiser's own first step creates its state
+    kernel = AdamKernelStep(opt)
+    assert kernel._state is not None, "the direct kernel path must be taken"
+    _adam_steps(net, kernel.step, kernel.zero_grad, 5, g)
+    for a, b in zip(ref.parameters(), net.parameters(), strict=True):
+        assert th.equal(a, b)
+    for a, b in zip(ref_opt.state.values(), opt.state.values(), strict=True):
+        assert all(th.equal(a[k], b[k]) for k in ("step", "exp_avg", "exp_avg_sq"))
+
+
+def test_adam_kernel_step_falls_back_to_the_optimizer():
+    from sb3_causaldyna.sac_update import AdamKernelStep
+
+    fresh = _adam_pair()[0][1]
+    net, amsgrad = _adam_pair(amsgrad=True)[0]
+    assert AdamKernelStep(fresh)._state is None  # no state yet
+    _adam_steps(net, amsgrad.step, amsgrad.zero_grad, 1)
+    kernel = AdamKernelStep(amsgrad)
+    assert kernel._state is None
+    before = [p.detach().clone() for p in net.parameters()]
+    _adam_steps(net, kernel.step, kernel.zero_grad, 2)  # through amsgrad.step(): still trains
+    assert int(next(iter(amsgrad.state.values()))["step"]) == 3
+    assert any(not th.equal(a, b) for a, b in zip(before, net.parameters(), strict=True))
+    hooked_net, hooked = _adam_pair()[0]
+    _adam_steps(hooked_net, hooked.step, hooked.zero_grad, 1)
+    assert AdamKernelStep(hooked)._state is not None
+    hooked.register_step_pre_hook(lambda *args: None)
+    assert AdamKernelStep(hooked)._state is None  # a hook must still run: use step()
