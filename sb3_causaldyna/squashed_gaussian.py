@@ -34,6 +34,17 @@ def direct_sampling_supported(actor: th.nn.Module) -> bool:
     )
 
 
+def _mlp(layers: th.nn.Sequential, x: th.Tensor) -> th.Tensor:
+    """``layers(x)``; without autograd, ReLUs act in place (same values, no new activation tensors)."""
+    if th.is_grad_enabled():
+        return layers(x)
+    inputs = x
+    for layer in layers:
+        # Never in place on the caller's tensor (a ReLU first in the stack).
+        x = x.relu_() if type(layer) is th.nn.ReLU and x is not inputs else layer(x)
+    return x
+
+
 def actor_sample(actor: Actor, obs: th.Tensor, with_log_prob: bool = True) -> tuple[th.Tensor, th.Tensor | None]:
     """Stochastic actions of an SB3 SAC ``actor`` (and their log-probabilities), as
     ``actor.action_log_prob(obs)`` / ``actor(obs)`` compute them.
@@ -47,7 +58,7 @@ def actor_sample(actor: Actor, obs: th.Tensor, with_log_prob: bool = True) -> tu
         if with_log_prob:
             return actor.action_log_prob(obs)
         return actor(obs, deterministic=False), None
-    latent = actor.latent_pi(actor.extract_features(obs, actor.features_extractor))
+    latent = _mlp(actor.latent_pi, actor.extract_features(obs, actor.features_extractor))
     mean = actor.mu(latent)
     std = th.clamp(actor.log_std(latent), LOG_STD_MIN, LOG_STD_MAX).exp()
     gaussian = mean + th.randn_like(mean) * std

@@ -264,6 +264,27 @@ def test_reward_terms_by_hand():
     assert terms[6] == pytest.approx(-np.sort(far.mean(1))[:2].sum(), rel=1e-5)
 
 
+@pytest.mark.parametrize("task", ["pushing", "picking"])
+def test_zero_weight_terms_are_skipped_without_changing_the_reward(task):
+    env = make("PushingMass-v0" if task == "pushing" else "PickingMass-v0")
+    rng = np.random.default_rng(0)
+    obs = np.stack([env.reset(seed=i)[0] for i in range(8)]).astype(np.float64)
+    nxt = obs + rng.normal(0, 0.01, obs.shape)
+    weights = np.asarray(rewards.DEFAULT_WEIGHTS[task])
+    assert (weights == 0).any()
+    all_terms = rewards.TERMS[task](obs, nxt, LAYOUT)
+    skipped = rewards.TERMS[task](obs, nxt, LAYOUT, needed=tuple(weights != 0))
+    # Terms with weight 0 are either skipped (0) or computed anyway (cheap by-products); at least one
+    # costly term is skipped; every weighted term is unchanged.
+    off = skipped[:, weights == 0]
+    assert ((off == 0) | (off == all_terms[:, weights == 0])).all()
+    assert ((off == 0) & (all_terms[:, weights == 0] != 0)).any()
+    np.testing.assert_array_equal(skipped[:, weights != 0], all_terms[:, weights != 0])
+    expected = (all_terms @ weights + 1.0 * rewards.fractional_success(nxt, LAYOUT)) * 0.04
+    got = rewards.dense_reward(task, obs, nxt, LAYOUT, weights, 1.0, 0.04)
+    np.testing.assert_allclose(got, expected, rtol=1e-12, atol=1e-12)
+
+
 def _obs_with(object_position, goal_position=(0.0, 0.0, 0.0325), object_yaw=0.0, goal_yaw=0.0) -> np.ndarray:
     obs = np.zeros((1, LAYOUT.size))
     obs[0, S["object_size"]] = 0.065

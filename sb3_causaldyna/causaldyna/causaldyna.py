@@ -20,6 +20,7 @@ from sb3_causaldyna.counterfactual import CounterfactualSpace, build_counterfact
 from sb3_causaldyna.dynamics.model import DynamicsModel
 from sb3_causaldyna.precision import PRECISIONS, autocast, float32_layers, sac_output_layers
 from sb3_causaldyna.sac_update import fast_path_supported, fused_sac_train, set_optimizer_impl
+from sb3_causaldyna.squashed_gaussian import actor_sample
 from sb3_causaldyna_envs.properties import DistributionLike
 
 _REWARD_METHOD = "compute_transition_reward"
@@ -371,7 +372,7 @@ class CausalDyna(SAC):
         if self._vec_normalize_env is not None:
             obs = th.as_tensor(self._vec_normalize_env.normalize_obs(obs.cpu().numpy()), device=self.device, dtype=th.float32)
         with self._autocast(), self._float32_outputs():
-            return self.actor(obs, deterministic=False).float()
+            return actor_sample(self.actor, obs, with_log_prob=False)[0].float()
 
     def _env_rewards(self, obs: th.Tensor, actions: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
         env_actions = self.policy.unscale_action(actions.cpu().numpy())

@@ -14,6 +14,7 @@ from collections.abc import Sequence
 import numpy as np
 import torch as th
 from torch import nn
+from torch.nn import functional as F
 
 from sb3_causaldyna.dynamics.ensemble import ProbabilisticEnsemble, soft_bound_logvar
 from sb3_causaldyna.dynamics.trainer import FitResult, fit_ensemble
@@ -171,7 +172,7 @@ class ElitePredictor:
         if self.compute_dtype is not None:
             h = h.to(self.compute_dtype)
         for weight, bias in self.layers:
-            h = self.activation(th.baddbmm(bias, h, weight))
+            h = _activation_inplace(self.activation, th.baddbmm(bias, h, weight))
         out = th.baddbmm(self.head_bias, h.float(), self.head_weight)
         mean, raw_logvar = out[..., : self.out_dim], out[..., self.out_dim :]
         logvar = soft_bound_logvar(raw_logvar, self.min_logvar, self.max_logvar)
@@ -184,3 +185,12 @@ class ElitePredictor:
         next_obs[:, self.dynamic_idx] = dyn
         reward = draw[:, self.n_dynamic] if self.learn_reward else None
         return next_obs, reward, valid
+
+
+def _activation_inplace(activation: nn.Module, h: th.Tensor) -> th.Tensor:
+    """``activation(h)``, in place for SiLU and ReLU (the predictor runs without autograd)."""
+    if type(activation) is nn.SiLU:
+        return F.silu(h, inplace=True)
+    if type(activation) is nn.ReLU:
+        return h.relu_()
+    return activation(h)

@@ -87,9 +87,12 @@ def fit_ensemble(
         losses = []
         for _ in range(steps_per_epoch):
             pick = th.as_tensor(rng.integers(0, n_train, size=(n_members, batch_size)), device=inputs.device)
-            rows = th.gather(bootstrap, 1, pick)
+            rows = th.gather(bootstrap, 1, pick).flatten()
+            # index_select on the flat rows: a fraction of the time of x_train[rows] on the CPU.
+            xb = x_train.index_select(0, rows).view(n_members, batch_size, -1)
+            yb = y_train.index_select(0, rows).view(n_members, batch_size, -1)
             with autocast(inputs.device, compute_dtype):
-                loss = model.nll_loss(x_train[rows], y_train[rows])
+                loss = model.nll_loss(xb, yb)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()

@@ -133,30 +133,34 @@ def _tip_distance(x: np.ndarray, s: dict[str, slice]) -> np.ndarray:
     return np.sqrt(np.sum(np.square(_tips_to_object(x, s)), axis=(-2, -1)))
 
 
-def pushing_terms(obs: np.ndarray, next_obs: np.ndarray, layout: ObservationLayout) -> np.ndarray:
+def pushing_terms(
+    obs: np.ndarray, next_obs: np.ndarray, layout: ObservationLayout, needed: Sequence[bool] | None = None
+) -> np.ndarray:
     """The 3 CausalWorld pushing terms, ``[batch, 3]``.
 
     1. decrease of the fingertips-to-block distance (Frobenius over the 3 tips);
     2. decrease of the block-to-goal distance;
     3. decrease of the block-to-goal orientation angle.
 
-    The goal is read from ``obs`` for both states (it is constant within an episode).
+    The goal is read from ``obs`` for both states (it is constant within an episode). ``needed``
+    (one flag per term) lets a caller skip the orientation term, which the default weights switch
+    off; a skipped term is 0.
     """
     s = _slices(layout)
     x = _before_after(obs, next_obs)
     goal, goal_orientation = x[0, :, s["goal_position"]], x[0, :, s["goal_orientation"]]
-    quantities = np.stack(
-        [
-            _tip_distance(x, s),
-            np.sqrt(np.sum(np.square(goal - x[..., s["object_position"]]), axis=-1)),
-            orientation_angle(goal_orientation, x[..., s["object_orientation"]]),
-        ],
-        -1,
-    )
+    tips = _tip_distance(x, s)
+    if needed is None or needed[2]:
+        orientation = orientation_angle(goal_orientation, x[..., s["object_orientation"]])
+    else:
+        orientation = np.zeros_like(tips)
+    quantities = np.stack([tips, np.sqrt(np.sum(np.square(goal - x[..., s["object_position"]]), axis=-1)), orientation], -1)
     return quantities[0] - quantities[1]
 
 
-def picking_terms(obs: np.ndarray, next_obs: np.ndarray, layout: ObservationLayout) -> np.ndarray:
+def picking_terms(
+    obs: np.ndarray, next_obs: np.ndarray, layout: ObservationLayout, needed: Sequence[bool] | None = None
+) -> np.ndarray:
     """The 8 CausalWorld picking terms, ``[batch, 8]``.
 
     1. decrease of ``|z_block - z_goal|``; 2. ``-|z_block - z_goal|``;
@@ -165,6 +169,9 @@ def picking_terms(obs: np.ndarray, next_obs: np.ndarray, layout: ObservationLayo
     7. minus the sum of the two smallest per-tip means of ``|tip - block|`` after zeroing the
        components smaller than the block size (the fingers "outside the bounding box");
     8. minus the norm of the joint-velocity change.
+
+    ``needed`` (one flag per term) lets a caller skip term 7, which the default weights switch off;
+    a skipped term is 0.
     """
     s = _slices(layout)
     x = _before_after(obs, next_obs)
@@ -178,9 +185,12 @@ def picking_terms(obs: np.ndarray, next_obs: np.ndarray, layout: ObservationLayo
         ],
         -1,
     )
-    outside = np.abs(_tips_to_object(x[1], s))
-    outside[outside < x[1, :, None, s["object_size"]]] = 0.0
-    two_closest = np.sort(outside.mean(axis=-1), axis=-1)[:, :2].sum(axis=-1)
+    if needed is None or needed[6]:
+        outside = np.abs(_tips_to_object(x[1], s))
+        outside[outside < x[1, :, None, s["object_size"]]] = 0.0
+        two_closest = np.sort(outside.mean(axis=-1), axis=-1)[:, :2].sum(axis=-1)
+    else:
+        two_closest = np.zeros(x.shape[1])
     dqd = x[1, :, s["joint_velocities"]] - x[0, :, s["joint_velocities"]]
     delta, now = q[0] - q[1], q[1]
     return np.stack(
@@ -224,7 +234,9 @@ def dense_reward(
     :param success: ``fractional_success(next_obs)`` when the caller already has it.
     """
     next_obs = np.asarray(next_obs, dtype=np.float64)
-    dense = TERMS[task](obs, next_obs, layout) @ np.asarray(weights, dtype=np.float64)
+    weights = np.asarray(weights, dtype=np.float64)
+    # Terms with weight 0 are not computed (the default weights switch some off).
+    dense = TERMS[task](obs, next_obs, layout, needed=tuple(weights != 0)) @ weights
     if success is None:
         success = fractional_success(next_obs, layout)
     return (dense + fractional_weight * success) * dt
