@@ -18,9 +18,11 @@ n-step ``discounts``) and performs the same floating-point operations on the par
 - the target update is one ``torch._foreach`` multiply-add over all parameters (the same two
   operations per tensor as ``polyak_update``).
 
-Optionally (``optimizer_impl``), the actor/critic/entropy Adam optimisers are switched to
-``foreach`` or ``fused`` kernels: the same update rule, different kernels (results equal within
-float tolerance, not bit for bit).
+Optionally (:func:`set_optimizer_impl`, which CausalDyna does with ``"fused"``), the
+actor/critic/entropy Adam optimisers are switched to ``foreach`` or ``fused`` kernels: the same
+update rule, different kernels (results equal within float tolerance, not bit for bit). Fused Adam
+optimisers are then stepped by :class:`AdamKernelStep`, which calls the fused kernel on the
+optimiser's own state without ``Optimizer.step``'s Python overhead (bit-identical to ``step()``).
 
 Features this path does not implement are routed to ``SAC.train`` by :func:`fast_path_supported`:
 gSDE (``use_sde``), batch-norm statistics, dict observations.
