@@ -13,7 +13,8 @@ n-step ``discounts``) and performs the same floating-point operations on the par
 - the actor samples through :func:`~sb3_causaldyna.squashed_gaussian.actor_sample` (SB3's
   operations without its distribution objects and argument validation: bit-identical);
 - the entropy coefficient's gradient, ``-mean(log_prob + target_entropy)``, is set directly
-  rather than computed by an autograd pass over one scalar (SB3's optimiser still steps on it);
+  rather than computed by an autograd pass over one scalar (SB3's optimiser still steps on it;
+  bit-identical for power-of-2 batch sizes, last-bit rounding otherwise);
 - losses are kept as tensors and logged once per call (no per-step ``.item()``);
 - the target update is one ``torch._foreach`` multiply-add over all parameters (the same two
   operations per tensor as ``polyak_update``).
