@@ -73,6 +73,17 @@ def machine() -> dict:
     return info
 
 
+def git_commit() -> str | None:
+    """The commit measured, with ``-dirty`` when tracked files differ from it (``None`` outside git)."""
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True, text=True, check=True)
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root, capture_output=True, text=True)
+    except (OSError, subprocess.CalledProcessError):
+        return None
+    return head.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "")
+
+
 # ---------------------------------------------------------------------------------- worker
 def worker(args: argparse.Namespace) -> dict:
     import gymnasium as gym
@@ -215,6 +226,7 @@ def render_md(res: dict) -> str:
         "",
         f"- command: `{res['command']}`",
         f"- date: {res['date']}",
+        f"- commit: {res.get('commit')}",
         f"- machine: {res['machine']['cpu']}, {res['machine']['logical_cpus']} logical CPUs; 1 torch thread per process, OMP_NUM_THREADS=1",
         f"- env: {res['args']['env']}, {res['args']['steps']} env steps per algorithm, learning_starts {res['args']['learning_starts']} "
         "(random-policy pre-fill); timed window: after the first train() call to the end of learn()",
@@ -282,6 +294,7 @@ def main() -> None:
         "label": args.label,
         "command": command,
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "commit": git_commit(),
         "machine": machine(),
         "args": vars(args),
         "runs": [],
