@@ -35,13 +35,14 @@ def direct_sampling_supported(actor: th.nn.Module) -> bool:
 
 
 def _mlp(layers: th.nn.Sequential, x: th.Tensor) -> th.Tensor:
-    """``layers(x)``; without autograd, ReLUs act in place (same values, no new activation tensors)."""
+    """``layers(x)``; without autograd, a ReLU right after a Linear acts in place on the Linear's fresh
+    output (same values, no new activation tensor; never on a tensor the caller may hold)."""
     if th.is_grad_enabled():
         return layers(x)
-    inputs = x
+    after_linear = False
     for layer in layers:
-        # Never in place on the caller's tensor (a ReLU first in the stack).
-        x = x.relu_() if type(layer) is th.nn.ReLU and x is not inputs else layer(x)
+        x = x.relu_() if after_linear and type(layer) is th.nn.ReLU else layer(x)
+        after_linear = type(layer) is th.nn.Linear
     return x
 
 

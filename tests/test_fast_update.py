@@ -249,3 +249,22 @@ def test_adam_kernel_step_falls_back_to_the_optimizer():
     assert AdamKernelStep(hooked)._state is not None
     hooked.register_step_pre_hook(lambda *args: None)
     assert AdamKernelStep(hooked)._state is None  # a hook must still run: use step()
+
+
+def test_actor_sample_without_grad_never_changes_its_input():
+    """In-place ReLUs under no_grad act only on fresh Linear outputs, never on the observations."""
+    from sb3_causaldyna.squashed_gaussian import _mlp, actor_sample
+
+    stack = th.nn.Sequential(th.nn.ReLU(), th.nn.Flatten(), th.nn.ReLU(), th.nn.Linear(OBS_DIM, 8), th.nn.ReLU())
+    x = th.randn(BATCH, OBS_DIM)
+    before = x.clone()
+    with th.no_grad():
+        out = _mlp(stack, x)
+    assert th.equal(x, before) and th.equal(out, stack(before))
+    model = _model("auto")
+    with th.no_grad():
+        th.manual_seed(2)
+        ref = model.actor(x, deterministic=False)
+        th.manual_seed(2)
+        assert th.equal(actor_sample(model.actor, x, with_log_prob=False)[0], ref)
+    assert th.equal(x, before)
