@@ -147,6 +147,10 @@ def _kernel_step_possible(optimizer: th.optim.Optimizer, params: list[th.Tensor]
         st = optimizer.state.get(p)
         if not st or not {"exp_avg", "exp_avg_sq", "step"} <= st.keys() or not isinstance(st["step"], th.Tensor):
             return False
+        # The fused kernel wants its step counters next to the parameters (state loaded from a
+        # non-fused optimiser may hold them on the CPU).
+        if st["step"].device != p.device or st["exp_avg"].device != p.device:
+            return False
         if p.device != first.device or p.dtype != first.dtype or p.is_complex():
             return False
     return bool(params)
