@@ -43,6 +43,7 @@ from stable_baselines3 import SAC
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.type_aliases import ReplayBufferSamples
 from torch.nn import functional as F
+from torch.optim import optimizer as optim_module
 
 from sb3_causaldyna.buffers import MixedReplayView, concat_samples
 from sb3_causaldyna.squashed_gaussian import actor_sample
@@ -127,7 +128,9 @@ class AdamKernelStep:
 
 
 def _kernel_step_possible(optimizer: th.optim.Optimizer, params: list[th.Tensor]) -> bool:
-    if type(optimizer) is not th.optim.Adam or len(optimizer.param_groups) != 1 or not hasattr(th, "_fused_adam_"):
+    if not params or type(optimizer) is not th.optim.Adam or len(optimizer.param_groups) != 1:
+        return False
+    if not hasattr(th, "_fused_adam_"):
         return False
     group = optimizer.param_groups[0]
     if not group.get("fused") or group.get("amsgrad") or group.get("maximize") or group.get("differentiable"):
@@ -136,13 +139,11 @@ def _kernel_step_possible(optimizer: th.optim.Optimizer, params: list[th.Tensor]
         return False
     if getattr(optimizer, "grad_scale", None) is not None or getattr(optimizer, "found_inf", None) is not None:
         return False
-    from torch.optim import optimizer as optim_module
-
     hooks = (optimizer._optimizer_step_pre_hooks, optimizer._optimizer_step_post_hooks)
     global_hooks = (optim_module._global_optimizer_pre_hooks, optim_module._global_optimizer_post_hooks)
     if any(len(h) for h in (*hooks, *global_hooks)):
         return False
-    first = params[0] if params else None
+    first = params[0]
     for p in params:
         st = optimizer.state.get(p)
         if not st or not {"exp_avg", "exp_avg_sq", "step"} <= st.keys() or not isinstance(st["step"], th.Tensor):
@@ -153,7 +154,7 @@ def _kernel_step_possible(optimizer: th.optim.Optimizer, params: list[th.Tensor]
             return False
         if p.device != first.device or p.dtype != first.dtype or p.is_complex():
             return False
-    return bool(params)
+    return True
 
 
 def sample_batches(buffer, gradient_steps: int, batch_size: int, env=None) -> list[ReplayBufferSamples]:
