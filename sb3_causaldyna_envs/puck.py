@@ -54,6 +54,8 @@ class PuckMassEnv(PropertyEnv):
         [("time_left", 1), ("puck_position", 2), ("puck_velocity", 2), ("goal_position", 2), ("mass", 1)],
         constant=["goal_position"],
         properties=["mass"],
+        # time_left falls by dt per step; the episode is truncated when it reaches 0.
+        clocks={"time_left": (-dt, 0.0)},
     )
     default_properties: ClassVar[dict[str, float]] = {"mass": 1.0}
     presets: ClassVar[dict[str, PropertyPreset]] = {

@@ -79,13 +79,32 @@ class ProbabilisticEnsemble(nn.Module):
         self.head = EnsembleLinear(n_members, widths[-1], 2 * self.output_dim)
         self.max_logvar = nn.Parameter(th.full((n_members, 1, self.output_dim), 0.5))
         self.min_logvar = nn.Parameter(th.full((n_members, 1, self.output_dim), -10.0))
-        # Normalisers (set from the training split at every fit) and the current elites; buffers,
-        # so they travel with state_dict() through save/load.
+        self.n_elites = self.n_members if n_elites is None else int(n_elites)
+        # Normalisers (set from the training split at every fit) and each member's holdout error
+        # (which defines the elites); float buffers, so they travel with state_dict() through
+        # save/load and any float tensor of the right shape is a valid state (SB3's set_parameters
+        # contract: no integer buffer).
         self.register_buffer("input_mean", th.zeros(self.input_dim))
         self.register_buffer("input_std", th.ones(self.input_dim))
         self.register_buffer("target_mean", th.zeros(self.output_dim))
         self.register_buffer("target_std", th.ones(self.output_dim))
-        self.register_buffer("elites", th.arange(n_members if n_elites is None else n_elites))
+        self.register_buffer("holdout_error", th.zeros(self.n_members))
+
+    @property
+    def elites(self) -> th.Tensor:
+        """Indices (sorted) of the ``n_elites`` members with the lowest :attr:`holdout_error`
+        (ties: the lower index; before any fit: the first ``n_elites``)."""
+        return th.sort(th.argsort(self.holdout_error, stable=True)[: self.n_elites]).values
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs) -> None:
+        # Checkpoints written before the elites were derived from holdout_error stored them as an
+        # integer buffer: turn them into an error that selects the same members.
+        legacy = state_dict.pop(prefix + "elites", None)
+        if legacy is not None and prefix + "holdout_error" not in state_dict:
+            error = th.ones(self.n_members, device=legacy.device)
+            error[legacy.long()] = 0.0
+            state_dict[prefix + "holdout_error"] = error
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def _features(self, x: th.Tensor, members: th.Tensor | None = None) -> th.Tensor:
         h = x

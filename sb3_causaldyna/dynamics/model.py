@@ -4,12 +4,13 @@ The state is ``s = [s_-m ; m]``. The ensemble predicts the change of the time-va
 ``s_-m`` (and, when the env offers no reward function, the reward) from ``(s, a)``; the entries that
 are constant within an episode (the properties ``m``, the goal, the object size) are inputs only and
 are copied through unchanged. A counterfactual ``m_CF`` therefore stays exactly fixed over all K
-steps of a rollout.
+steps of a rollout. Clocks (e.g. the time left) change by a known constant per step: they are
+inputs too, and carried forward exactly (``next = obs + step``), never predicted.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 import torch as th
@@ -34,6 +35,8 @@ class DynamicsModel(nn.Module):
     :param activation_fn: activation class.
     :param out_of_range_margin: a predicted entry further than this many data ranges outside the
         range seen in the training data marks the prediction as invalid.
+    :param clock_steps: observation index -> change per step of the clock entries (carried forward
+        exactly, never predicted); they must not be constant entries.
     """
 
     def __init__(
@@ -47,19 +50,38 @@ class DynamicsModel(nn.Module):
         net_arch: Sequence[int] = (200, 200, 200),
         activation_fn: type[nn.Module] = nn.SiLU,
         out_of_range_margin: float = 1.0,
+        clock_steps: Mapping[int, float] | None = None,
     ):
         super().__init__()
         constant_mask = np.asarray(constant_mask, dtype=bool)
         self.obs_dim, self.action_dim, self.learn_reward = int(obs_dim), int(action_dim), bool(learn_reward)
         self.n_elites = int(n_elites)
         self.out_of_range_margin = float(out_of_range_margin)
-        self.register_buffer("dynamic_idx", th.as_tensor(np.flatnonzero(~constant_mask), dtype=th.long))
+        clocks = dict(sorted((int(i), float(v)) for i, v in (clock_steps or {}).items()))
+        if any(constant_mask[i] for i in clocks):
+            raise ValueError(f"clock_steps={clocks!r}: a clock cannot also be a constant entry")
+        predicted = ~constant_mask
+        predicted[list(clocks)] = False
+        # Index buffers follow from the constructor's arguments: not persistent, so the state dict
+        # holds float tensors only (SB3's set_parameters contract).
+        self.register_buffer("dynamic_idx", th.as_tensor(np.flatnonzero(predicted), dtype=th.long), persistent=False)
+        self.register_buffer("clock_idx", th.as_tensor(list(clocks), dtype=th.long), persistent=False)
+        self.register_buffer("clock_step", th.as_tensor(list(clocks.values()), dtype=th.float32), persistent=False)
         self.n_dynamic = int(self.dynamic_idx.numel())
         self.ensemble = ProbabilisticEnsemble(
             self.obs_dim + self.action_dim, self.n_dynamic + int(self.learn_reward), n_members, net_arch, activation_fn, n_elites
         )
         self.register_buffer("obs_low", th.full((self.n_dynamic,), -float("inf")))
         self.register_buffer("obs_high", th.full((self.n_dynamic,), float("inf")))
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs) -> None:
+        # Checkpoints written before the index buffers became non-persistent carry dynamic_idx.
+        state_dict.pop(prefix + "dynamic_idx", None)
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
+    def step_clocks(self, obs: th.Tensor) -> th.Tensor:
+        """The clock entries one step after ``obs``: ``obs[:, clock_idx] + clock_step``."""
+        return obs[:, self.clock_idx] + self.clock_step
 
     # ----------------------------------------------------------------------------------------
     def targets(self, obs: th.Tensor, next_obs: th.Tensor, reward: th.Tensor) -> th.Tensor:
@@ -134,6 +156,7 @@ class ElitePredictor:
         elites = ens.elites
         self.n_members = int(elites.numel())
         self.dynamic_idx, self.n_dynamic, self.learn_reward = model.dynamic_idx, model.n_dynamic, model.learn_reward
+        self.model = model
         self.obs_low, self.obs_high = model.obs_low, model.obs_high
         self.activation = ens.activation
         out = ens.output_dim
@@ -183,6 +206,8 @@ class ElitePredictor:
         valid = th.isfinite(draw).all(1) & ((dyn >= self.obs_low) & (dyn <= self.obs_high)).all(1)
         next_obs = obs.clone()
         next_obs[:, self.dynamic_idx] = dyn
+        if self.model.clock_idx.numel():
+            next_obs[:, self.model.clock_idx] = self.model.step_clocks(obs)
         reward = draw[:, self.n_dynamic] if self.learn_reward else None
         return next_obs, reward, valid
 

@@ -26,6 +26,7 @@ class FitResult:
     seconds: float
     n_train: int
     n_holdout: int
+    n_holdout_eval: int
 
 
 def fit_ensemble(
@@ -36,9 +37,9 @@ def fit_ensemble(
     rng: np.random.Generator,
     n_elites: int,
     holdout_ratio: float = 0.2,
-    max_holdout: int = 5000,
+    holdout_eval_size: int | None = 5000,
     batch_size: int = 256,
-    epoch_size: int = 4000,
+    epoch_size: int | None = 4000,
     max_epochs: int = 6,
     patience: int = 2,
     min_improvement: float = 0.01,
@@ -47,10 +48,12 @@ def fit_ensemble(
 ) -> FitResult:
     """Fit ``model`` on ``(inputs, targets)`` (raw ``[N, dim]`` tensors on the model's device).
 
-    The data is split at random into a training part and a holdout of ``holdout_ratio`` (at most
-    ``max_holdout`` samples). Each member trains on its own bootstrap resample of the training part.
-    After every epoch (``epoch_size`` samples per member, drawn with replacement from its bootstrap
-    resample) each member's holdout MSE is measured; a member that improved by more than
+    The data is split at random into a holdout of ``int(N * holdout_ratio)`` samples and a training
+    part of the rest. Each member trains on its own bootstrap resample of the training part. After
+    every epoch (``epoch_size`` samples per member, drawn with replacement from its bootstrap
+    resample; ``None``: one pass, ``ceil(n_train / batch_size)`` minibatches) each member's holdout
+    MSE is measured, on a random subset of ``holdout_eval_size`` holdout samples (the same subset
+    throughout the fit; ``None`` or a holdout no larger: all of it); a member that improved by more than
     ``min_improvement`` (relative) is snapshotted. Training stops after ``patience`` epochs in
     which no member improved, or at ``max_epochs`` / ``max_seconds``; then every member is restored
     to its best snapshot and the ``n_elites`` best become the elites. ``compute_dtype`` (e.g.
@@ -58,15 +61,18 @@ def fit_ensemble(
     """
     start = time.perf_counter()
     n = inputs.shape[0]
-    n_holdout = min(int(n * holdout_ratio), max_holdout) if n > 1 else 0
+    n_holdout = int(n * holdout_ratio) if n > 1 else 0
     perm = th.as_tensor(rng.permutation(n), device=inputs.device)
     hold_idx, train_idx = perm[:n_holdout], perm[n_holdout:]
+    # The holdout is already in random order: its head is a random subset (no extra draws, so a
+    # holdout no larger than holdout_eval_size gives the same stream as evaluating it whole).
+    eval_idx = hold_idx if holdout_eval_size is None else hold_idx[:holdout_eval_size]
     model.set_normalizers(inputs[train_idx], targets[train_idx])
     x_all = model.normalize_inputs(inputs)
     y_all = (targets - model.target_mean) / model.target_std
     x_train, y_train = x_all[train_idx], y_all[train_idx]
     # With too little data for a holdout, early stopping watches the training data instead.
-    x_hold, y_hold = (x_all[hold_idx], y_all[hold_idx]) if n_holdout > 0 else (x_train, y_train)
+    x_hold, y_hold = (x_all[eval_idx], y_all[eval_idx]) if n_holdout > 0 else (x_train, y_train)
     n_train = x_train.shape[0]
     n_members = model.n_members
     bootstrap = th.as_tensor(rng.integers(0, n_train, size=(n_members, n_train)), device=inputs.device)
@@ -81,7 +87,7 @@ def fit_ensemble(
     # Minibatches are drawn with replacement from each member's bootstrap, so an epoch is a fixed
     # number of updates: with a small buffer, a "pass over the data" would be a handful of updates
     # and early stopping would end the fit before the model has learned anything.
-    steps_per_epoch = max(1, math.ceil(epoch_size / batch_size))
+    steps_per_epoch = max(1, math.ceil((n_train if epoch_size is None else epoch_size) / batch_size))
     while epochs < max_epochs:
         epochs += 1
         losses = []
@@ -115,8 +121,9 @@ def fit_ensemble(
         if max_seconds is not None and time.perf_counter() - start > max_seconds:
             break
     model.load_state_dict({**model.state_dict(), **snapshot})
-    order = th.argsort(best)
-    model.elites.copy_(th.sort(order[:n_elites]).values)
+    model.n_elites = int(n_elites)
+    # The elites are the n_elites members with the lowest holdout error (ProbabilisticEnsemble.elites).
+    model.holdout_error.copy_(best)
     return FitResult(
         epochs=epochs,
         updates=updates,
@@ -127,4 +134,5 @@ def fit_ensemble(
         seconds=time.perf_counter() - start,
         n_train=n_train,
         n_holdout=n_holdout,
+        n_holdout_eval=int(x_hold.shape[0]) if n_holdout > 0 else 0,
     )
