@@ -49,8 +49,13 @@ def test_env_id_alone_builds_the_paper_defaults():
     assert model.counterfactual_space.distributions == {"mass": Uniform(1.5, 4.0)}
     assert model.counterfactual_space.indices == {"mass": 7}
     assert model.use_env_reward
-    # time_left, position and velocity are predicted; goal and mass are copied.
+    # position and velocity are predicted; goal and mass are copied; time_left is a clock (-dt per step).
     assert model.constant_mask.tolist() == [False] * 5 + [True] * 3
+    assert model.clocks == {0: (-0.1, 0.0)} and model.dynamics_model.dynamic_idx.tolist() == [1, 2, 3, 4]
+    # The first fit runs to convergence; warm refits keep their caps; the holdout honours the ratio.
+    assert (model.model_first_fit_max_epochs, model.model_first_fit_patience) == (300, 5)
+    assert (model.model_max_epochs, model.model_epoch_size, model.model_patience) == (6, 4000, 2)
+    assert (model.holdout_ratio, model.model_holdout_eval_size, model.model_retain_refits) == (0.2, 5000, 1)
 
 
 @pytest.mark.parametrize(

@@ -161,3 +161,40 @@ def test_early_stopping_restores_best_members():
     # The elites are the members with the lowest recorded holdout error.
     order = np.argsort(fit.holdout_mse_per_member)[:2]
     assert sorted(order.tolist()) == fit.elites
+
+
+@pytest.mark.parametrize(("eval_size", "n_eval"), [(5000, 5000), (None, 6000), (100, 100)])
+def test_holdout_honours_the_ratio_and_is_evaluated_on_a_subset(eval_size, n_eval):
+    """30k samples at holdout_ratio 0.2: train on 24k, hold out 6k (no 5,000 cap on the split);
+    the error is evaluated on holdout_eval_size of them."""
+    rng = np.random.default_rng(0)
+    obs, act, nxt, rew = known_system(30_000, rng)
+    model = DynamicsModel(4, 2, np.array([False, False, False, True]), False, n_members=2, n_elites=2, net_arch=(8,))
+    fit = model.fit(
+        obs, act, nxt, rew, th.optim.Adam(model.parameters()), rng, max_epochs=1, epoch_size=256, holdout_eval_size=eval_size
+    )
+    assert (fit.n_train, fit.n_holdout, fit.n_holdout_eval) == (24_000, 6_000, n_eval)
+
+
+def test_epoch_size_none_is_one_pass_over_the_training_split():
+    rng = np.random.default_rng(0)
+    obs, act, nxt, rew = known_system(1000, rng)
+    model = DynamicsModel(4, 2, np.array([False, False, False, True]), False, n_members=2, n_elites=2, net_arch=(8,))
+    fit = model.fit(obs, act, nxt, rew, th.optim.Adam(model.parameters()), rng, max_epochs=3, patience=10, epoch_size=None)
+    assert fit.n_train == 800 and fit.epochs == 3 and fit.updates == 3 * 4  # ceil(800 / 256) minibatches per epoch
+
+
+def test_clocks_are_carried_forward_and_not_predicted():
+    rng = np.random.default_rng(0)
+    obs, act, nxt, rew = known_system(600, rng)
+    obs[:, 2] = th.as_tensor(rng.uniform(1, 5, 600), dtype=th.float32)
+    nxt[:, 2] = obs[:, 2] - 0.25
+    model = DynamicsModel(
+        4, 2, np.array([False, False, False, True]), False, n_members=2, n_elites=2, net_arch=(16,), clock_steps={2: -0.25}
+    )
+    assert model.dynamic_idx.tolist() == [0, 1] and model.ensemble.output_dim == 2
+    model.fit(obs, act, nxt, rew, th.optim.Adam(model.parameters(), lr=1e-3), rng, max_epochs=2)
+    pred, _, valid = model.sample(obs[:50], act[:50])
+    assert th.equal(pred[:, 2], obs[:50, 2] + th.tensor(-0.25)) and th.equal(pred[:, 3], obs[:50, 3])
+    with pytest.raises(ValueError, match="a clock cannot also be a constant entry"):
+        DynamicsModel(4, 2, np.array([False, False, False, True]), False, clock_steps={3: 1.0})

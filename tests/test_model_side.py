@@ -1,0 +1,272 @@
+"""The model side (issue 12): clocks, the first fit, resumed runs, SB3's parameter contract,
+TensorBoard names, the rollout-length schedule and model-buffer retention."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.logger import configure
+
+from sb3_causaldyna import MBPO, CausalDyna
+from sb3_causaldyna.buffers import ModelReplayBuffer
+from sb3_causaldyna.dynamics.model import DynamicsModel
+from sb3_causaldyna_envs.layout import ObservationLayout
+
+th.set_num_threads(1)
+
+TINY = dict(
+    learning_starts=300,
+    gradient_steps=1,
+    batch_size=64,
+    ensemble_size=3,
+    n_elites=2,
+    model_net_arch=(32, 32),
+    model_train_freq=100,
+    rollout_length=4,
+    n_rollouts=200,
+    model_max_epochs=3,
+    model_epoch_size=512,
+    model_first_fit_max_epochs=20,
+    policy_kwargs=dict(net_arch=[32, 32]),
+)
+
+
+def tiny(cls=CausalDyna, env="PuckMass-v0", **kwargs):
+    return cls("MlpPolicy", env, **{**TINY, **kwargs})
+
+
+def learned(model, steps=450, reset=True):
+    model.set_logger(configure(None, []))
+    model.learn(steps, reset_num_timesteps=reset)
+    return model
+
+
+def branch_rows(buf, branch_id):
+    return th.nonzero(buf.rollout_index[: buf.size()] == branch_id).flatten()
+
+
+# ---------------------------------------------------------------------------------------- clocks
+def test_clocks_are_carried_forward_exactly_and_branches_end_with_the_episode():
+    model = learned(tiny(seed=0, rollout_length=10))
+    assert model.clocks == {0: (-0.1, 0.0)}, "PuckMass declares time_left as a clock"
+    assert 0 not in model.dynamics_model.dynamic_idx.tolist(), "the ensemble does not predict the clock"
+    buf = model.model_buffer
+    n = buf.size()
+    t, t_next, done = buf.observations[:n, 0], buf.next_observations[:n, 0], buf.dones[:n, 0]
+    assert th.equal(t_next, t + th.tensor(-0.1)), "next time_left = time_left - dt, exactly"
+    assert (t > 0.05).all(), "no model transition starts at or after the end of the episode"
+    reached = t_next < 0.05
+    assert reached.sum() > 10
+    assert (done[reached] == 0).all(), "truncation is not termination"
+    for b in th.unique(buf.rollout_index[:n][reached]).tolist():
+        rows = branch_rows(buf, b)
+        assert bool(reached[rows[-1]]) and int(reached[rows].sum()) == 1, "a branch ends where the episode would"
+    assert model.model_stats["truncated_share"] == pytest.approx(float(reached.float().mean()))
+
+
+class CountdownEnv(gym.Env):
+    """No layout: entry 0 counts the steps left (truncation at 0), entry 1 is a point on a line."""
+
+    observation_space = spaces.Box(-np.inf, np.inf, (2,), np.float32)
+    action_space = spaces.Box(-1, 1, (1,), np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.s = np.array([12.0, self.np_random.uniform(-1, 1)], dtype=np.float32)
+        return self.s.copy(), {}
+
+    def step(self, action):
+        self.s = np.array([self.s[0] - 1.0, self.s[1] + 0.1 * float(action[0])], dtype=np.float32)
+        return self.s.copy(), -abs(float(self.s[1])), False, bool(self.s[0] <= 0), {}
+
+
+def test_clock_indices_for_an_env_without_layout():
+    model = learned(tiny(MBPO, env=CountdownEnv(), seed=0, clock_indices={0: (-1.0, 0.0)}, rollout_length=6))
+    buf = model.model_buffer
+    n = buf.size()
+    assert th.equal(buf.next_observations[:n, 0], buf.observations[:n, 0] - 1.0)
+    assert (buf.observations[:n, 0] >= 1.0).all() and (buf.next_observations[:n, 0] == 0).any()
+    assert model.dynamics_model.dynamic_idx.tolist() == [1]
+
+
+@pytest.mark.parametrize(
+    "clock_indices, match",
+    [
+        ({9: (-0.1, 0.0)}, "clock_indices: key 9 must be an observation index in \\[0, 7\\]"),
+        ({7: (-0.1, 0.0)}, "clock_indices: index 7 is also a constant or property entry"),
+        ({0: (0.0, 0.0)}, "clock_indices\\[0\\]=\\(0.0, 0.0\\): expected \\(step, end\\) with a finite non-zero step"),
+        ({0: "fast"}, "clock_indices\\[0\\]='fast'"),
+        ([0], "clock_indices=\\[0\\]: expected a mapping"),
+    ],
+)
+def test_bad_clock_indices_raise(clock_indices, match):
+    with pytest.raises(ValueError, match=match):
+        CausalDyna("MlpPolicy", "PuckMass-v0", clock_indices=clock_indices)
+
+
+def test_layout_clocks_are_validated_and_described():
+    layout = ObservationLayout.build([("t", 1), ("x", 2), ("g", 1)], constant=["g"], clocks={"t": (-0.5, 0.0)})
+    assert layout.clock_indices == {0: (-0.5, 0.0)} and hash(layout) == hash(layout)
+    assert layout.to_dict()["clocks"] == {"t": [-0.5, 0.0]}
+    assert ObservationLayout.build([("t", 1)], clocks={"t": (1, None)}).clock_indices == {0: (1.0, None)}
+    for clocks, match in (
+        ({"x": (-1, 0)}, "'x' must be a field of size 1"),
+        ({"g": (-1, 0)}, "not constant"),
+        ({"t": (0, 0)}, "step"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            ObservationLayout.build([("t", 1), ("x", 2), ("g", 1)], constant=["g"], clocks=clocks)
+
+
+# ---------------------------------------------------------------------------------------- first fit
+def test_first_fit_runs_to_convergence_then_warm_refits_keep_their_caps(tmp_path):
+    model = tiny(seed=0, model_max_epochs=2, model_first_fit_max_epochs=60, model_first_fit_patience=5)
+    learned(model, 301)
+    first = dict(model.model_stats)
+    assert first["first_fit"] == 1.0 and first["epochs"] >= 5, "patience 5: at least 5 epochs"
+    learned(model, 100, reset=False)
+    assert model.model_stats["first_fit"] == 0.0 and model.model_stats["epochs"] <= 2
+    model.save(tmp_path / "m.zip")
+    model.save_replay_buffer(tmp_path / "b.pkl")
+    loaded = CausalDyna.load(tmp_path / "m.zip", env=gym.make("PuckMass-v0"))
+    loaded.load_replay_buffer(tmp_path / "b.pkl")
+    learned(loaded, 10, reset=False)
+    assert loaded.model_stats["first_fit"] == 1.0 and loaded.model_stats["epochs"] >= 5, (
+        "the first fit after load() converges too"
+    )
+
+
+# ---------------------------------------------------------------------------------------- resumed runs
+def test_resumed_run_continues_the_model_random_stream(tmp_path):
+    # First fit = warm refit settings, so that the loaded model's first fit draws as many numbers
+    # as the uninterrupted model's next refit.
+    model = learned(tiny(seed=0, model_first_fit_max_epochs=3, model_first_fit_patience=2), 450)
+    model.save(tmp_path / "m.zip")
+    model.save_replay_buffer(tmp_path / "b.pkl")
+    loaded = CausalDyna.load(tmp_path / "m.zip", env=gym.make("PuckMass-v0"))
+    loaded.load_replay_buffer(tmp_path / "b.pkl")
+    loaded.set_logger(configure(None, []))
+    assert loaded._model_rng.bit_generator.state == model._model_rng.bit_generator.state
+    starts = {}
+    for name, algo in (("uninterrupted", model), ("resumed", loaded)):
+        draw = algo._start_indices
+        algo._start_indices = lambda pool, n, draw=draw, name=name: starts.setdefault(name, draw(pool, n))
+        algo.refit_and_rollout()
+    assert th.equal(starts["uninterrupted"], starts["resumed"])
+
+
+# ---------------------------------------------------------------------------------------- SB3 contract
+def test_set_parameters_accepts_get_parameters_with_random_tensors():
+    """SB3's own test: every tensor of every module (not the optimisers) replaced by rand_like."""
+    model = learned(tiny(seed=0), 420)
+    params = model.get_parameters()
+    assert "dynamics_model" in params
+    random_params = {
+        name: state if "optim" in name else {key: th.rand_like(value) for key, value in state.items()}
+        for name, state in params.items()
+    }
+    model.set_parameters(random_params, exact_match=True)
+    for key, value in model.dynamics_model.state_dict().items():
+        assert th.equal(value, random_params["dynamics_model"][key]), key
+    elites = model.dynamics_model.ensemble.elites
+    assert elites.numel() == 2 and elites.unique().numel() == 2 and int(elites.min()) >= 0 and int(elites.max()) < 3
+    # The elites are the members with the lowest (now random) holdout error.
+    error = random_params["dynamics_model"]["ensemble.holdout_error"]
+    assert sorted(elites.tolist()) == sorted(th.argsort(error)[:2].tolist())
+    learned(model, 120, reset=False)
+    assert np.isfinite(model.model_stats["holdout_mse"])
+
+
+def test_checkpoints_with_integer_elites_still_load():
+    model = DynamicsModel(4, 2, np.array([False, False, False, True]), False, n_members=3, n_elites=2, net_arch=(8,))
+    state = model.state_dict()
+    state.pop("ensemble.holdout_error")
+    state["ensemble.elites"] = th.tensor([0, 2])
+    state["dynamic_idx"] = th.tensor([0, 1, 2])
+    model.load_state_dict(state, strict=True)
+    assert model.ensemble.elites.tolist() == [0, 2]
+
+
+def test_tensorboard_runs_are_named_after_the_algorithm(tmp_path):
+    pytest.importorskip("tensorboard")
+    for cls in (CausalDyna, MBPO):
+        model = tiny(cls, learning_starts=100, tensorboard_log=str(tmp_path))
+        model.learn(120)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["CausalDyna_1", "MBPO_1"]
+
+
+# ---------------------------------------------------------------------------------------- schedule / retention
+def test_rollout_length_schedule_is_mbpo_linear_rule_in_epochs_of_1000_steps():
+    model = learned(tiny(seed=0, rollout_length=[1, 3, 2, 6], n_rollouts=None), 400)
+    lengths = [model._rollout_length_at(t) for t in (0, 999, 1000, 1999, 2000, 2500, 2999, 3000, 50_000)]
+    assert lengths == [2, 2, 2, 2, 4, 4, 4, 6, 6]
+    assert model.model_stats["rollout_length"] == 2 and model.current_rollout_length == 2
+    n_at_2 = model.n_rollouts
+    model.num_timesteps = 3100
+    model.refit_and_rollout()
+    assert model.current_rollout_length == 6 and model.model_stats["rollout_length"] == 6
+    # The default N_f follows K (each model transition drawn about once per refit).
+    assert model.n_rollouts == pytest.approx(n_at_2 / 3, abs=1)
+    assert model.model_buffer.capacity == model.n_rollouts * 6
+    counts = th.bincount(model.model_buffer.rollout_index[: model.model_buffer.size()])
+    assert int(counts.max()) == 6
+
+
+@pytest.mark.parametrize("value", [[1, 1, 1, 1], [1, 2, 3], [0, 2, 0, 3], [0, 2, 1.5, 3], True, 0, "10"])
+def test_bad_rollout_length_raises(value):
+    with pytest.raises(ValueError, match="rollout_length="):
+        CausalDyna("MlpPolicy", "PuckMass-v0", rollout_length=value)
+
+
+def test_model_buffer_keeps_the_rollouts_of_several_refits():
+    model = learned(tiny(seed=0, model_retain_refits=2), 301)
+    buf = model.model_buffer
+    assert buf.capacity == 2 * 200 * 4
+    first_n = buf.size()
+    first = buf.observations[:first_n].clone()
+    learned(model, 100, reset=False)
+    assert model.n_model_fits == 2
+    assert buf.size() == first_n + int(model.model_stats["transitions"]), "the previous refit's rollouts are kept"
+    assert th.equal(buf.observations[:first_n], first)
+    # The default empties it at each refit (the CausalDyna paper).
+    default = learned(tiny(seed=0), 401)
+    assert default.model_buffer.size() == int(default.model_stats["transitions"])
+
+
+def test_model_replay_buffer_is_a_fifo_ring_and_resizes_keeping_the_newest():
+    buf = ModelReplayBuffer(5, 1, 1)
+
+    def add(values):
+        x = th.tensor(values, dtype=th.float32)[:, None]
+        n = x.shape[0]
+        return buf.add_batch(x, x, x, x[:, 0], th.zeros(n), th.zeros(n, dtype=th.bool), th.arange(n))
+
+    assert add([1, 2, 3]) == 3 and buf.size() == 3
+    assert add([4, 5, 6, 7]) == 4 and buf.size() == 5
+    assert buf.observations[:, 0].tolist() == [6, 7, 3, 4, 5]
+    assert add(list(range(10, 17))) == 5 and sorted(buf.observations[:, 0].tolist()) == [12, 13, 14, 15, 16]
+    buf.reset()
+    add([1, 2, 3, 4, 5, 6, 7])
+    buf.resize(3)
+    assert buf.size() == 3 and buf.observations[:, 0].tolist() == [5, 6, 7]
+    buf.resize(6)
+    assert buf.size() == 3 and buf.observations[:3, 0].tolist() == [5, 6, 7] and not buf.full
+    add([8, 9, 10])
+    assert buf.size() == 6 and buf.full and buf.observations[:, 0].tolist() == [5, 6, 7, 8, 9, 10]
+    assert set(buf.sample(64).observations[:, 0].tolist()) <= {5.0, 6.0, 7.0, 8.0, 9.0, 10.0}
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(model_retain_refits=0), "model_retain_refits=0 must be an integer >= 1"),
+        (dict(model_holdout_eval_size=0), "model_holdout_eval_size=0"),
+        (dict(model_first_fit_max_epochs=0), "model_first_fit_max_epochs=0"),
+        (dict(model_first_fit_patience=1.5), "model_first_fit_patience=1.5"),
+        (dict(model_epoch_size=0), "model_epoch_size=0"),
+    ],
+)
+def test_bad_model_parameters_raise(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        CausalDyna("MlpPolicy", "PuckMass-v0", **kwargs)
