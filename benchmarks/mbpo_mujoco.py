@@ -1,0 +1,205 @@
+"""MBPO against SB3 SAC on Gymnasium's MuJoCo tasks, at the MBPO paper's settings (issue 12, item 7).
+
+Each run trains one algorithm on one task with one seed, with the hyperparameters of
+``sb3_causaldyna/hyperparams/mujoco/<algo>.yml`` (MBPO at the paper's settings, SAC at the same SAC
+settings and updates per env step), and evaluates the deterministic policy every ``--eval-freq``
+env steps (``--eval-episodes`` episodes on a separate env). It writes, under
+``--out/<algo>/seed_<seed>/``:
+
+- ``curve.csv``: ``timesteps, mean_return, std_return, episodes, wall_s``;
+- ``run.json``: the command, seed, hyperparameters, wall time, env steps/s, versions, machine and
+  the final model statistics.
+
+``report`` reads every run under ``--out`` and writes ``curves.png`` (mean +- std over seeds per
+algorithm, return vs env steps) and ``summary.md``. Needs the mujoco extra
+(``pip install -e ".[mujoco]"``). The runs at the paper's budgets are long (MBPO makes 100k model
+rollouts per refit and 10-20 SAC updates per env step): prefer a GPU (``--device cuda``)::
+
+    python benchmarks/mbpo_mujoco.py run --env InvertedPendulum-v5 --algos mbpo sac --seeds 0 1 2 --timesteps 15000
+    python benchmarks/mbpo_mujoco.py run --env Hopper-v5 --algos mbpo sac --seeds 0 --timesteps 30000 --device cuda
+    python benchmarks/mbpo_mujoco.py report --out results/mbpo-mujoco/InvertedPendulum-v5
+"""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import pandas as pd
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.monitor import Monitor
+
+from sb3_causaldyna.experiments.config import HYPERPARAMS_DIR, load_config, parse_overrides, split_overrides
+from sb3_causaldyna.experiments.records import machine_description, software_versions, write_csv, write_json
+
+MUJOCO_HYPERPARAMS = HYPERPARAMS_DIR / "mujoco"
+CURVE_FIELDS = ["timesteps", "mean_return", "std_return", "episodes", "wall_s"]
+
+
+class ReturnCurve(BaseCallback):
+    """Evaluate the deterministic policy every ``eval_freq`` env steps; write the curve as it grows.
+
+    :param eval_env: the evaluation env.
+    :param eval_freq: env steps between evaluations.
+    :param n_episodes: episodes per evaluation.
+    :param path: CSV file of the curve (rewritten after every evaluation).
+    """
+
+    def __init__(self, eval_env: gym.Env, eval_freq: int, n_episodes: int, path: Path):
+        super().__init__()
+        self.eval_env, self.eval_freq, self.n_episodes, self.path = eval_env, int(eval_freq), int(n_episodes), path
+        self.rows: list[dict[str, float]] = []
+        self.start = time.perf_counter()
+
+    def _on_step(self) -> bool:
+        if self.num_timesteps % self.eval_freq == 0:
+            returns, _ = evaluate_policy(
+                self.model, self.eval_env, self.n_episodes, deterministic=True, return_episode_rewards=True
+            )
+            self.rows.append(
+                {
+                    "timesteps": self.num_timesteps,
+                    "mean_return": float(np.mean(returns)),
+                    "std_return": float(np.std(returns)),
+                    "episodes": len(returns),
+                    "wall_s": round(time.perf_counter() - self.start, 1),
+                }
+            )
+            write_csv(self.path, pd.DataFrame(self.rows, columns=CURVE_FIELDS))
+        return True
+
+
+def run_one(args: argparse.Namespace, algo: str, seed: int, overrides: dict[str, Any]) -> dict[str, Any]:
+    """Train and evaluate one (algorithm, seed); return its record (also written to ``run.json``)."""
+    import torch as th
+
+    th.set_num_threads(args.num_threads)
+    config = load_config(algo, args.env, overrides, directory=args.hyperparams_dir)
+    timesteps = args.timesteps or config.n_timesteps
+    out = Path(args.out) / algo / f"seed_{seed}"
+    out.mkdir(parents=True, exist_ok=True)
+    env = Monitor(gym.make(args.env, **config.env_kwargs))
+    eval_env = Monitor(gym.make(args.env, **config.env_kwargs))
+    eval_env.reset(seed=10_000 + seed)
+    model = config.algorithm_class(config.policy, env, seed=seed, device=args.device, verbose=0, **config.model_kwargs())
+    curve = ReturnCurve(eval_env, args.eval_freq, args.eval_episodes, out / "curve.csv")
+    start = time.perf_counter()
+    model.learn(timesteps, callback=curve, progress_bar=args.progress)
+    wall = time.perf_counter() - start
+    record = {
+        "command": shlex.join([sys.executable, *sys.argv]),
+        "env": args.env,
+        "algo": algo,
+        "seed": seed,
+        "timesteps": timesteps,
+        "eval_freq": args.eval_freq,
+        "eval_episodes": args.eval_episodes,
+        "hyperparams_file": str(Path(args.hyperparams_dir) / f"{algo}.yml"),
+        "hyperparams": config.entry,
+        "overrides": overrides,
+        "wall_s": round(wall, 1),
+        "env_steps_per_s": round(timesteps / wall, 2),
+        "device": str(model.device),
+        "final_mean_return": curve.rows[-1]["mean_return"] if curve.rows else None,
+        "model_stats": getattr(model, "model_stats", None),
+        "timings_s": getattr(model, "timings", None),
+        "versions": software_versions(),
+        "machine": machine_description(),
+    }
+    write_json(out / "run.json", record)
+    return record
+
+
+def read_curves(out: Path) -> dict[str, list[tuple[np.ndarray, np.ndarray]]]:
+    """algo -> [(timesteps, mean_return) per seed] from every ``curve.csv`` under ``out``."""
+    curves: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {}
+    for path in sorted(out.glob("*/seed_*/curve.csv")):
+        frame = pd.read_csv(path)
+        if len(frame):
+            curves.setdefault(path.parent.parent.name, []).append(
+                (frame["timesteps"].to_numpy(), frame["mean_return"].to_numpy())
+            )
+    return curves
+
+
+def report(out: Path) -> str:
+    """Write ``curves.png`` and ``summary.md`` for the runs under ``out``; return the summary."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    curves = read_curves(out)
+    if not curves:
+        raise SystemExit(f"report: no */seed_*/curve.csv under {out}")
+    fig, ax = plt.subplots(figsize=(6, 4))
+    lines = [
+        f"# {out.name}: return vs env steps (deterministic evaluation)",
+        "",
+        "| algo | seeds | steps | final return (mean ± std over seeds) |",
+        "|---|---:|---:|---:|",
+    ]
+    for algo, runs in sorted(curves.items()):
+        n = min(len(s) for s, _ in runs)
+        steps = runs[0][0][:n]
+        values = np.stack([r[:n] for _, r in runs])
+        mean, std = values.mean(0), values.std(0)
+        ax.plot(steps, mean, label=f"{algo} ({len(runs)} seeds)")
+        ax.fill_between(steps, mean - std, mean + std, alpha=0.2)
+        lines.append(f"| {algo} | {len(runs)} | {int(steps[-1])} | {mean[-1]:.1f} ± {std[-1]:.1f} |")
+    ax.set_xlabel("env steps")
+    ax.set_ylabel("return")
+    ax.set_title(out.name)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out / "curves.png", dpi=120)
+    plt.close(fig)
+    text = "\n".join(lines) + "\n"
+    (out / "summary.md").write_text(text)
+    return text
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="command", required=True)
+    run = sub.add_parser("run", help="train and evaluate (algo, seed) runs one after the other")
+    run.add_argument("--env", default="InvertedPendulum-v5")
+    run.add_argument("--algos", nargs="+", default=["mbpo", "sac"], choices=["mbpo", "sac"])
+    run.add_argument("--seeds", nargs="+", type=int, default=[0])
+    run.add_argument("--timesteps", type=int, default=None, help="default: the YAML's n_timesteps")
+    run.add_argument("--eval-freq", type=int, default=1000)
+    run.add_argument("--eval-episodes", type=int, default=5)
+    run.add_argument(
+        "--hyperparams", nargs="*", default=[], metavar="KEY=VALUE", help="overrides, applied where they are parameters"
+    )
+    run.add_argument("--hyperparams-dir", default=str(MUJOCO_HYPERPARAMS))
+    run.add_argument("--device", default="auto")
+    run.add_argument("--num-threads", type=int, default=1)
+    run.add_argument("--progress", action="store_true")
+    run.add_argument("--out", default=None, help="default: results/mbpo-mujoco/<env>")
+    rep = sub.add_parser("report", help="plot and summarise the runs under --out")
+    rep.add_argument("--out", required=True)
+    args = parser.parse_args(argv)
+    if args.command == "report":
+        print(report(Path(args.out)))
+        return
+    args.out = args.out or f"results/mbpo-mujoco/{args.env}"
+    overrides = split_overrides(parse_overrides(args.hyperparams), args.algos)
+    for algo in args.algos:
+        for seed in args.seeds:
+            record = run_one(args, algo, seed, overrides[algo])
+            print(
+                f"{algo} seed {seed}: final return {record['final_mean_return']}, {record['wall_s']} s, {record['env_steps_per_s']} steps/s"
+            )
+    print(report(Path(args.out)))
+
+
+if __name__ == "__main__":
+    main()
