@@ -549,7 +549,8 @@ class CausalDyna(SAC):
         self._reward_fn = self._env_function(_REWARD_METHOD, th.float32) if self.use_env_reward else None
         if self.termination_fn is not None:
             self._termination = self.termination_fn
-        elif self._env_attr(_TERMINATION_METHOD) is not None:
+        elif self.env is not None and self.env.has_attr(_TERMINATION_METHOD):
+            # has_attr, not get_attr: a SubprocVecEnv would pickle the bound method (and its env).
             self._termination = self._env_function(_TERMINATION_METHOD, th.bool)
         else:
             spec = self._env_attr("spec")
