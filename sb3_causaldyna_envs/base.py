@@ -14,11 +14,15 @@ properties. It exposes, on ``env.unwrapped``:
 
 Properties are drawn from their distributions at every ``reset()``; ``reset(options={"mass": v})``
 sets one for that episode only.
+
+Every step's ``info`` holds ``fractional_success``; the last step of an episode also holds
+``is_success`` (SB3's success flag, read by its ``Monitor``, ``EvalCallback`` and ``rollout/success_rate``)
+and ``episode_fractional_success``, the paper's score of the episode (see :func:`episode_end_info`).
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
@@ -27,6 +31,23 @@ import numpy as np
 
 from sb3_causaldyna_envs.layout import ObservationLayout
 from sb3_causaldyna_envs.properties import DistributionLike, PropertyDistribution, as_distribution
+
+#: Steps at the end of an episode over which the paper averages the fractional success (its section 5.1).
+FSR_LAST_STEPS: int = 20
+
+
+def episode_end_info(step_successes: Sequence[float], success_threshold: float) -> dict[str, Any]:
+    """What an env adds to the ``info`` of an episode's last step.
+
+    :param step_successes: the fractional success after every step of the episode, in order.
+    :param success_threshold: ``is_success`` is True when the last step's fractional success exceeds it.
+    :return: ``{"is_success": bool, "episode_fractional_success": mean of the last`` :data:`FSR_LAST_STEPS` ``steps}``.
+    """
+    tail = step_successes[-FSR_LAST_STEPS:]
+    return {
+        "is_success": bool(step_successes[-1] > success_threshold),
+        "episode_fractional_success": float(np.mean(tail)),
+    }
 
 
 @dataclass(frozen=True)

@@ -4,12 +4,20 @@ An algorithm that intervenes on object properties must know where they are in th
 observation, and which entries do not change within an episode (properties, goal, object size):
 those are inputs to a dynamics model but are never predicted, so a counterfactual value stays
 exactly fixed during a model rollout.
+
+A layout also holds the map between an entry's physical value (kg, m, rad, friction coefficient)
+and its observed value. Envs that normalise their observations from fixed bounds (CausalWorld's
+default: ``observed = 2 (x - low) / (high - low) - 1``) declare that map here, so that anything
+which writes a physical value into an observation (a counterfactual mass, say) writes exactly what
+the env itself would observe for it.
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, field, replace
+from functools import cached_property
+from typing import Any
 
 import numpy as np
 
@@ -22,16 +30,21 @@ class ObservationLayout:
     :param constant: names of the fields that stay constant within an episode.
     :param properties: names of the size-1 fields holding time-invariant object properties
         (a subset of ``constant``).
+    :param bounds: fields observed normalised to ``[-1, 1]``: name -> ``(low, high)`` physical
+        bounds (scalars or one value per entry); ``observed = 2 (x - low) / (high - low) - 1``, not
+        clipped. Fields not named are observed in physical units.
     """
 
     fields: tuple[tuple[str, int], ...]
     constant: frozenset[str] = field(default_factory=frozenset)
     properties: tuple[str, ...] = ()
+    bounds: tuple[tuple[str, tuple[tuple[float, ...], tuple[float, ...]]], ...] = ()
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "fields", tuple((str(n), int(s)) for n, s in self.fields))
         object.__setattr__(self, "constant", frozenset(self.constant))
         object.__setattr__(self, "properties", tuple(self.properties))
+        object.__setattr__(self, "bounds", self._check_bounds(self.bounds))
         names = [n for n, _ in self.fields]
         if len(set(names)) != len(names):
             raise ValueError(f"fields: duplicate names in {names}")
@@ -45,13 +58,36 @@ class ObservationLayout:
             if n not in self.constant:
                 raise ValueError(f"properties: {n!r} must also be listed as constant")
 
+    def _check_bounds(self, bounds) -> tuple[tuple[str, tuple[tuple[float, ...], tuple[float, ...]]], ...]:
+        """Bounds as a hashable ``((name, (lows, highs)), ...)`` with one finite ``low < high`` per entry."""
+        items = bounds.items() if isinstance(bounds, Mapping) else bounds
+        sizes = dict(self.fields)
+        out = []
+        for name, (low, high) in items:
+            if name not in sizes:
+                raise ValueError(f"bounds: unknown field {name!r}; fields are {[n for n, _ in self.fields]}")
+            lows = np.broadcast_to(np.asarray(low, dtype=np.float64), (sizes[name],))
+            highs = np.broadcast_to(np.asarray(high, dtype=np.float64), (sizes[name],))
+            if not (np.isfinite(lows).all() and np.isfinite(highs).all() and (highs > lows).all()):
+                raise ValueError(f"bounds[{name!r}]=({low!r}, {high!r}): needs finite low < high for every entry")
+            out.append((str(name), (tuple(map(float, lows)), tuple(map(float, highs)))))
+        return tuple(out)
+
     @classmethod
     def build(
-        cls, fields: Sequence[tuple[str, int]], constant: Iterable[str] = (), properties: Iterable[str] = ()
+        cls,
+        fields: Sequence[tuple[str, int]],
+        constant: Iterable[str] = (),
+        properties: Iterable[str] = (),
+        bounds: Mapping[str, tuple[Any, Any]] | None = None,
     ) -> ObservationLayout:
         """Build a layout; properties are added to the constant set automatically."""
         properties = tuple(properties)
-        return cls(tuple(fields), frozenset(constant) | frozenset(properties), properties)
+        return cls(tuple(fields), frozenset(constant) | frozenset(properties), properties, tuple((bounds or {}).items()))
+
+    def with_bounds(self, bounds: Mapping[str, tuple[Any, Any]] | None) -> ObservationLayout:
+        """The same fields observed with other normalisation bounds (``None`` or ``{}``: physical units)."""
+        return replace(self, bounds=tuple((bounds or {}).items()))
 
     @property
     def size(self) -> int:
@@ -95,6 +131,60 @@ class ObservationLayout:
         for n in self.constant:
             mask[self.slice(n)] = True
         return mask
+
+    # ------------------------------------------------------------------ physical <-> observed
+    @cached_property
+    def _affine(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(scale, offset)`` over the whole observation: ``observed = physical * scale + offset``."""
+        scale, offset = np.ones(self.size), np.zeros(self.size)
+        for name, (lows, highs) in self.bounds:
+            sl = self.slice(name)
+            low, high = np.asarray(lows), np.asarray(highs)
+            scale[sl] = 2.0 / (high - low)
+            offset[sl] = -2.0 * low / (high - low) - 1.0
+        scale.flags.writeable = offset.flags.writeable = False
+        return scale, offset
+
+    @property
+    def scale(self) -> np.ndarray:
+        """Per-entry scale of the physical -> observed map (ones where observed in physical units)."""
+        return self._affine[0]
+
+    @property
+    def offset(self) -> np.ndarray:
+        """Per-entry offset of the physical -> observed map (zeros where observed in physical units)."""
+        return self._affine[1]
+
+    @property
+    def normalized(self) -> bool:
+        """True when some entries are observed normalised (not in physical units)."""
+        return bool(self.bounds)
+
+    def to_observation(self, physical: np.ndarray) -> np.ndarray:
+        """Observed values (float64) of physical observation vectors ``[..., size]``."""
+        physical = np.asarray(physical, dtype=np.float64)
+        return physical * self.scale + self.offset if self.bounds else physical
+
+    def to_physical(self, observed: np.ndarray) -> np.ndarray:
+        """Physical values (float64) of observation vectors ``[..., size]``; the inverse of :meth:`to_observation`."""
+        observed = np.asarray(observed, dtype=np.float64)
+        return (observed - self.offset) / self.scale if self.bounds else observed
+
+    def property_to_observation(self, name: str, value: np.ndarray | float) -> np.ndarray:
+        """Observed value(s) (float64) of a property's physical value(s), e.g. a counterfactual mass in kg.
+
+        Computed in float64 with the same operations as :meth:`to_observation`, so the float32 cast of
+        the result equals bit for bit what the env observes for that value.
+        """
+        i = self.index(name)
+        value = np.asarray(value, dtype=np.float64)
+        return value * self.scale[i] + self.offset[i] if self.bounds else value
+
+    def property_from_observation(self, name: str, observed: np.ndarray | float) -> np.ndarray:
+        """Physical value(s) (float64) of a property's observed value(s)."""
+        i = self.index(name)
+        observed = np.asarray(observed, dtype=np.float64)
+        return (observed - self.offset[i]) / self.scale[i] if self.bounds else observed
 
     def to_dict(self) -> dict:
         """A JSON-friendly description: ``{"fields": {name: [start, stop]}, "constant": [...], "properties": [...]}``."""

@@ -17,7 +17,7 @@ from typing import Any, ClassVar
 import numpy as np
 from gymnasium import spaces
 
-from sb3_causaldyna_envs.base import PropertyEnv, PropertyPreset
+from sb3_causaldyna_envs.base import PropertyEnv, PropertyPreset, episode_end_info
 from sb3_causaldyna_envs.layout import ObservationLayout
 from sb3_causaldyna_envs.properties import Choice, Uniform
 
@@ -49,6 +49,8 @@ class PuckMassEnv(PropertyEnv):
     drag: ClassVar[float] = 0.5
     half_size: ClassVar[float] = 0.1
     distance_weight: ClassVar[float] = 5.0
+    #: ``info["is_success"]`` at an episode's end: fractional success above this (as the TriFinger tasks).
+    success_threshold: ClassVar[float] = 0.9
 
     observation_layout = ObservationLayout.build(
         [("time_left", 1), ("puck_position", 2), ("puck_velocity", 2), ("goal_position", 2), ("mass", 1)],
@@ -87,6 +89,7 @@ class PuckMassEnv(PropertyEnv):
         self._vel = np.zeros(2)
         self._goal = np.zeros(2)
         self._t = 0
+        self._successes: list[float] = []
 
     # ----------------------------------------------------------------------------------------
     def _obs(self) -> np.ndarray:
@@ -95,6 +98,7 @@ class PuckMassEnv(PropertyEnv):
 
     def _reset_simulation(self, properties: dict[str, float]) -> tuple[np.ndarray, dict]:
         self._t = 0
+        self._successes = []
         self._pos = self.np_random.uniform(-0.3, 0.3, 2)
         self._vel = np.zeros(2)
         self._goal = self.np_random.uniform(-0.8, 0.8, 2)
@@ -117,8 +121,12 @@ class PuckMassEnv(PropertyEnv):
         next_obs = self._obs()
         reward = float(self.compute_transition_reward(obs[None], np.asarray(action, dtype=np.float32)[None], next_obs[None])[0])
         success = float(self._success(next_obs[None])[0])
+        self._successes.append(success)
         truncated = self._t >= self.episode_steps
-        return next_obs, reward, False, truncated, {"fractional_success": success, **self.properties}
+        info = {"fractional_success": success, **self.properties}
+        if truncated:
+            info.update(episode_end_info(self._successes, self.success_threshold))
+        return next_obs, reward, False, truncated, info
 
     def compute_transition_reward(self, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
         obs, next_obs = np.asarray(obs), np.asarray(next_obs)

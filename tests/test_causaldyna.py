@@ -118,6 +118,37 @@ def test_counterfactual_branches_carry_m_cf_at_every_step():
     assert model.model_stats["counterfactual_share"] == pytest.approx(float(cf.float().mean()))
 
 
+@pytest.mark.parametrize("normalize", [True, False])
+def test_counterfactual_mass_is_written_as_the_env_observes_it(normalize):
+    """M stays in kg; the intervened observation entry is exactly what the env reports after
+    ``reset(options={"mass": m_cf})``, with bound-normalised observations and without."""
+    env_kwargs = {"normalize_observations": normalize}
+    m_cf = (0.0617, 0.0893)
+    model = tiny(
+        env=make_vec_env("PushingMass-v0", n_envs=1, seed=0, env_kwargs=env_kwargs),
+        counterfactual_ratio=0.5,
+        counterfactual_space={"mass": Choice(m_cf)},
+        learning_starts=300,
+        n_rollouts=100,
+        rollout_length=2,
+        model_train_freq=1000,
+        seed=0,
+    )
+    learned(model, steps=301)
+    buf = model.model_buffer
+    n = buf.size()
+    index = gym.make("PushingMass-v0").unwrapped.observation_layout.index("mass")
+    cf_values = set(buf.observations[:n][buf.counterfactual[:n], index].tolist())
+    reference = gym.make("PushingMass-v0", **env_kwargs)
+    expected = {m: float(reference.reset(options={"mass": m})[0][index]) for m in m_cf}
+    assert cf_values == set(expected.values())
+    if normalize:  # the observed value is not the mass in kg
+        assert not cf_values & set(np.float32(m_cf).tolist())
+    factual = buf.observations[:n][~buf.counterfactual[:n], index]
+    real = th.as_tensor(model.replay_buffer.observations[: model.replay_buffer.pos, 0, index])
+    assert th.isin(factual, real).all()
+
+
 @pytest.mark.parametrize("real_ratio", [0.2, 0.5, 1.0])
 def test_batches_mix_real_and_model_data_at_real_ratio(real_ratio):
     model = tiny()

@@ -166,6 +166,23 @@ def test_callback_records_at_the_right_steps(tmp_path):
     assert [row["timesteps"] for row in resumed.curve] == [0, 50, 100, 150, 200, 250]
 
 
+def test_callback_records_return_and_reward_terms_of_trifinger_episodes(tmp_path):
+    env = gym.make("PushingMass-v0", episode_seconds=0.8)
+    model = SAC("MlpPolicy", env, learning_starts=10_000, policy_kwargs={"net_arch": [16]}, seed=0)
+    writer = MemoryWriter()
+    model.set_logger(Logger(None, [writer]))
+    callback = FractionalSuccessCallback(gym.make("PushingMass-v0", episode_seconds=0.8), eval_freq=20, n_episodes=2)
+    model.learn(25, callback=callback)
+    frame = callback.curve_frame()
+    terms = ["reward_fingertips_to_object_decrease_train", "reward_object_to_goal_decrease_train"]
+    assert set(["return_train", *terms, "reward_fractional_success_train"]) <= set(frame.columns)
+    # the terms of the train group add up to its mean return
+    sums = frame[[*terms, "reward_fractional_success_train"]].sum(axis=1)
+    np.testing.assert_allclose(sums, frame["return_train"], rtol=1e-9, atol=1e-12)
+    logged = [kv for _, kv in writer.records if "eval/fsr_train" in kv]
+    assert all("eval/return_test" in kv and "eval/reward_object_to_goal_decrease_test" in kv for kv in logged)
+
+
 def test_callback_unbalanced_columns():
     callback = FractionalSuccessCallback("PuckMassUnbalanced-v0", eval_freq=10, n_episodes=1)
     assert callback.protocol == "unbalanced"

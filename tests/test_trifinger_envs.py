@@ -21,6 +21,8 @@ S = LAYOUT.slices
 
 
 def make(env_id: str = "PushingMass-v0", **kwargs) -> TriFingerTaskEnv:
+    """An env observed in SI units unless ``normalize_observations`` is given (most tests check physics)."""
+    kwargs.setdefault("normalize_observations", False)
     return gym.make(env_id, **kwargs).unwrapped
 
 
@@ -107,22 +109,110 @@ def test_same_seed_same_trajectory():
 
 
 def test_goal_sampling():
+    # CausalWorld's default tasks: one fixed goal.
     push, pick = make("PushingMass-v0"), make("PickingMass-v0")
-    for seed in range(40):
+    for seed in range(3):
         obs, _ = push.reset(seed=seed)
-        goal = obs[S["goal_position"]]
-        assert np.hypot(goal[0], goal[1]) <= 0.11 + 1e-6 and goal[2] == pytest.approx(0.0325)
-        np.testing.assert_array_equal(obs[S["goal_orientation"]], [0, 0, 0, 1])
+        np.testing.assert_allclose(obs[S["object_position"]], [0, -0.08, 0.0325], atol=1e-6)
+        np.testing.assert_allclose(obs[S["goal_position"]], [0, 0.08, 0.0325], atol=1e-7)
         obs, _ = pick.reset(seed=seed)
-        goal = obs[S["goal_position"]]
-        assert goal[0] == goal[1] == 0 and 0.08 <= goal[2] <= 0.20
         np.testing.assert_allclose(obs[S["object_position"]], [0, 0, 0.0325], atol=1e-6)
+        np.testing.assert_allclose(obs[S["goal_position"]], [0, 0, 0.15], atol=1e-7)
+    # Goal spaces A and B: a new goal every episode.
+    radii = {"space_a": (0.0, 0.11), "space_b": (0.11, 0.15)}
+    heights = {"space_a": (0.08, 0.20), "space_b": (0.20, 0.25)}
+    for space in ("space_a", "space_b"):
+        push, pick = make("PushingMass-v0", goal_distribution=space), make("PickingMass-v0", goal_distribution=space)
+        r, z = [], []
+        for seed in range(40):
+            obs, _ = push.reset(seed=seed)
+            goal = obs[S["goal_position"]]
+            r.append(np.hypot(goal[0], goal[1]))
+            assert goal[2] == pytest.approx(0.0325)
+            np.testing.assert_array_equal(obs[S["goal_orientation"]], [0, 0, 0, 1])
+            obs, _ = pick.reset(seed=seed)
+            goal = obs[S["goal_position"]]
+            assert goal[0] == goal[1] == 0
+            z.append(goal[2])
+            np.testing.assert_allclose(obs[S["object_position"]], [0, 0, 0.0325], atol=1e-6)
+        lo, hi = radii[space]
+        assert lo - 1e-6 <= min(r) and max(r) <= hi + 1e-6 and np.std(r) > (hi - lo) / 6
+        lo, hi = heights[space]
+        assert lo - 1e-6 <= min(z) and max(z) <= hi + 1e-6 and np.std(z) > (hi - lo) / 6
     yawed = make("PushingMass-v0", goal_yaw_range=0.5)
     yaws = [
         2 * math.atan2(yawed.reset(seed=s)[0][S["goal_orientation"]][2], yawed.reset(seed=s)[0][S["goal_orientation"]][3])
         for s in range(20)
     ]
     assert max(np.abs(yaws)) <= 0.5 + 1e-6 and np.std(yaws) > 0.1
+    with pytest.raises(ValueError, match=r"goal_distribution='space_c': allowed are \['fixed', 'space_a', 'space_b'\]"):
+        make("PushingMass-v0", goal_distribution="space_c")
+
+
+def test_normalised_observations_follow_the_layouts_map():
+    si, normed = make("PushingMass-v0"), make("PushingMass-v0", normalize_observations=True)
+    assert normed.normalize_observations and not si.observation_layout.normalized
+    layout = normed.observation_layout
+    assert layout.names == LAYOUT.names and layout.normalized
+    actions = np.random.default_rng(0).uniform(-1, 1, (60, 9)).astype(np.float32)
+    a, _ = si.reset(seed=4)
+    b, _ = normed.reset(seed=4)
+    for action in actions:
+        # Same physics: the normalised observation is the SI one through the layout's map, and back.
+        np.testing.assert_allclose(layout.to_observation(a), b, atol=2e-6)
+        np.testing.assert_allclose(layout.to_physical(b), a, atol=2e-6)
+        # fixed bounds put every entry but the velocities (which spike on impacts, unclipped as in CausalWorld) in [-1, 1]
+        still = ~np.isin(np.arange(LAYOUT.size), np.r_[S["object_linear_velocity"], S["object_angular_velocity"]])
+        assert np.abs(b[still]).max() <= 1.0
+        a, ra, *_ = si.step(action)
+        b, rb, *_ = normed.step(action)
+        # the reward is computed on physical values (float32 rounding of a normalised position: ~1e-8 m, 1e-6 reward)
+        assert ra == pytest.approx(rb, rel=1e-4, abs=2e-6)
+    # CausalWorld's bounds: time left [0, 10] s -> [-1, 1]; mass [0, 0.1] kg; friction [0.3, 0.8].
+    obs, _ = normed.reset(seed=0, options={"mass": 0.025})
+    assert obs[S["time_left"]][0] == pytest.approx(1.0)
+    assert obs[S["mass"]][0] == pytest.approx(-0.5) and obs[S["friction"]][0] == pytest.approx(-0.2)
+    np.testing.assert_allclose(layout.property_from_observation("mass", obs[S["mass"]]), 0.025, rtol=1e-6)
+    # Every property write goes through the map: bit for bit what the env observes.
+    for mass in (0.002, 0.0371, 0.1):
+        obs, _ = normed.reset(options={"mass": mass})
+        assert obs[S["mass"]][0] == np.float32(layout.property_to_observation("mass", mass))
+        assert si.reset(options={"mass": mass})[0][S["mass"]][0] == np.float32(mass)
+    # The training range of the mass is visible: U[0.015, 0.045] kg spans 0.6 of the [-1, 1] scale.
+    masses = [normed.reset(seed=s)[0][S["mass"]][0] for s in range(200)]
+    assert -0.7 - 1e-6 <= min(masses) < -0.6 and -0.2 < max(masses) <= -0.1 + 1e-6
+    with pytest.raises(ValueError, match=r"normalize_observations='yes': must be True or False"):
+        make("PushingMass-v0", normalize_observations="yes")
+    assert gym.make("PushingMass-v0").unwrapped.normalize_observations  # on by default, as in CausalWorld
+
+
+def test_episode_end_info_success_and_reward_terms():
+    env = make("PushingMass-v0", episode_seconds=1.2, normalize_observations=True)
+    for place_on_goal in (False, True):
+        obs, _ = env.reset(seed=0)
+        if place_on_goal:  # the block sits on the goal: every step is a success
+            p.resetBasePositionAndOrientation(env.arena.block, [0, 0.08, 0.0325], [0, 0, 0, 1], physicsClientId=env._client)
+        successes, total = [], 0.0
+        action = normalised(REST_POSE)
+        for t in range(30):
+            obs, reward, terminated, truncated, info = env.step(action)
+            successes.append(info["fractional_success"])
+            total += reward
+            assert truncated is (t == 29)
+            if not truncated:
+                assert "is_success" not in info and "episode_fractional_success" not in info
+        assert info["is_success"] is place_on_goal
+        assert info["episode_fractional_success"] == pytest.approx(np.mean(successes[-20:]))
+        terms = info["episode_reward_terms"]
+        # the weighted terms with a non-zero weight (pushing's orientation term has weight 0), summing to the return
+        assert set(terms) == {"fingertips_to_object_decrease", "object_to_goal_decrease", "fractional_success"}
+        assert sum(terms.values()) == pytest.approx(total, rel=1e-9, abs=1e-12)
+        assert terms["fractional_success"] == pytest.approx(sum(successes) * env.dt)
+    puck = gym.make("PuckMass-v0", episode_steps=25)
+    puck.reset(seed=0)
+    for _ in range(25):
+        *_, truncated, info = puck.step(np.zeros(2, np.float32))
+    assert truncated and isinstance(info["is_success"], bool) and 0.0 <= info["episode_fractional_success"] <= 1.0
 
 
 # ------------------------------------------------------------------------------------------------
@@ -213,9 +303,11 @@ def test_pd_control_law():
 
 
 # ------------------------------------------------------------------------------------------------
-@pytest.mark.parametrize("env_id,skip", [("PushingMass-v0", 10), ("PickingMass-v0", 10), ("PushingFriction-v0", 3)])
-def test_step_reward_equals_batched_reward(env_id, skip):
-    env = make(env_id, skip_frame=skip)
+@pytest.mark.parametrize(
+    "env_id,skip,normalize", [("PushingMass-v0", 10, True), ("PickingMass-v0", 10, False), ("PushingFriction-v0", 3, True)]
+)
+def test_step_reward_equals_batched_reward(env_id, skip, normalize):
+    env = make(env_id, skip_frame=skip, normalize_observations=normalize, goal_distribution="space_a")
     obs, _ = env.reset(seed=3)
     env.action_space.seed(3)
     batch = {"obs": [], "action": [], "next_obs": [], "reward": [], "success": []}
@@ -226,9 +318,7 @@ def test_step_reward_equals_batched_reward(env_id, skip):
             batch[key].append(value)
         obs = next_obs
     b = {k: np.array(v) for k, v in batch.items()}
-    np.testing.assert_allclose(
-        env.compute_transition_reward(b["obs"], b["action"], b["next_obs"]), b["reward"], rtol=1e-9, atol=1e-12
-    )
+    np.testing.assert_array_equal(env.compute_transition_reward(b["obs"], b["action"], b["next_obs"]), b["reward"])
     np.testing.assert_allclose(env.fractional_success(b["next_obs"]), b["success"])
     assert np.std(b["reward"]) > 0
 
@@ -377,6 +467,45 @@ def test_classes():
     assert issubclass(PushingMassEnv, TriFingerTaskEnv) and PushingMassEnv.task == "pushing"
     assert PickingMassEnv.task == "picking" and PushingFrictionEnv.presets["ood"].train["friction"].support == (0.3, 0.6)
     assert PushingMassEnv.default_properties == {"mass": 0.02, "friction": 0.5}
+
+
+def test_fingers_collide_with_the_wall():
+    env = make("PushingMass-v0")
+    env.reset(seed=0)
+    c, body = env._client, env.robot.body
+    touching = 0
+    actions = np.random.default_rng(1).uniform(-1, 1, (400, 9)).astype(np.float32)
+    for action in actions:
+        env.step(action)
+        touching += any(p.getContactPoints(body, wall, physicsClientId=c) for wall in env.arena.wall)
+    # CausalWorld: the lower links touch the wall in ~15% of random-action steps; here a few percent
+    # at least (capsules are slimmer than the meshes), and never none.
+    assert touching / len(actions) > 0.02, touching
+    # A finger pushed outwards stops at the wall instead of passing through it.
+    for _ in range(50):
+        obs, *_ = env.step(normalised(np.tile([0.0, -1.2, 0.0], 3)))
+    tips = obs[S["fingertip_positions"]].reshape(3, 3)
+    assert np.hypot(tips[:, 0], tips[:, 1]).max() < 0.242 + 0.01
+
+
+def test_only_the_lower_links_can_reach_the_wall():
+    """Why the other links may skip the wall test: over a grid of the whole joint range they stay clear of it."""
+    import itertools
+
+    env = make("PushingMass-v0")
+    env.reset(seed=0)
+    c, body = env._client, env.robot.body
+    p.resetBasePositionAndOrientation(env.arena.block, [0.3, 0.3, 0.5], [0, 0, 0, 1], physicsClientId=c)
+    lower = set(env.robot.joint_indices[2::3])
+    limit = np.array([math.pi / 2, math.pi / 2, math.pi])  # the URDF's joint limits, wider than the targets'
+    closest = {"lower": np.inf, "other": np.inf}
+    for q in itertools.product(*(np.linspace(-a, a, 7) for a in limit)):
+        env.robot.reset(np.tile(q, 3))
+        for wall in env.arena.wall:
+            for point in p.getClosestPoints(body, wall, 0.05, physicsClientId=c):
+                key = "lower" if point[3] in lower else "other"
+                closest[key] = min(closest[key], point[8])
+    assert closest["other"] > 0.02 and closest["lower"] < 0, closest
 
 
 def test_fingers_collide_with_each_other_only():

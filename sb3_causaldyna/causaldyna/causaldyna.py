@@ -255,7 +255,12 @@ class CausalDyna(SAC):
         env_indices = layout.property_indices if layout is not None else None
         env_space = self._env_attr("counterfactual_space")
         self.counterfactual_space = build_counterfactual_space(
-            self.counterfactual_space_spec, self.property_indices_spec, env_indices, env_space, obs_dim
+            self.counterfactual_space_spec,
+            self.property_indices_spec,
+            env_indices,
+            env_space,
+            obs_dim,
+            layout if layout is not None and layout.size == obs_dim else None,
         )
         if self.counterfactual_space is None and self.counterfactual_ratio > 0:
             warnings.warn(

@@ -11,7 +11,7 @@ import gymnasium as gym
 import pandas as pd
 from stable_baselines3.common.callbacks import BaseCallback
 
-from sb3_causaldyna.evaluation.fractional_success import LAST_N_STEPS, evaluate_plan
+from sb3_causaldyna.evaluation.fractional_success import LAST_N_STEPS, evaluate_plan_details
 from sb3_causaldyna.evaluation.protocols import check_protocol, infer_protocol, learning_curve_plan
 
 EnvSource = str | Callable[[], gym.Env] | gym.Env
@@ -46,7 +46,10 @@ class FractionalSuccessCallback(BaseCallback):
 
     Each group is logged as ``eval/<group>`` (e.g. ``eval/fsr_train``), appended to :attr:`curve`
     (a list of dicts with ``timesteps`` and one ``fsr_<group>`` per group) and, if ``csv_path`` is
-    given, the whole curve is rewritten there after every evaluation.
+    given, the whole curve is rewritten there after every evaluation. So that progress shows before
+    the FSR moves, each point also records the mean episode return (``return_<group>``, logged for
+    every group) and, for envs that report them (``info["episode_reward_terms"]``), the mean episode
+    sum of each reward term (``reward_<term>_<group>``); the curve keeps those of the ``train`` group.
 
     Evaluations happen at the first step at or after every multiple of ``eval_freq`` (exactly at
     the multiple with one env), plus once before training when the curve is empty, so a curve starts
@@ -123,11 +126,15 @@ class FractionalSuccessCallback(BaseCallback):
     def evaluate(self, timesteps: int) -> dict[str, Any]:
         """Evaluate the current policy now, record it at ``timesteps`` and return the new curve row."""
         start = time.perf_counter()
-        fsr = evaluate_plan(self.model, self.eval_env, self.plan, self.deterministic, self.seed, self.last_n)
+        details = evaluate_plan_details(self.model, self.eval_env, self.plan, self.deterministic, self.seed, self.last_n)
+        fsr = details["fsr"]
         row = {"timesteps": int(timesteps), **{f"fsr_{g}": v for g, v in fsr.items()}, "eval_time_s": time.perf_counter() - start}
+        for measure in (m for m in details if m != "fsr"):
+            row[f"{measure}_train"] = details[measure]["train"]
         self.curve.append(row)
-        for group, value in fsr.items():
-            self.logger.record(f"eval/fsr_{group}", value)
+        for measure, groups in details.items():
+            for group, value in groups.items():
+                self.logger.record(f"eval/{measure}_{group}", value)
         self.logger.record("time/total_timesteps", int(timesteps), exclude="tensorboard")
         self.logger.dump(int(timesteps))
         if self.verbose >= 1:
@@ -137,5 +144,7 @@ class FractionalSuccessCallback(BaseCallback):
         return row
 
     def curve_frame(self) -> pd.DataFrame:
-        """The curve so far as a DataFrame."""
-        return pd.DataFrame(self.curve, columns=["timesteps", *self.columns, "eval_time_s"])
+        """The curve so far as a DataFrame: ``timesteps``, the FSR columns, ``eval_time_s``, then the
+        return and reward-term columns (absent from rows of curves written before they existed)."""
+        extra = list(dict.fromkeys(k for row in self.curve for k in row if k.startswith(("return_", "reward_"))))
+        return pd.DataFrame(self.curve, columns=["timesteps", *self.columns, "eval_time_s", *extra])

@@ -16,9 +16,10 @@ import numpy as np
 import pandas as pd
 
 from sb3_causaldyna.evaluation.protocols import EvaluationPlan, varied_property
+from sb3_causaldyna_envs.base import FSR_LAST_STEPS
 
 #: Steps at the end of an episode over which the paper averages the fractional success.
-LAST_N_STEPS = 20
+LAST_N_STEPS = FSR_LAST_STEPS
 
 
 class Predictor(Protocol):
@@ -63,7 +64,8 @@ def run_episode(
     :param seed: seed of ``env.reset`` (start state and goal).
     :param deterministic: deterministic actions.
     :param last_n: steps averaged at the end of the episode.
-    :return: ``{"value", "applied_value", "fsr", "length", "return"}``.
+    :return: ``{"value", "applied_value", "fsr", "length", "return"}``, plus ``reward_<term>`` for
+        each term of the env's ``info["episode_reward_terms"]`` (its per-episode sums) when it reports them.
     :raises RuntimeError: if the env did not apply the requested value.
     """
     obs, _ = env.reset(seed=seed, options={property_name: value})
@@ -87,6 +89,7 @@ def run_episode(
         "fsr": episode_fractional_success(successes, last_n),
         "length": len(successes),
         "return": total_reward,
+        **{f"reward_{term}": float(v) for term, v in info.get("episode_reward_terms", {}).items()},
     }
 
 
@@ -130,6 +133,36 @@ def sweep_fractional_success(
     return pd.DataFrame(rows)
 
 
+def evaluate_plan_details(
+    policy: Predictor,
+    env: gym.Env,
+    plan: EvaluationPlan,
+    deterministic: bool = True,
+    seed: int = 0,
+    last_n: int = LAST_N_STEPS,
+) -> dict[str, dict[str, float]]:
+    """Run the episodes of an :class:`EvaluationPlan`; return each measure of each of its groups.
+
+    Episodes are reset with seeds ``seed, seed + 1, ...`` in plan order.
+
+    :return: measure -> group -> value, for the measures ``fsr``, ``return`` and ``reward_<term>``
+        (the env's per-episode reward-term sums, when it reports them), each the plan's weighted
+        mean over the values of the group.
+    """
+    per_value: list[dict[str, float]] = []
+    episode = 0
+    for value, n in zip(plan.values, plan.episodes, strict=True):
+        rows = pd.DataFrame(
+            [run_episode(policy, env, plan.property_name, value, seed + episode + k, deterministic, last_n) for k in range(n)]
+        )
+        episode += n
+        per_value.append(rows.drop(columns=["value", "applied_value", "length"]).mean().to_dict())
+    means = pd.DataFrame(per_value)
+    return {
+        measure: {group: float(np.dot(weights, means[measure])) for group, weights in plan.groups.items()} for measure in means
+    }
+
+
 def evaluate_plan(
     policy: Predictor,
     env: gym.Env,
@@ -144,14 +177,4 @@ def evaluate_plan(
 
     :return: group name -> FSR.
     """
-    per_value = []
-    episode = 0
-    for value, n in zip(plan.values, plan.episodes, strict=True):
-        fsr = [
-            run_episode(policy, env, plan.property_name, value, seed + episode + k, deterministic, last_n)["fsr"]
-            for k in range(n)
-        ]
-        episode += n
-        per_value.append(np.mean(fsr))
-    per_value = np.asarray(per_value)
-    return {group: float(np.dot(weights, per_value)) for group, weights in plan.groups.items()}
+    return evaluate_plan_details(policy, env, plan, deterministic, seed, last_n)["fsr"]

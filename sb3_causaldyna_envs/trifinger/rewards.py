@@ -210,6 +210,42 @@ def picking_terms(
 
 TERMS = {"pushing": pushing_terms, "picking": picking_terms}
 DEFAULT_WEIGHTS = {"pushing": PUSHING_WEIGHTS, "picking": PICKING_WEIGHTS}
+#: Names of the terms, in the order of :func:`pushing_terms` / :func:`picking_terms` (used for the
+#: per-episode sums an env reports in ``info["episode_reward_terms"]``).
+TERM_NAMES = {
+    "pushing": ("fingertips_to_object_decrease", "object_to_goal_decrease", "goal_orientation_decrease"),
+    "picking": (
+        "height_gap_decrease",
+        "height_gap",
+        "centre_distance_decrease",
+        "centre_distance",
+        "fingertips_to_object_decrease",
+        "fingertips_to_object",
+        "fingertips_outside",
+        "joint_velocity_change",
+    ),
+}
+
+
+def weighted_terms(
+    task: str,
+    obs: np.ndarray,
+    next_obs: np.ndarray,
+    layout: ObservationLayout,
+    weights: Sequence[float],
+    fractional_weight: float,
+    dt: float,
+    success: np.ndarray | None = None,
+) -> np.ndarray:
+    """Each term's contribution to the reward, ``[batch, n_terms + 1]``: ``w_i * term_i * dt`` for the
+    task's dense terms, then ``fractional_weight * fractional_success(next_obs) * dt``. Their sum is
+    :func:`dense_reward`. Terms with weight 0 are not computed (their column is 0)."""
+    next_obs = np.asarray(next_obs, dtype=np.float64)
+    weights = np.asarray(weights, dtype=np.float64)
+    if success is None:
+        success = fractional_success(next_obs, layout)
+    dense = TERMS[task](obs, next_obs, layout, needed=tuple(weights != 0)) * weights
+    return np.concatenate([dense, fractional_weight * np.asarray(success, dtype=np.float64)[:, None]], axis=1) * dt
 
 
 def dense_reward(
@@ -225,18 +261,12 @@ def dense_reward(
     """CausalWorld's default dense reward of a batch of transitions, ``[batch]``.
 
     :param task: ``"pushing"`` or ``"picking"``.
-    :param obs: ``[batch, obs_dim]`` observations before the step.
-    :param next_obs: ``[batch, obs_dim]`` observations after the step.
+    :param obs: ``[batch, obs_dim]`` observations before the step (physical units).
+    :param next_obs: ``[batch, obs_dim]`` observations after the step (physical units).
     :param layout: the observation layout.
     :param weights: one weight per term of the task.
     :param fractional_weight: weight of the fractional success of ``next_obs``.
     :param dt: env step duration in seconds (the reward is scaled by it, as in CausalWorld).
     :param success: ``fractional_success(next_obs)`` when the caller already has it.
     """
-    next_obs = np.asarray(next_obs, dtype=np.float64)
-    weights = np.asarray(weights, dtype=np.float64)
-    # Terms with weight 0 are not computed (the default weights switch some off).
-    dense = TERMS[task](obs, next_obs, layout, needed=tuple(weights != 0)) @ weights
-    if success is None:
-        success = fractional_success(next_obs, layout)
-    return (dense + fractional_weight * success) * dt
+    return weighted_terms(task, obs, next_obs, layout, weights, fractional_weight, dt, success).sum(axis=1)

@@ -62,37 +62,33 @@ class Arena:
         self.friction = math.nan
         self.set_properties(mass, friction)
 
-    def _create_wall(self) -> int:
+    def _create_wall(self) -> list[int]:
+        """The wall as one static body per segment.
+
+        Separate bodies, not one compound shape: a compound's bounding box spans the whole arena, so
+        the broad phase would pair it with every finger link at every step; a segment's box pairs only
+        with the links that are near it. The fingers collide with the wall, as in CausalWorld.
+        """
         n = WALL_SEGMENTS
         centre_radius = WALL_RADIUS + WALL_THICKNESS / 2
         side = 2 * WALL_RADIUS * math.tan(math.pi / n) + WALL_THICKNESS
         half = [WALL_THICKNESS / 2, side / 2, WALL_HEIGHT / 2]
-        angles = [2 * math.pi * k / n for k in range(n)]
-        positions = [[centre_radius * math.cos(a), centre_radius * math.sin(a), WALL_HEIGHT / 2] for a in angles]
-        orientations = [p.getQuaternionFromEuler([0, 0, a]) for a in angles]
-        kw = dict(
-            halfExtents=[half] * n,
-            shapeTypes=[p.GEOM_BOX] * n,
-            physicsClientId=self.client,
-        )
-        shape = p.createCollisionShapeArray(collisionFramePositions=positions, collisionFrameOrientations=orientations, **kw)
-        visual = p.createVisualShapeArray(
-            visualFramePositions=positions,
-            visualFrameOrientations=orientations,
-            rgbaColors=[[0.35, 0.35, 0.4, 1]] * n,
-            **kw,
-        )
-        return p.createMultiBody(0, shape, visual, [0, 0, 0], physicsClientId=self.client)
+        shape = p.createCollisionShape(p.GEOM_BOX, halfExtents=half, physicsClientId=self.client)
+        visual = p.createVisualShape(p.GEOM_BOX, halfExtents=half, rgbaColor=[0.35, 0.35, 0.4, 1], physicsClientId=self.client)
+        segments = []
+        for k in range(n):
+            a = 2 * math.pi * k / n
+            position = [centre_radius * math.cos(a), centre_radius * math.sin(a), WALL_HEIGHT / 2]
+            orientation = p.getQuaternionFromEuler([0, 0, a])
+            segments.append(p.createMultiBody(0, shape, visual, position, orientation, physicsClientId=self.client))
+        return segments
 
-    def ignore_wall_contacts(self, body: int, links: range) -> None:
-        """Let ``body``'s ``links`` pass through the wall.
-
-        Used for the fingers: the wall's one compound shape overlaps every link's bounding box, so
-        testing the fingers against it costs ~15% of the simulation time, while the fingertips
-        can barely reach it. The block still collides with the wall.
-        """
-        for link in links:
-            p.setCollisionFilterPair(self.wall, body, -1, link, 0, physicsClientId=self.client)
+    def ignore_wall_contacts(self, body: int, links: list[int]) -> None:
+        """Let ``body``'s ``links`` pass through the wall: for links that cannot reach it, a saving in the
+        collision broad phase and nothing else."""
+        for segment in self.wall:
+            for link in links:
+                p.setCollisionFilterPair(segment, body, -1, link, 0, physicsClientId=self.client)
 
     def set_properties(self, mass: float, friction: float) -> None:
         """Set the block mass and the effective block/floor friction (skipped when unchanged).

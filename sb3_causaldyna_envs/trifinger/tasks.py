@@ -7,7 +7,9 @@ success), with the block mass and the block/floor friction as observed per-episo
 Observation (float32, 53 entries, see ``observation_layout``): time left (s), 9 joint positions
 (rad), 9 joint velocities (rad/s), 3 fingertip positions (m), block position (m, floor-relative),
 orientation (quaternion xyzw), linear (m/s) and angular (rad/s) velocity, block size (m), mass (kg),
-friction (effective block/floor coefficient), goal position (m) and orientation (xyzw).
+friction (effective block/floor coefficient), goal position (m) and orientation (xyzw). By default
+each entry is normalised to ``[-1, 1]`` from fixed bounds (:data:`OBSERVATION_BOUNDS`), as
+CausalWorld's ``normalize_observations=True``; ``normalize_observations=False`` gives SI units.
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ import numpy as np
 import pybullet as p
 from gymnasium import spaces
 
-from sb3_causaldyna_envs.base import PropertyEnv, PropertyPreset
+from sb3_causaldyna_envs.base import PropertyEnv, PropertyPreset, episode_end_info
 from sb3_causaldyna_envs.layout import ObservationLayout
 from sb3_causaldyna_envs.properties import Choice, DistributionLike, Uniform
 from sb3_causaldyna_envs.trifinger import rewards
@@ -31,6 +33,35 @@ from sb3_causaldyna_envs.trifinger.scene import Arena
 PHYSICS_DT: float = 1.0 / 250.0
 #: Edge length of the block and the goal (m), CausalWorld's Cuboid default.
 BLOCK_SIZE: float = 0.065
+
+#: Fixed physical bounds ``(low, high)`` of the normalised observation (``normalize_observations=True``):
+#: ``observed = 2 (x - low) / (high - low) - 1``, not clipped. CausalWorld's bounds (its
+#: ``observations.py``) for the entries it has, except the quaternions: CausalWorld divides them by
+#: 10 (bounds +-10); here they keep their natural range [-1, 1]. The properties, which CausalWorld does
+#: not observe, get bounds covering every preset's training and test values: mass [0, 0.1] kg (0.002 to
+#: 0.1 kg in the presets), friction [0.3, 0.8] (CausalWorld's floor-friction spaces A and B). ``time_left``
+#: spans [0, episode_seconds].
+OBSERVATION_BOUNDS: dict[str, tuple[Any, Any]] = {
+    "joint_positions": (np.tile([-1.57, -1.2, -3.0], 3), np.tile([1.0, 1.57, 3.0], 3)),
+    "joint_velocities": (-50.0, 50.0),
+    "fingertip_positions": (np.tile([-0.5, -0.5, 0.0], 3), np.tile([0.5, 0.5, 0.5], 3)),
+    "object_position": ((-0.5, -0.5, 0.0), (0.5, 0.5, 0.5)),
+    "object_orientation": (-1.0, 1.0),
+    "object_linear_velocity": (-0.5, 0.5),
+    "object_angular_velocity": (-math.pi, math.pi),
+    "object_size": (0.03, 0.1),
+    "mass": (0.0, 0.1),
+    "friction": (0.3, 0.8),
+    "goal_position": ((-0.5, -0.5, 0.0), (0.5, 0.5, 0.5)),
+    "goal_orientation": (-1.0, 1.0),
+}
+
+#: Goal distributions: CausalWorld's default task keeps one fixed goal; its intervention spaces A and B
+#: (``goal_block`` cylindrical position) give the per-episode goals.
+GOAL_DISTRIBUTIONS = ("fixed", "space_a", "space_b")
+
+#: An episode's last step is a success (``info["is_success"]``) above this fractional success, CausalWorld's rule.
+SUCCESS_THRESHOLD: float = 0.9
 
 _MASS_PRESETS = {
     "ood": PropertyPreset(
@@ -74,13 +105,28 @@ class TriFingerTaskEnv(PropertyEnv):
     1.0, so the floor's is set to ``friction`` and ``getDynamicsInfo(block) * getDynamicsInfo(floor)``
     equals the observed value. The finger/block coefficient stays 0.5 x 1.0 = 0.5.
 
+    Goals: ``goal_distribution="fixed"`` (the default, as CausalWorld's default tasks: pushing moves the
+    block from (0, -0.08) to (0, 0.08) on the floor; picking lifts it from the centre to 0.15 m straight
+    above), ``"space_a"`` or ``"space_b"`` (a new goal every episode from CausalWorld's goal space A or
+    B: pushing r ~ U[0, 0.11] / U[0.11, 0.15] m around the centre, picking height ~ U[0.08, 0.20] /
+    U[0.20, 0.25] m).
+
     Goal orientation: identity by default. With ``goal_yaw_range > 0`` the goal yaw is drawn from
     ``U[-goal_yaw_range, goal_yaw_range]``; note that fractional success compares axis-aligned
     boxes, so a rotated goal's box is larger than the cube and an unrotated block can then cover
     only part of it (0.5 at 45 degrees): the block must be turned as well to score 1.
 
+    Info: every step has ``fractional_success`` and the episode's properties; the last step of an
+    episode also has ``is_success`` (its fractional success > 0.9, SB3's and CausalWorld's success
+    flag), ``episode_fractional_success`` (the paper's episode score: the mean fractional success of
+    the last 20 steps) and ``episode_reward_terms`` (each weighted reward term's sum over the episode,
+    the fractional-success term included; they add up to the episode's return).
+
     :param preset: ``"ood"``, ``"unbalanced"`` or ``None`` (every property at its default).
     :param counterfactual_space: overrides the preset's counterfactual space ``M``.
+    :param goal_distribution: ``"fixed"``, ``"space_a"`` or ``"space_b"`` (see above).
+    :param normalize_observations: observe every entry normalised from :data:`OBSERVATION_BOUNDS`
+        (default, as CausalWorld); ``False``: SI units. ``observation_layout`` maps both ways.
     :param skip_frame: physics steps (4 ms each) per env step; 10 gives 25 Hz, 3 gives 83.3 Hz.
     :param episode_seconds: episode length in simulated seconds (``int(episode_seconds / dt)`` steps).
     :param dense_reward_weights: weights of the task's dense terms (default: CausalWorld's).
@@ -95,6 +141,8 @@ class TriFingerTaskEnv(PropertyEnv):
     #: Size of the pictures ``render()`` returns (pixels); may be changed per instance.
     render_width: int = 320
     render_height: int = 240
+    #: The layout in SI units (``normalize_observations=False``); an instance's ``observation_layout``
+    #: adds its normalisation bounds.
     observation_layout = ObservationLayout.build(
         [
             ("time_left", 1),
@@ -123,6 +171,8 @@ class TriFingerTaskEnv(PropertyEnv):
         preset: str | None = "ood",
         counterfactual_space: Mapping[str, DistributionLike] | None = None,
         *,
+        goal_distribution: str = "fixed",
+        normalize_observations: bool = True,
         skip_frame: int = 10,
         episode_seconds: float = 10.0,
         dense_reward_weights: Sequence[float] | None = None,
@@ -157,6 +207,14 @@ class TriFingerTaskEnv(PropertyEnv):
         if render_mode not in (None, *self.metadata["render_modes"]):
             raise ValueError(f"render_mode={render_mode!r}: allowed are None or 'rgb_array'")
         self.render_mode = render_mode
+        if goal_distribution not in GOAL_DISTRIBUTIONS:
+            raise ValueError(f"goal_distribution={goal_distribution!r}: allowed are {list(GOAL_DISTRIBUTIONS)}")
+        self.goal_distribution = goal_distribution
+        if not isinstance(normalize_observations, (bool, np.bool_)):
+            raise ValueError(f"normalize_observations={normalize_observations!r}: must be True or False")
+        self.normalize_observations = bool(normalize_observations)
+        bounds = {"time_left": (0.0, self.episode_seconds), **OBSERVATION_BOUNDS} if self.normalize_observations else None
+        self.observation_layout = type(self).observation_layout.with_bounds(bounds)
 
         self.action_space = spaces.Box(-1.0, 1.0, (9,), np.float32)
         self.observation_space = spaces.Box(-np.inf, np.inf, (self.observation_layout.size,), np.float32)
@@ -169,10 +227,19 @@ class TriFingerTaskEnv(PropertyEnv):
         self.robot = TriFingerRobot(self._client)
         self.block_size = np.full(3, BLOCK_SIZE)
         self.arena = Arena(self._client, self.block_size, self.properties["mass"], self.properties["friction"])
-        self.arena.ignore_wall_contacts(self.robot.body, range(-1, p.getNumJoints(self.robot.body, physicsClientId=self._client)))
+        # The fingers collide with the wall, as in CausalWorld. Only the lower links can reach it: over the
+        # whole joint range (a 9^3 grid per finger) the middle links stay >= 2.7 cm from it and the upper
+        # links further (tests/test_trifinger_envs.py), so the others skip the wall test (~10% of a step).
+        lower = set(self.robot.joint_indices[2::3]) | set(self.robot.tip_indices)
+        n_links = p.getNumJoints(self.robot.body, physicsClientId=self._client)
+        self.arena.ignore_wall_contacts(self.robot.body, [j for j in range(-1, n_links) if j not in lower])
         self._t = 0
         self._obs = np.zeros(self.observation_layout.size)
         self._last_obs = self._obs.astype(np.float32)
+        self._weights = np.asarray(self.dense_reward_weights, dtype=np.float64)
+        self._term_names = rewards.TERM_NAMES[self.task]
+        self._term_sums = np.zeros(len(self._term_names) + 1)
+        self._successes: list[float] = []
 
     # ----------------------------------------------------------------------------------------
     def _sample_start(self) -> tuple[np.ndarray, np.ndarray]:
@@ -181,6 +248,8 @@ class TriFingerTaskEnv(PropertyEnv):
 
     def _reset_simulation(self, properties: dict[str, float]) -> tuple[np.ndarray, dict]:
         self._t = 0
+        self._term_sums[:] = 0.0
+        self._successes = []
         self.arena.set_properties(properties["mass"], properties["friction"])
         block_position, goal_position = self._sample_start()
         yaw = self.np_random.uniform(-self.goal_yaw_range, self.goal_yaw_range) if self.goal_yaw_range > 0 else 0.0
@@ -197,7 +266,11 @@ class TriFingerTaskEnv(PropertyEnv):
         return self._last_obs, self._info(self._last_obs)
 
     def _observe(self) -> np.ndarray:
-        """Fill the time-varying entries of the observation (the constant ones are set at reset)."""
+        """Fill the time-varying entries of the (SI) state and return the observation.
+
+        The constant entries are set at reset; the observation is the float32 cast of
+        ``observation_layout.to_observation(state)``, the same map every property write goes through.
+        """
         s, o = self._sl, self._obs
         o[0] = (self.episode_steps - self._t) * self.dt
         o[s["joint_positions"]] = self.robot.q
@@ -208,9 +281,9 @@ class TriFingerTaskEnv(PropertyEnv):
         o[s["object_orientation"]] = orn
         o[s["object_linear_velocity"]] = lin
         o[s["object_angular_velocity"]] = ang
-        return o.astype(np.float32)
+        return self.observation_layout.to_observation(o).astype(np.float32)
 
-    def _info(self, obs: np.ndarray, success: np.ndarray | None = None) -> dict[str, float]:
+    def _info(self, obs: np.ndarray, success: np.ndarray | None = None) -> dict[str, Any]:
         success = self.fractional_success(obs[None]) if success is None else success
         return {"fractional_success": float(success[0]), **self.properties}
 
@@ -223,14 +296,43 @@ class TriFingerTaskEnv(PropertyEnv):
         self._t += 1
         next_obs = self._last_obs = self._observe()
         success = self.fractional_success(next_obs[None])
-        reward = float(self.compute_transition_reward(obs[None], action[None], next_obs[None], success=success)[0])
+        terms = self._weighted_terms(obs[None], next_obs[None], success)[0]
+        self._term_sums += terms
+        self._successes.append(float(success[0]))
         truncated = self._t >= self.episode_steps
-        return next_obs, reward, False, truncated, self._info(next_obs, success)
+        info = self._info(next_obs, success)
+        if truncated:
+            info.update(episode_end_info(self._successes, SUCCESS_THRESHOLD))
+            info["episode_reward_terms"] = {
+                name: float(v)
+                for name, v, w in zip(
+                    (*self._term_names, "fractional_success"), self._term_sums, (*self._weights, 1.0), strict=True
+                )
+                if w != 0 and (name != "fractional_success" or self.fractional_reward_weight != 0)
+            }
+        return next_obs, float(terms.sum()), False, truncated, info
+
+    def _weighted_terms(self, obs: np.ndarray, next_obs: np.ndarray, success: np.ndarray) -> np.ndarray:
+        """``[batch, n_terms + 1]``: each dense term times its weight and dt, then the fractional-success term."""
+        physical = self.observation_layout.to_physical
+        return rewards.weighted_terms(
+            self.task,
+            physical(obs),
+            physical(next_obs),
+            type(self).observation_layout,
+            self.dense_reward_weights,
+            self.fractional_reward_weight,
+            self.dt,
+            success,
+        )
 
     def compute_transition_reward(
         self, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray, *, success: np.ndarray | None = None
     ) -> np.ndarray:
         """CausalWorld's dense reward of a batch of transitions (see :mod:`.rewards`), ``[batch]``.
+
+        Observations are in this env's observed units (normalised or SI); the reward is computed on
+        their physical values.
 
         :param obs: ``[batch, 53]`` observations before the step.
         :param action: ``[batch, 9]`` actions (unused: no CausalWorld default term depends on them).
@@ -238,11 +340,12 @@ class TriFingerTaskEnv(PropertyEnv):
         :param success: ``fractional_success(next_obs)`` if already computed (``step()`` passes it
             so that it is computed once per step); leave out otherwise.
         """
+        physical = self.observation_layout.to_physical
         return rewards.dense_reward(
             self.task,
-            obs,
-            next_obs,
-            self.observation_layout,
+            physical(obs),
+            physical(next_obs),
+            type(self).observation_layout,
             self.dense_reward_weights,
             self.fractional_reward_weight,
             self.dt,
@@ -250,8 +353,8 @@ class TriFingerTaskEnv(PropertyEnv):
         )
 
     def fractional_success(self, obs: np.ndarray) -> np.ndarray:
-        """Fractional success of a batch of observations, ``[batch]``."""
-        return rewards.fractional_success(obs, self.observation_layout)
+        """Fractional success of a batch of observations (in this env's observed units), ``[batch]``."""
+        return rewards.fractional_success(self.observation_layout.to_physical(obs), type(self).observation_layout)
 
     def render(self) -> np.ndarray | None:
         """An RGB picture (``[render_height, render_width, 3]`` uint8) from PyBullet's software renderer."""
@@ -282,17 +385,23 @@ class TriFingerTaskEnv(PropertyEnv):
 
 
 class _PushingTask(TriFingerTaskEnv):
-    """CausalWorld pushing: block from (0, -0.08) to a goal on the floor drawn from space A
-    (``r ~ U[0, 0.11]``, ``theta ~ U[-pi, pi]``, ``z`` = half the block size)."""
+    """CausalWorld pushing: the block starts at (0, -0.08) on the floor; the goal is on the floor, at
+    (0, 0.08) (``"fixed"``) or drawn from goal space A or B (``r ~ U[r_low, r_high]``,
+    ``theta ~ U[-pi, pi]``, CausalWorld's cylindrical sampling)."""
 
     task = "pushing"
-    goal_radius: ClassVar[tuple[float, float]] = (0.0, 0.11)
+    fixed_goal: ClassVar[tuple[float, float]] = (0.0, 0.08)
+    goal_radius: ClassVar[dict[str, tuple[float, float]]] = {"space_a": (0.0, 0.11), "space_b": (0.11, 0.15)}
 
     def _sample_start(self) -> tuple[np.ndarray, np.ndarray]:
         half = BLOCK_SIZE / 2
-        r = self.np_random.uniform(*self.goal_radius)
-        theta = self.np_random.uniform(-math.pi, math.pi)
-        return np.array([0.0, -0.08, half]), np.array([r * math.cos(theta), r * math.sin(theta), half])
+        if self.goal_distribution == "fixed":
+            x, y = self.fixed_goal
+        else:
+            r = self.np_random.uniform(*self.goal_radius[self.goal_distribution])
+            theta = self.np_random.uniform(-math.pi, math.pi)
+            x, y = r * math.cos(theta), r * math.sin(theta)
+        return np.array([0.0, -0.08, half]), np.array([x, y, half])
 
 
 class PushingMassEnv(_PushingTask):
@@ -308,13 +417,18 @@ class PushingFrictionEnv(_PushingTask):
 
 
 class PickingMassEnv(TriFingerTaskEnv):
-    """CausalWorld picking with the block mass as the varying property: block at the arena centre,
-    goal straight above it at a height drawn from space A, ``z ~ U[0.08, 0.20]``."""
+    """CausalWorld picking with the block mass as the varying property: the block starts at the arena
+    centre; the goal is straight above it at 0.15 m (``"fixed"``) or at a height drawn from goal space A
+    (``z ~ U[0.08, 0.20]``) or B (``U[0.20, 0.25]``)."""
 
     task = "picking"
     presets: ClassVar[dict[str, PropertyPreset]] = _MASS_PRESETS
-    goal_height: ClassVar[tuple[float, float]] = (0.08, 0.20)
+    fixed_goal_height: ClassVar[float] = 0.15
+    goal_height: ClassVar[dict[str, tuple[float, float]]] = {"space_a": (0.08, 0.20), "space_b": (0.20, 0.25)}
 
     def _sample_start(self) -> tuple[np.ndarray, np.ndarray]:
-        z = self.np_random.uniform(*self.goal_height)
+        if self.goal_distribution == "fixed":
+            z = self.fixed_goal_height
+        else:
+            z = self.np_random.uniform(*self.goal_height[self.goal_distribution])
         return np.array([0.0, 0.0, BLOCK_SIZE / 2]), np.array([0.0, 0.0, z])
