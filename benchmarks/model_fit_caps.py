@@ -104,7 +104,7 @@ class CapComparison(CausalDyna):
 
 def render(result: dict[str, Any]) -> str:
     lines = [
-        "# Model fits along a PushingMass-v0 run: warm-refit caps vs to convergence",
+        f"# Model fits along a {result['env']} run: warm-refit caps vs to convergence",
         "",
         f"`{result['command']}`; seed {result['seed']}; {result['steps']} env steps; wall time {result['wall_s']} s; "
         f"{result['machine']['cpu_model']}, {result['machine']['cpu_count']} cores; torch {result['versions']['torch']}.",
