@@ -26,7 +26,7 @@ InvertedPendulum-v5:
   ent_coef: "auto"                    # [base] SAC's automatic entropy tuning ...
   target_entropy: -0.05               # [cfg] ... towards target_entropy -0.05
   buffer_size: 1000000                # [base] SimpleReplayPool max_size 1e6
-  learning_starts: 500                # [cfg] n_initial_exploration_steps 500
+  learning_starts: 5000               # [base] the value in effect: the task config says n_initial_exploration_steps 500, but base.py deep-merges its MBPO entry (5000) over the config and the later value wins (softlearning's deep_update); -params learning_starts:500 gives the config's
   train_freq: 1                       # [cfg] train_every_n_steps 1
   gradient_steps: 10                  # [cfg] n_train_repeat 10 SAC updates per env step
   real_ratio: 0.05                    # [cfg] 5% real data in each SAC batch

@@ -15,7 +15,7 @@ InvertedPendulum-v5:
   ent_coef: "auto"                    # [base]
   target_entropy: -0.05               # [cfg]
   buffer_size: 1000000                # [base]
-  learning_starts: 500                # [cfg]
+  learning_starts: 5000               # [base] as mbpo.yml (the value in effect in the authors' code)
   train_freq: 1                       # [cfg]
   gradient_steps: 10                  # [cfg] the same 10 updates per env step as MBPO
 
