@@ -13,7 +13,10 @@ the same holdout samples), epochs and seconds, and both models' MSE on the next
 ``model_train_freq`` real transitions (data neither fit has seen). Writes
 ``results/<label>.json`` and ``.md`` with the command, seed, wall time and machine::
 
-    OMP_NUM_THREADS=1 nice -n 10 python benchmarks/model_fit_caps.py --steps 20000 --every 4 --seed 0
+    OMP_NUM_THREADS=1 nice -n 10 python benchmarks/model_fit_caps.py --steps 20000 --every 4 --seed 0 --gradient-steps 1
+
+``--gradient-steps 1`` (the paper: 5) keeps a 20k-step run within about an hour on one shared core;
+the model's settings and the data's size are the paper's, only the policy improves more slowly.
 """
 
 from __future__ import annotations
@@ -106,7 +109,8 @@ def render(result: dict[str, Any]) -> str:
     lines = [
         f"# Model fits along a {result['env']} run: warm-refit caps vs to convergence",
         "",
-        f"`{result['command']}`; seed {result['seed']}; {result['steps']} env steps; wall time {result['wall_s']} s; "
+        f"`{result['command']}`; seed {result['seed']}; {result['steps']} env steps; {result['gradient_steps']} SAC updates per "
+        f"env step, {result['n_rollouts']} rollouts per refit; wall time {result['wall_s']} s; "
         f"{result['machine']['cpu_model']}, {result['machine']['cpu_count']} cores; torch {result['versions']['torch']}.",
         "",
         f"Capped: {result['settings']['capped']}. Uncapped: {result['settings']['uncapped']}. MSE in normalised target "
@@ -143,12 +147,20 @@ def main() -> None:
     parser.add_argument("--every", type=int, default=4, help="compare at every k-th warm refit")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--learning-starts", type=int, default=None, help="default: the algorithm's (5000)")
+    parser.add_argument(
+        "--gradient-steps",
+        type=int,
+        default=None,
+        help="SAC updates per env step (default: the paper's 5); the model settings do not change",
+    )
     parser.add_argument("--label", default="model_fit_caps")
     parser.add_argument("--out", default="results")
     args = parser.parse_args()
     th.set_num_threads(1)
     start = time.perf_counter()
     extra = {} if args.learning_starts is None else {"learning_starts": args.learning_starts}
+    if args.gradient_steps is not None:
+        extra["gradient_steps"] = args.gradient_steps
     model = CapComparison(args.env, seed=args.seed, every=args.every, **extra)
     model.set_logger(configure(None, []))
     model.learn(args.steps)
@@ -162,6 +174,8 @@ def main() -> None:
         "env": args.env,
         "steps": args.steps,
         "every": args.every,
+        "gradient_steps": model.gradient_steps,
+        "n_rollouts": model.n_rollouts,
         "wall_s": round(time.perf_counter() - start, 1),
         "settings": {
             "capped": f"{settings['model_max_epochs']} epochs x {settings['model_epoch_size']} samples, patience {settings['model_patience']}",
