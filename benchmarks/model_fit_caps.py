@@ -2,15 +2,17 @@
 
 CausalDyna trains at the paper's settings (``CausalDyna("PushingMass-v0")``: refit every 250 steps,
 warm refits capped at ``model_max_epochs`` x ``model_epoch_size`` with ``model_patience``). At the
-first fit and at every ``--every``-th warm refit, the same fit is also run on a copy of the model,
-its optimiser and its random generator (so the same holdout split and bootstrap) with the other
-settings: the warm caps at the first fit (what the code did before issue 12), the first-fit
-settings (to convergence: 1% rule, ``model_first_fit_patience``, ``model_first_fit_max_epochs``) at
-warm refits. The run itself always goes on with its own fit, so the comparison does not change it.
+first fit and at every ``--every``-th warm refit, the same fit is also run on copies of the model,
+its optimiser and its random generator (so the same holdout split and bootstrap) with other
+settings: the warm caps at the first fit (what the code did before issue 12); at warm refits the
+first-fit settings (to convergence: 1% rule, ``model_first_fit_patience``,
+``model_first_fit_max_epochs``), and both settings with MBPO's rule (``model_prefit_baseline=False``:
+the first epoch always counts as an improvement, so every member trains on the new data). The run
+itself always goes on with its own fit, so the comparison does not change it.
 
-For each compared fit it records both fits' holdout MSE (normalised target units, elites' mean,
-the same holdout samples), epochs and seconds, and both models' MSE on the next
-``model_train_freq`` real transitions (data neither fit has seen). Writes
+For each compared fit it records the holdout MSE (normalised target units, elites' mean, the same
+holdout samples for every fit of a refit), epochs and seconds, and the model's MSE on the next
+``model_train_freq`` real transitions (data no fit has seen). Writes
 ``results/<label>.json`` and ``.md`` with the command, seed, wall time and machine::
 
     OMP_NUM_THREADS=1 nice -n 10 python benchmarks/model_fit_caps.py --steps 20000 --every 4 --seed 0 --gradient-steps 1
@@ -51,56 +53,74 @@ def summary(fit: FitResult) -> dict[str, Any]:
     return {"holdout_mse": fit.holdout_mse, "epochs": fit.epochs, "seconds": round(fit.seconds, 2)}
 
 
+#: The fits compared at a warm refit: name -> (first-fit settings?, pre-fit baseline?). "capped" is
+#: the run's own fit (the defaults).
+WARM_VARIANTS = {
+    "capped": (False, True),
+    "uncapped": (True, True),
+    "capped, MBPO rule": (False, False),
+    "uncapped, MBPO rule": (True, False),
+}
+
+
 class CapComparison(CausalDyna):
-    """CausalDyna that also fits a copy of its model with the other settings at chosen refits."""
+    """CausalDyna that also fits copies of its model with other settings at chosen refits."""
 
     def __init__(self, *args: Any, every: int = 4, **kwargs: Any):
         super().__init__(*args, **kwargs)
         self.every = every
         self.records: list[dict[str, Any]] = []
-        self._pending: tuple[dict[str, Any], DynamicsModel, DynamicsModel, int] | None = None
+        self._pending: tuple[dict[str, Any], dict[str, DynamicsModel], int] | None = None
 
     def _fresh_error(self) -> None:
-        """Both models of the last comparison on the real transitions collected since."""
-        record, capped, other, start = self._pending
+        """Every model of the last comparison on the real transitions collected since."""
+        record, models, start = self._pending
         data = [th.as_tensor(a, dtype=th.float32, device=self.device) for a in real_transitions(self.replay_buffer)]
         fresh = [t[start:] for t in data]
         if fresh[0].shape[0]:
-            record["capped"]["fresh_mse"] = elite_mse(capped, *fresh)
-            record["uncapped"]["fresh_mse"] = elite_mse(other, *fresh)
+            for name, model in models.items():
+                record["fits"][name]["fresh_mse"] = elite_mse(model, *fresh)
             record["fresh_n"] = int(fresh[0].shape[0])
         self._pending = None
+
+    def _fit_copy(
+        self, data: list[th.Tensor], first_fit_settings: bool, prefit_baseline: bool
+    ) -> tuple[FitResult, DynamicsModel]:
+        """The same fit (same data, split and bootstrap: the generator's state is copied) on a copy."""
+        model = copy.deepcopy(self.dynamics_model)
+        optimizer = th.optim.Adam(
+            model.parameters(), lr=self.model_learning_rate, weight_decay=self.model_weight_decay, fused=True
+        )
+        optimizer.load_state_dict(copy.deepcopy(self.model_optimizer.state_dict()))
+        kwargs = {**self.model_fit_kwargs(first_fit_settings), "prefit_baseline": prefit_baseline}
+        return model.fit(*data, optimizer, copy.deepcopy(self._model_rng), **kwargs), model
 
     def fit_model(self, obs: th.Tensor, actions: th.Tensor, next_obs: th.Tensor, rewards: th.Tensor) -> FitResult:
         if self._pending is not None:
             self._fresh_error()
         first = self._first_fit_pending
         compare = first or (self.n_model_fits % self.every == 0)
-        if compare:
-            # The other settings on copies: same data, same split and bootstrap (same generator state).
-            model = copy.deepcopy(self.dynamics_model)
-            optimizer = th.optim.Adam(
-                model.parameters(), lr=self.model_learning_rate, weight_decay=self.model_weight_decay, fused=True
-            )
-            optimizer.load_state_dict(copy.deepcopy(self.model_optimizer.state_dict()))
-            other = model.fit(
-                obs, actions, next_obs, rewards, optimizer, copy.deepcopy(self._model_rng), **self.model_fit_kwargs(not first)
-            )
+        data = [obs, actions, next_obs, rewards]
+        copies: dict[str, tuple[FitResult, DynamicsModel]] = {}
+        if first:
+            # The run's own fit is the converged one; the copy shows what the warm caps gave before.
+            copies["capped"] = self._fit_copy(data, False, True)
+        elif compare:
+            copies = {name: self._fit_copy(data, *how) for name, how in WARM_VARIANTS.items() if name != "capped"}
         fit = super().fit_model(obs, actions, next_obs, rewards)
         if compare:
-            # At the first fit the run's own fit is the uncapped one and the copy the capped one.
-            capped, uncapped = (other, fit) if first else (fit, other)
+            own = "uncapped" if first else "capped"
+            copies[own] = (fit, copy.deepcopy(self.dynamics_model))
+            names = ["capped", "uncapped"] if first else list(WARM_VARIANTS)
             record = {
-                "refit": self.n_model_fits + 1,
+                "refit": self.n_model_fits,
                 "timesteps": self.num_timesteps,
                 "n_data": int(obs.shape[0]),
                 "first_fit": first,
-                "capped": summary(capped),
-                "uncapped": summary(uncapped),
+                "fits": {name: summary(copies[name][0]) for name in names},
             }
             self.records.append(record)
-            capped_model, uncapped_model = (model, self.dynamics_model) if first else (self.dynamics_model, model)
-            self._pending = (record, copy.deepcopy(capped_model), copy.deepcopy(uncapped_model), int(obs.shape[0]))
+            self._pending = (record, {name: copies[name][1] for name in names}, int(obs.shape[0]))
             print(record, flush=True)
         return fit
 
@@ -113,29 +133,56 @@ def render(result: dict[str, Any]) -> str:
         f"env step, {result['n_rollouts']} rollouts per refit; wall time {result['wall_s']} s; "
         f"{result['machine']['cpu_model']}, {result['machine']['cpu_count']} cores; torch {result['versions']['torch']}.",
         "",
-        f"Capped: {result['settings']['capped']}. Uncapped: {result['settings']['uncapped']}. MSE in normalised target "
-        "units (elites' mean); holdout: the fit's own holdout samples (both fits the same); fresh: the next "
-        "real transitions, seen by neither fit.",
+        f"Capped: {result['settings']['capped']} (the defaults). Uncapped: {result['settings']['uncapped']}. Both stop "
+        "against the model's holdout error before the fit (a member that never improves by 1% keeps its previous "
+        'weights, `model_prefit_baseline=True`, the default); "MBPO rule": the first epoch always counts as an '
+        "improvement (`model_prefit_baseline=False`, MBPO's official code), so every member keeps at least one epoch "
+        "of training. MSE in normalised target units (elites' mean); holdout: the fit's own holdout samples (the same "
+        "for every fit of a refit); fresh: the next real transitions, seen by no fit. Every fit of a refit starts "
+        "from the same model, data, split and bootstrap; the run goes on with the capped one.",
         "",
-        "| refit | env steps | data | capped holdout | uncapped holdout | capped fresh | uncapped fresh | capped epochs / s | uncapped epochs / s |",
-        "|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
+    names = list(WARM_VARIANTS)
+    header = "| refit | env steps | data | " + " | ".join(f"{n}: holdout / fresh / epochs / s" for n in names) + " |"
+    lines += [header, "|---:|---:|---:|" + "---:|" * len(names)]
     for r in result["records"]:
-        c, u = r["capped"], r["uncapped"]
+        cells = []
+        for name in names:
+            f = r["fits"].get(name)
+            cells.append(
+                ""
+                if f is None
+                else f"{f['holdout_mse']:.4f} / {f.get('fresh_mse', float('nan')):.4f} / {f['epochs']} / {f['seconds']}"
+            )
         lines.append(
-            f"| {r['refit']}{' (first)' if r['first_fit'] else ''} | {r['timesteps']} | {r['n_data']} | {c['holdout_mse']:.4f} | "
-            f"{u['holdout_mse']:.4f} | {c.get('fresh_mse', float('nan')):.4f} | {u.get('fresh_mse', float('nan')):.4f} | "
-            f"{c['epochs']} / {c['seconds']} | {u['epochs']} / {u['seconds']} |"
+            f"| {r['refit']}{' (first)' if r['first_fit'] else ''} | {r['timesteps']} | {r['n_data']} | "
+            + " | ".join(cells)
+            + " |"
         )
     warm = [r for r in result["records"] if not r["first_fit"]]
     if warm:
-        ratio = np.mean([r["capped"]["holdout_mse"] / r["uncapped"]["holdout_mse"] for r in warm])
-        fresh = [r["capped"]["fresh_mse"] / r["uncapped"]["fresh_mse"] for r in warm if "fresh_mse" in r["capped"]]
-        extra = np.mean([r["uncapped"]["seconds"] - r["capped"]["seconds"] for r in warm])
+        lines += ["", f"Mean over the {len(warm)} compared warm refits (ratio to capped; seconds per fit):", ""]
+        lines += ["| fit | holdout MSE / capped | fresh MSE / capped | epochs | seconds |", "|---|---:|---:|---:|---:|"]
+        for name in names:
+            hold = np.mean([r["fits"][name]["holdout_mse"] / r["fits"]["capped"]["holdout_mse"] for r in warm])
+            fresh = [
+                r["fits"][name]["fresh_mse"] / r["fits"]["capped"]["fresh_mse"]
+                for r in warm
+                if "fresh_mse" in r["fits"]["capped"]
+            ]
+            epochs = np.mean([r["fits"][name]["epochs"] for r in warm])
+            seconds = np.mean([r["fits"][name]["seconds"] for r in warm])
+            lines.append(
+                f"| {name} | {hold:.3f} | {np.mean(fresh) if fresh else float('nan'):.3f} | {epochs:.1f} | {seconds:.2f} |"
+            )
+    first = [r for r in result["records"] if r["first_fit"]]
+    for r in first:
+        c, u = r["fits"]["capped"], r["fits"]["uncapped"]
         lines += [
             "",
-            f"Warm refits compared: {len(warm)}. Mean ratio capped / uncapped: holdout MSE {ratio:.3f}, "
-            f"fresh MSE {np.mean(fresh) if fresh else float('nan'):.3f}; the uncapped fit takes {extra:.1f} s more per refit on average.",
+            f"First fit ({r['n_data']} random-action transitions): capped {c['holdout_mse']:.3f} holdout / "
+            f"{c.get('fresh_mse', float('nan')):.3f} fresh MSE in {c['epochs']} epochs ({c['seconds']} s); to convergence "
+            f"{u['holdout_mse']:.3f} / {u.get('fresh_mse', float('nan')):.3f} in {u['epochs']} epochs ({u['seconds']} s).",
         ]
     return "\n".join(lines) + "\n"
 

@@ -198,3 +198,29 @@ def test_clocks_are_carried_forward_and_not_predicted():
     assert th.equal(pred[:, 2], obs[:50, 2] + th.tensor(-0.25)) and th.equal(pred[:, 3], obs[:50, 3])
     with pytest.raises(ValueError, match="a clock cannot also be a constant entry"):
         DynamicsModel(4, 2, np.array([False, False, False, True]), False, clock_steps={3: 1.0})
+
+
+def test_prefit_baseline_keeps_weights_a_refit_does_not_improve_and_mbpo_rule_trains():
+    """A refit whose updates are tiny (learning rate 1e-9) cannot improve the model by 1%: against
+    the pre-fit error (default) every member keeps its weights; MBPO's rule keeps the first epoch."""
+    rng = np.random.default_rng(0)
+    obs, act, nxt, rew = known_system(2000, rng)
+    model = DynamicsModel(4, 2, np.array([False, False, False, True]), False, n_members=3, n_elites=2, net_arch=(32,))
+    opt = th.optim.Adam(model.parameters(), lr=1e-3)
+    model.fit(obs, act, nxt, rew, opt, rng, max_epochs=40, epoch_size=4000, patience=40)
+    for prefit_baseline in (True, False):
+        before = [p.detach().clone() for p in model.ensemble.hidden.parameters()]
+        fit = model.fit(
+            obs,
+            act,
+            nxt,
+            rew,
+            th.optim.Adam(model.parameters(), lr=1e-9),
+            np.random.default_rng(1),
+            max_epochs=2,
+            epoch_size=1,
+            patience=2,
+            prefit_baseline=prefit_baseline,
+        )
+        changed = any(not th.equal(a, b) for a, b in zip(before, model.ensemble.hidden.parameters(), strict=True))
+        assert fit.updates == 2 and changed == (not prefit_baseline), prefit_baseline

@@ -265,6 +265,7 @@ def test_model_replay_buffer_is_a_fifo_ring_and_resizes_keeping_the_newest():
         (dict(model_first_fit_max_epochs=0), "model_first_fit_max_epochs=0"),
         (dict(model_first_fit_patience=1.5), "model_first_fit_patience=1.5"),
         (dict(model_epoch_size=0), "model_epoch_size=0"),
+        (dict(model_prefit_baseline=1), "model_prefit_baseline=1 must be True or False"),
     ],
 )
 def test_bad_model_parameters_raise(kwargs, match):

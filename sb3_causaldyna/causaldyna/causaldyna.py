@@ -117,6 +117,10 @@ class CausalDyna(SAC):
     :param model_first_fit_patience: patience of the first fit.
     :param model_max_seconds: optional wall-clock cap per fit, first fit included (makes runs
         non-reproducible).
+    :param model_prefit_baseline: early stopping measures each member's improvement against its
+        holdout error before the fit (default): a member whose epochs never improve it by 1% keeps its
+        previous weights. ``False``: MBPO's official rule, the first epoch always counts as an
+        improvement, so every member keeps at least one epoch of training on the new data.
     :param model_retain_refits: the model buffer keeps the rollouts of this many refits (FIFO);
         1 (default): it is emptied at every refit, as the CausalDyna paper does; MBPO keeps one epoch
         of 1000 env steps, ``1000 // model_train_freq`` refits.
@@ -169,6 +173,7 @@ class CausalDyna(SAC):
         model_first_fit_max_epochs: int = 300,
         model_first_fit_patience: int = 5,
         model_max_seconds: float | None = None,
+        model_prefit_baseline: bool = True,
         model_retain_refits: int = 1,
         fast_update: bool = True,
         precision: str = "float32",
@@ -193,6 +198,8 @@ class CausalDyna(SAC):
         _check_int("model_retain_refits", model_retain_refits, 1)
         if model_holdout_eval_size is not None:
             _check_int("model_holdout_eval_size", model_holdout_eval_size, 1)
+        if not isinstance(model_prefit_baseline, bool):
+            raise ValueError(f"model_prefit_baseline={model_prefit_baseline!r} must be True or False")
         if termination_fn is not None and not callable(termination_fn):
             raise ValueError(
                 f"termination_fn={termination_fn!r} must be a callable (obs, action, next_obs) -> bool tensor, or None"
@@ -244,6 +251,7 @@ class CausalDyna(SAC):
         self.model_first_fit_max_epochs = int(model_first_fit_max_epochs)
         self.model_first_fit_patience = int(model_first_fit_patience)
         self.model_max_seconds = model_max_seconds
+        self.model_prefit_baseline = bool(model_prefit_baseline)
         self.model_retain_refits = int(model_retain_refits)
         self.fast_update = bool(fast_update)
         self.precision = precision
@@ -471,6 +479,7 @@ class CausalDyna(SAC):
             patience=self.model_first_fit_patience if first else self.model_patience,
             max_seconds=self.model_max_seconds,
             compute_dtype=self.compute_dtype,
+            prefit_baseline=getattr(self, "model_prefit_baseline", True),
         )
 
     def fit_model(self, obs: th.Tensor, actions: th.Tensor, next_obs: th.Tensor, rewards: th.Tensor) -> FitResult:

@@ -45,6 +45,7 @@ def fit_ensemble(
     min_improvement: float = 0.01,
     max_seconds: float | None = None,
     compute_dtype: th.dtype | None = None,
+    prefit_baseline: bool = True,
 ) -> FitResult:
     """Fit ``model`` on ``(inputs, targets)`` (raw ``[N, dim]`` tensors on the model's device).
 
@@ -56,7 +57,11 @@ def fit_ensemble(
     throughout the fit; ``None`` or a holdout no larger: all of it); a member that improved by more than
     ``min_improvement`` (relative) is snapshotted. Training stops after ``patience`` epochs in
     which no member improved, or at ``max_epochs`` / ``max_seconds``; then every member is restored
-    to its best snapshot and the ``n_elites`` best become the elites. ``compute_dtype`` (e.g.
+    to its best snapshot and the ``n_elites`` best become the elites. With ``prefit_baseline`` (the
+    default) the first epoch must already beat the model's holdout error before the fit, so a member
+    that never improves by ``min_improvement`` keeps its previous weights; without it (MBPO's
+    official code, whose snapshots start at 1e10) every member's first epoch counts as an improvement,
+    so each member keeps at least one epoch of training. ``compute_dtype`` (e.g.
     ``torch.bfloat16``) runs the forward passes under ``torch.autocast`` (reduced precision).
     """
     start = time.perf_counter()
@@ -81,6 +86,8 @@ def fit_ensemble(
     # relative-improvement test never divides inf by inf.
     with autocast(inputs.device, compute_dtype):
         best = model.mse(x_hold, y_hold).float()
+    if not prefit_baseline:
+        best = th.full_like(best, math.inf)
     # Every parameter has the member dimension first, so a member's snapshot is a slice of it.
     snapshot = {k: p.detach().clone() for k, p in model.named_parameters()}
     epochs_since_improvement, updates, epochs, train_loss = 0, 0, 0, float("nan")
@@ -107,7 +114,9 @@ def fit_ensemble(
         train_loss = float(th.stack(losses).mean()) / n_members
         with autocast(inputs.device, compute_dtype):
             current = model.mse(x_hold, y_hold).float()
-        improved = (best - current) / best.abs().clamp_min(1e-12) > min_improvement
+        # (Against an infinite best, i.e. without a pre-fit baseline, any finite error improves.)
+        relative = (best - current) / best.abs().clamp_min(1e-12) > min_improvement
+        improved = th.where(th.isinf(best), th.isfinite(current), relative)
         if bool(improved.any()):
             best = th.where(improved, current, best)
             params = dict(model.named_parameters())

@@ -47,6 +47,7 @@ InvertedPendulum-v5:
   model_max_epochs: 1000              # [approx] MBPO: no cap (max_epochs None, max_model_t None); ours must have one
   model_first_fit_patience: 6         # [model] the same rule for the first fit
   model_first_fit_max_epochs: 1000    # [approx] as model_max_epochs
+  model_prefit_baseline: false        # [model] the snapshots start at 1e10 at every fit: each member's first epoch always counts as an improvement
 
 Hopper-v5:
   n_timesteps: !!float 1.25e5         # [ours] the range of the paper's Fig. 2 for Hopper (the config's n_epochs is 1000, i.e. 1M steps)
@@ -81,3 +82,4 @@ Hopper-v5:
   model_max_epochs: 1000              # [approx]
   model_first_fit_patience: 6         # [model]
   model_first_fit_max_epochs: 1000    # [approx]
+  model_prefit_baseline: false        # [model]
