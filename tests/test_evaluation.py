@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import io
+
 import gymnasium as gym
 import numpy as np
 import pandas as pd
@@ -9,7 +11,7 @@ import pytest
 import torch
 from gymnasium import spaces
 from stable_baselines3 import SAC
-from stable_baselines3.common.logger import KVWriter, Logger
+from stable_baselines3.common.logger import HumanOutputFormat, KVWriter, Logger
 
 import sb3_causaldyna_envs  # noqa: F401  (registers the ids)
 from sb3_causaldyna.evaluation import (
@@ -170,17 +172,18 @@ def test_callback_records_return_and_reward_terms_of_trifinger_episodes(tmp_path
     env = gym.make("PushingMass-v0", episode_seconds=0.8)
     model = SAC("MlpPolicy", env, learning_starts=10_000, policy_kwargs={"net_arch": [16]}, seed=0)
     writer = MemoryWriter()
-    model.set_logger(Logger(None, [writer]))
+    # and SB3's console format, which refuses keys that collide once truncated to 36 characters
+    model.set_logger(Logger(None, [writer, HumanOutputFormat(io.StringIO())]))
     callback = FractionalSuccessCallback(gym.make("PushingMass-v0", episode_seconds=0.8), eval_freq=20, n_episodes=2)
     model.learn(25, callback=callback)
     frame = callback.curve_frame()
-    terms = ["reward_fingertips_to_object_decrease_train", "reward_object_to_goal_decrease_train"]
+    terms = ["reward_tip_approach_train", "reward_goal_approach_train"]
     assert set(["return_train", *terms, "reward_fractional_success_train"]) <= set(frame.columns)
     # the terms of the train group add up to its mean return
     sums = frame[[*terms, "reward_fractional_success_train"]].sum(axis=1)
     np.testing.assert_allclose(sums, frame["return_train"], rtol=1e-9, atol=1e-12)
     logged = [kv for _, kv in writer.records if "eval/fsr_train" in kv]
-    assert all("eval/return_test" in kv and "eval/reward_object_to_goal_decrease_test" in kv for kv in logged)
+    assert all("eval/return_test" in kv and "eval/reward_goal_approach_test" in kv for kv in logged)
 
 
 def test_callback_unbalanced_columns():

@@ -205,7 +205,7 @@ def test_episode_end_info_success_and_reward_terms():
         assert info["episode_fractional_success"] == pytest.approx(np.mean(successes[-20:]))
         terms = info["episode_reward_terms"]
         # the weighted terms with a non-zero weight (pushing's orientation term has weight 0), summing to the return
-        assert set(terms) == {"fingertips_to_object_decrease", "object_to_goal_decrease", "fractional_success"}
+        assert set(terms) == {"tip_approach", "goal_approach", "fractional_success"}
         assert sum(terms.values()) == pytest.approx(total, rel=1e-9, abs=1e-12)
         assert terms["fractional_success"] == pytest.approx(sum(successes) * env.dt)
     puck = gym.make("PuckMass-v0", episode_steps=25)

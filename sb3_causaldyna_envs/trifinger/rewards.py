@@ -211,18 +211,20 @@ def picking_terms(
 TERMS = {"pushing": pushing_terms, "picking": picking_terms}
 DEFAULT_WEIGHTS = {"pushing": PUSHING_WEIGHTS, "picking": PICKING_WEIGHTS}
 #: Names of the terms, in the order of :func:`pushing_terms` / :func:`picking_terms` (used for the
-#: per-episode sums an env reports in ``info["episode_reward_terms"]``).
+#: per-episode sums an env reports in ``info["episode_reward_terms"]``). Short: SB3's console logger
+#: truncates keys to 36 characters. ``*_approach`` is the decrease of a distance, ``goal_rotation`` the
+#: decrease of the angle to the goal orientation.
 TERM_NAMES = {
-    "pushing": ("fingertips_to_object_decrease", "object_to_goal_decrease", "goal_orientation_decrease"),
+    "pushing": ("tip_approach", "goal_approach", "goal_rotation"),
     "picking": (
-        "height_gap_decrease",
+        "height_approach",
         "height_gap",
-        "centre_distance_decrease",
+        "centre_approach",
         "centre_distance",
-        "fingertips_to_object_decrease",
-        "fingertips_to_object",
-        "fingertips_outside",
-        "joint_velocity_change",
+        "tip_approach",
+        "tip_distance",
+        "tips_outside",
+        "joint_accel",
     ),
 }
 
