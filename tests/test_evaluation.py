@@ -194,7 +194,7 @@ def test_plots_write_png(tmp_path):
     )
     summary = pd.DataFrame([{"method": m, "seed": s, "head": 0.8, "tail": 0.4} for m in ("causaldyna", "sac") for s in (0, 1)])
     for path in (
-        plot_fsr_sweep(sweep, tmp_path / "a.png", boundaries=[1.5], legend_values={"sac": 0.1}),
+        plot_fsr_sweep(sweep, tmp_path / "a.png", seen_range=(0.5, 1.5), legend_values={"sac": 0.1}),
         plot_learning_curves(curves, tmp_path / "b.png", ["fsr_train"], spread="minmax"),
         plot_head_tail(summary, tmp_path / "c.png"),
     ):

@@ -94,6 +94,17 @@ def head_and_tail(env: gym.Env, property_name: str) -> tuple[float, tuple[float,
     return head, tuple(float(v) for v in dist.values if float(v) != head)
 
 
+def support_position(values: np.ndarray, low: float, high: float) -> np.ndarray:
+    """Where each value lies relative to a training support ``[low, high]``: -1 below, 0 inside, +1 above.
+
+    The ends count as inside, with a relative tolerance (a grid value written as 1.5 is seen when
+    the support ends at 1.5).
+    """
+    values = np.asarray(values, dtype=float)
+    tol = _SUPPORT_RTOL * max(abs(low), abs(high), 1.0)
+    return np.where(values < low - tol, -1, np.where(values > high + tol, 1, 0))
+
+
 def sweep_value_groups(env: gym.Env, property_name: str, values: np.ndarray, protocol: str) -> dict[str, np.ndarray]:
     """Split the values of a sweep into the two groups a protocol reports.
 
@@ -106,9 +117,7 @@ def sweep_value_groups(env: gym.Env, property_name: str, values: np.ndarray, pro
     """
     values = np.asarray(values, dtype=float)
     if check_protocol(protocol) == "ood":
-        low, high = training_support(env, property_name)
-        tol = _SUPPORT_RTOL * max(abs(low), abs(high), 1.0)
-        seen = (values >= low - tol) & (values <= high + tol)
+        seen = support_position(values, *training_support(env, property_name)) == 0
         return {"seen": seen, "unseen": ~seen}
     head, _ = head_and_tail(env, property_name)
     is_head = np.isclose(values, head)

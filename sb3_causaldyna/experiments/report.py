@@ -2,7 +2,14 @@
 
 Built from the files on disk only (``experiment.json`` and every ``<algo>/seed_<k>/``), so it can be
 rebuilt at any time with ``causaldyna-experiment report --out <folder>``. Only finished cells enter
-the table and the plots; unfinished or failed ones are listed.
+the tables and the plots; unfinished or failed ones are listed.
+
+Statistics: every "±" is the sample standard deviation over seeds (``ddof=1``) and every table gives
+n; CausalDyna and MBPO are compared on the protocol's headline measure (unseen FSR above the training
+range for ``ood``, tail FSR for ``unbalanced``) and on AUCRatio with an exact Mann-Whitney U test,
+Welch's t test and Welch's 95% interval on the difference of means. A relative change is printed only
+beside them, and not at all below :data:`~sb3_causaldyna.evaluation.metrics.MIN_SEEDS_FOR_COMPARISON`
+seeds per method, where the report says that the comparison is not meaningful.
 """
 
 from __future__ import annotations
@@ -10,16 +17,40 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pandas as pd
 
-from sb3_causaldyna.evaluation.metrics import mean_std
-from sb3_causaldyna.experiments.paper import paper_task, paper_value
+from sb3_causaldyna.evaluation.metrics import (
+    MIN_SEEDS_FOR_COMPARISON,
+    SeedComparison,
+    compare_seeds,
+    seed_statistics,
+    support_group_fsr,
+)
+from sb3_causaldyna.experiments import paper
 from sb3_causaldyna.experiments.records import read_json
 
-#: Per protocol: the sweep groups of the table, the learning-curve columns plotted, and the curve column whose AUCRatio is compared with the paper.
+#: Significance level of the report's sentences on what the comparison supports.
+ALPHA = 0.05
+
+#: Per protocol: the FSR measures of the tables, the headline measure, the learning-curve columns
+#: plotted, the curve columns whose AUCRatio is reported (the first one is compared in the sentences),
+#: and the curve column whose first and last point tell whether the policies learned at all.
 PROTOCOL_VIEWS: dict[str, dict[str, Any]] = {
-    "ood": {"groups": ("seen", "unseen"), "curves": ("fsr_train", "fsr_test"), "auc": ("fsr_train", "fsr_test")},
-    "unbalanced": {"groups": ("head", "tail"), "curves": ("fsr_all", "fsr_head", "fsr_tail"), "auc": ("fsr_all",)},
+    "ood": {
+        "measures": ("seen", "unseen_below", "unseen_above"),
+        "headline": "unseen_above",
+        "curves": ("fsr_train", "fsr_test"),
+        "auc": ("fsr_train", "fsr_test"),
+        "learning": "fsr_train",
+    },
+    "unbalanced": {
+        "measures": ("head", "tail", "head_tail_gap"),
+        "headline": "tail",
+        "curves": ("fsr_all", "fsr_head", "fsr_tail"),
+        "auc": ("fsr_all",),
+        "learning": "fsr_all",
+    },
 }
 CURVE_TITLES = {
     "fsr_train": "training distribution",
@@ -28,6 +59,8 @@ CURVE_TITLES = {
     "fsr_head": "head value",
     "fsr_tail": "tail values",
 }
+#: The paper's metric names for the measures that it reports.
+PAPER_METRICS = {"unseen_above": "unseen", "tail": "tail", "head_tail_gap": "head_tail_gap"}
 
 
 def load_cells(out_dir: str | Path) -> list[dict[str, Any]]:
@@ -49,17 +82,232 @@ def load_cells(out_dir: str | Path) -> list[dict[str, Any]]:
     return cells
 
 
-def _fmt(values: list[float]) -> str:
-    mean, std = mean_std(values)
-    return "n/a" if pd.isna(mean) else f"{mean:.3f} ± {std:.3f}"
+def _g(value: float, digits: int = 2) -> str:
+    """A number with ``digits`` significant decimals, compact (no trailing zeros), for axis ranges."""
+    return f"{value:.{digits}g}" if abs(value) < 1 else f"{value:g}"
 
 
-def _relative(ours: dict[str, list[float]]) -> str:
-    """CausalDyna vs MBPO, relative change of the seed means."""
-    a, b = mean_std(ours.get("causaldyna", []))[0], mean_std(ours.get("mbpo", []))[0]
-    if pd.isna(a) or pd.isna(b) or b == 0:
-        return "n/a"
-    return f"{100 * (a - b) / abs(b):+.0f}%"
+def measure_titles(protocol: str, support: tuple[float, float]) -> dict[str, str]:
+    """Column titles of the protocol's measures, with the value ranges they cover."""
+    low, high = support
+    return {
+        "seen": f"seen FSR ({_g(low)}-{_g(high)})",
+        "unseen_below": f"unseen FSR below ({'<'} {_g(low)})",
+        "unseen_above": f"unseen FSR above (> {_g(high)})",
+        "head": "head FSR",
+        "tail": "tail FSR",
+        "head_tail_gap": "head-tail gap",
+        **{f"auc:{c}": f"AUCRatio ({CURVE_TITLES.get(c, c)})" for c in CURVE_TITLES},
+    }
+
+
+def per_seed_table(done: list[dict[str, Any]], protocol: str, support: tuple[float, float]) -> pd.DataFrame:
+    """One row per finished cell: method, seed, env steps, the protocol's FSR measures, AUCRatios, first and last curve point.
+
+    Out of distribution, the group FSRs are recomputed from ``sweep.csv`` and the training support, so
+    that the unseen values below and above the training range are told apart (the paper's unseen range
+    is above it: heavier objects, higher friction); unbalanced, they come from ``result.json``.
+    """
+    view = PROTOCOL_VIEWS[protocol]
+    rows = []
+    for c in done:
+        result = c["result"]
+        row: dict[str, Any] = {"method": c["algo"], "seed": c["seed"], "env_steps": int(result["num_timesteps"])}
+        if protocol == "ood":
+            row.update(support_group_fsr(c["sweep"], support))
+        else:
+            row.update(result["sweep_summary"])
+            row["head_tail_gap"] = row["head"] - row["tail"]
+        row.update({f"auc:{col}": result["auc_ratio"][col] for col in view["auc"]})
+        curve = c["curve"].sort_values("timesteps")
+        row["curve_first_step"] = int(curve["timesteps"].iloc[0])
+        row["curve_first"] = float(curve[view["learning"]].iloc[0])
+        row["curve_last"] = float(curve[view["learning"]].iloc[-1])
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def _values(table: pd.DataFrame, method: str, key: str) -> list[float]:
+    return table.loc[table["method"] == method, key].tolist()
+
+
+def _p(p: float) -> str:
+    return "n/a" if np.isnan(p) else (f"{p:.3f}" if p >= 0.001 else "< 0.001")
+
+
+def _signed(x: float, digits: int = 3) -> str:
+    return "n/a" if np.isnan(x) else f"{x:+.{digits}f}"
+
+
+def _comparison_row(title: str, comp: SeedComparison) -> str:
+    """A table row: both methods, the difference with its interval, the relative change, both tests."""
+    interval = f"[{_signed(comp.ci_low)}, {_signed(comp.ci_high)}]"
+    relative = "n/a" if np.isnan(comp.relative) else f"{100 * comp.relative:+.0f}%"
+    welch = (
+        "n/a (no spread)"
+        if np.isnan(comp.welch_t)
+        else f"t = {comp.welch_t:.2f}, df = {comp.welch_df:.1f}, p = {_p(comp.welch_pvalue)}"
+    )
+    return (
+        f"| {title} | {comp.a.format()} | {comp.b.format()} | {_signed(comp.difference)} {interval} | {relative} | "
+        f"U = {comp.u_statistic:.1f}, p = {_p(comp.u_pvalue)} (smallest possible {_p(comp.u_min_pvalue)}) | {welch} |"
+    )
+
+
+def _verdict(title: str, comp: SeedComparison) -> str:
+    """A plain sentence on what the comparison of one measure supports."""
+    if not comp.meaningful:
+        return (
+            f"{title}: with {comp.a.n} CausalDyna and {comp.b.n} MBPO seeds the comparison is not meaningful "
+            f"(fewer than {MIN_SEEDS_FOR_COMPARISON} seeds per method); nothing is claimed."
+        )
+    facts = (
+        f"difference {_signed(comp.difference)}, 95% CI [{_signed(comp.ci_low)}, {_signed(comp.ci_high)}], "
+        f"exact Mann-Whitney p = {_p(comp.u_pvalue)}, n = {comp.a.n} vs {comp.b.n}"
+    )
+    if comp.u_pvalue < ALPHA:
+        side = "above" if comp.difference > 0 else "below"
+        return f"{title}: CausalDyna is {side} MBPO ({facts}): a difference at the {ALPHA:g} level."
+    floor = ""
+    if comp.u_min_pvalue >= ALPHA:
+        floor = f" With {comp.a.n} vs {comp.b.n} seeds the exact test cannot reach p < {ALPHA:g} at all (smallest possible p {_p(comp.u_min_pvalue)})."
+    return f"{title}: no difference between CausalDyna and MBPO is shown ({facts}).{floor}"
+
+
+def _budget_sentence(steps: list[int], paper_steps: int | None, paper_seeds: int, n_by_method: dict[str, int]) -> str:
+    ours = ", ".join(f"{s:,}" for s in steps)
+    seeds = ", ".join(f"{m} {n}" for m, n in n_by_method.items())
+    if paper_steps is None:
+        return f"Our budget: {ours} env steps per cell; seeds: {seeds}."
+    share = ", ".join(f"{100 * s / paper_steps:.1f}%" for s in steps)
+    return (
+        f"Our budget: {ours} env steps per cell ({share} of the paper's {paper_steps:,}); seeds: {seeds} "
+        f"(the paper: {paper_seeds} per method). **Not the same budget**: the paper's numbers are printed beside ours "
+        "for reference, they are not what our runs should reach at this budget."
+    )
+
+
+def _ratio_note(comp: SeedComparison | None) -> str:
+    """Our CausalDyna-vs-MBPO AUCRatio, with its test (or why there is none), for a plot."""
+    if comp is None:
+        return "ours: CausalDyna and MBPO are not both here"
+    if not comp.meaningful:
+        return f"ours: n = {comp.a.n} vs {comp.b.n} seeds, no comparison (fewer than {MIN_SEEDS_FOR_COMPARISON})"
+    ratio = comp.a.mean / comp.b.mean if comp.b.mean else float("nan")
+    return (
+        f"ours: CausalDyna / MBPO AUCRatio = {ratio:.2f}, difference {_signed(comp.difference, 2)} "
+        f"[{_signed(comp.ci_low, 2)}, {_signed(comp.ci_high, 2)}], exact Mann-Whitney p = {_p(comp.u_pvalue)} (n = {comp.a.n} vs {comp.b.n})"
+    )
+
+
+def paper_head_tail(env_id: str) -> dict[str, dict[str, float | tuple[float, float]]]:
+    """The paper's unbalanced tail FSR per method and the head FSR its text implies (tail + head-tail gap), for the bars."""
+    out: dict[str, dict[str, float | tuple[float, float]]] = {}
+    for method in ("causaldyna", "mbpo"):
+        tail = paper.paper_number("unbalanced", env_id, "tail", method)
+        gap = paper.paper_number("unbalanced", env_id, "head_tail_gap", method)
+        if tail is None:
+            continue
+        out[method] = {"tail": tail}
+        if gap is not None:
+            out[method]["head"] = (tail + gap[0], tail + gap[1]) if isinstance(gap, tuple) else tail + gap
+    return out
+
+
+def _figures(
+    out_dir: Path,
+    done: list[dict[str, Any]],
+    table: pd.DataFrame,
+    protocol: str,
+    env_id: str,
+    support: tuple[float, float],
+    steps: list[int],
+    comparisons: dict[str, SeedComparison],
+) -> list[str]:
+    """The paper's plot forms for this folder, with the paper's numbers drawn where its text gives them."""
+    from sb3_causaldyna.evaluation.plots import plot_fsr_sweep, plot_head_tail, plot_learning_curves, property_axis_label
+
+    view = PROTOCOL_VIEWS[protocol]
+    task = paper.paper_task(env_id)
+    paper_steps = paper.paper_budget(protocol, env_id)
+    paper_seeds = paper.PAPER_SEEDS[protocol]
+    budget = ", ".join(f"{s:,}" for s in steps)
+    paper_label = f"paper, {paper_steps:,} env steps" if task else "paper"
+    sweeps = pd.concat([c["sweep"].assign(method=c["algo"], seed=c["seed"]) for c in done], ignore_index=True)
+    curves = pd.concat([c["curve"].assign(method=c["algo"], seed=c["seed"]) for c in done], ignore_index=True)
+    prop = str(sweeps["property"].iloc[0]) if "property" in sweeps else "property value"
+    # the TriFinger tasks observe SI units; other envs (the puck) have their own scale
+    x_label = property_axis_label(prop) if task else f"{prop} ({env_id} units)"
+    headline = view["headline"]
+    legend_name = f"unseen > {_g(support[1])}" if protocol == "ood" else "tail"
+    legend = {m: seed_statistics(_values(table, m, headline)).mean for m in dict.fromkeys(table["method"])}
+    paper_metric = PAPER_METRICS[headline]
+    paper_lines = {
+        m: v for m in ("causaldyna", "mbpo") if isinstance(v := paper.paper_number(protocol, env_id, paper_metric, m), float)
+    }
+    if task is None:
+        note = f"{env_id} is not a paper task: no paper numbers to draw."
+    elif paper_lines:
+        note = (
+            f"Dashed: the paper's {paper_metric} FSR from its text (section 5.{2 if protocol == 'ood' else 3}), "
+            f"{paper_steps:,} env steps, {paper_seeds} seeds; ours: {budget} env steps."
+        )
+    else:
+        note = f"Paper ({paper_steps:,} env steps), no number in its text: " + paper.paper_notes(protocol, env_id)[0]
+    figures = [
+        plot_fsr_sweep(
+            sweeps,
+            out_dir / "fsr_sweep.png",
+            seen_range=support if protocol == "ood" else None,
+            legend_values=legend,
+            legend_name=legend_name,
+            property_name=x_label,
+            title=f"{env_id}: FSR per property value after {budget} env steps",
+            paper_values=paper_lines,
+            paper_span=(support[1], float(sweeps["value"].max())) if protocol == "ood" else None,
+            paper_label=f"{paper_label}, {paper_metric} FSR",
+            note=note,
+        )
+    ]
+    auc_column = view["auc"][0]
+    auc_note = _ratio_note(comparisons.get(f"auc:{auc_column}"))
+    if task is not None:
+        auc_note = (
+            f"paper ({paper_steps:,} steps): CausalDyna's AUCRatio about {100 * paper.PAPER_AUC_GAIN_UNBALANCED:.0f}% above "
+            f"MBPO's, about {paper.PAPER_FEWER_STEPS_UNBALANCED // 1000}k fewer env steps to converge\n"
+            if protocol == "unbalanced"
+            else f"paper ({paper_steps:,} steps): CausalDyna converges as fast as MBPO (no number)\n"
+        ) + auc_note
+    figures.append(
+        plot_learning_curves(
+            curves,
+            out_dir / "learning_curves.png",
+            view["curves"],
+            n_steps=steps[-1] if len(steps) == 1 else None,  # the budget, as in the table
+            titles=CURVE_TITLES,
+            suptitle=f"{env_id}: FSR during training",
+            notes={auc_column: auc_note},
+        )
+    )
+    if protocol == "unbalanced":
+        head_tail_note = note
+        if task is not None and paper_head_tail(env_id):
+            head_tail_note = (
+                f"Black: the paper's text (section 5.3, {paper_steps:,} env steps, {paper_seeds} seeds): diamonds at its tail FSR "
+                "and at the head FSR its head-tail gap implies; a range where the gap is a range. Ours: "
+                f"{budget} env steps."
+            )
+        figures.append(
+            plot_head_tail(
+                table[["method", "seed", "head", "tail"]],
+                out_dir / "head_tail.png",
+                title=f"{env_id}: head vs tail FSR after {budget} env steps",
+                paper_values=paper_head_tail(env_id),
+                paper_label=f"{paper_label} (head: tail + the text's gap)",
+                note=head_tail_note,
+            )
+        )
+    return figures
 
 
 def build_report(out_dir: str | Path) -> Path:
@@ -67,96 +315,177 @@ def build_report(out_dir: str | Path) -> Path:
 
     :param out_dir: a folder written by :func:`sb3_causaldyna.experiments.runner.run_experiment`.
     """
-    from sb3_causaldyna.evaluation.plots import plot_fsr_sweep, plot_head_tail, plot_learning_curves
-
     out_dir = Path(out_dir)
     experiment = read_json(out_dir / "experiment.json")
     if experiment is None:
         raise FileNotFoundError(f"{out_dir / 'experiment.json'} is missing: not an experiment folder")
     protocol, env_id = experiment["protocol"], experiment["env_id"]
     view = PROTOCOL_VIEWS[protocol]
+    support = tuple(float(v) for v in experiment["training_support"])
     order = {algo: i for i, algo in enumerate(experiment.get("algos", []))}
     cells = sorted(load_cells(out_dir), key=lambda c: (order.get(c["algo"], len(order)), c["algo"], c["seed"]))
     done = [c for c in cells if c["result"].get("status") == "finished"]
     methods = list(dict.fromkeys(c["algo"] for c in done))
+    task = paper.paper_task(env_id)
+    paper_steps = paper.paper_budget(protocol, env_id)
+    paper_seeds = paper.PAPER_SEEDS[protocol]
+    section = 2 if protocol == "ood" else 3
 
     lines = [f"# {protocol} experiment on {env_id}", ""]
-    task = paper_task(env_id)
     lines.append(
-        f"Paper task: {task} (paper section 5.{2 if protocol == 'ood' else 3})."
+        f"Paper task: {paper.PAPER_TASK_NAMES[task]} (paper section 5.{section}; its budget {paper_steps:,} env steps, {paper_seeds} seeds per method)."
         if task
-        else f"{env_id} has no counterpart in the paper (it is this package's fast test env): the paper columns read 'no paper counterpart'."
+        else f"{env_id}: {paper.NO_COUNTERPART} (it is this package's fast test env)."
     )
     lines += ["", f"Cells finished: {len(done)} of {len(cells)}.", ""]
 
     figures = []
     if done:
-        sweeps = pd.concat([c["sweep"].assign(method=c["algo"], seed=c["seed"]) for c in done], ignore_index=True)
-        curves = pd.concat([c["curve"].assign(method=c["algo"], seed=c["seed"]) for c in done], ignore_index=True)
-        per_method = {
-            g: {m: [c["result"]["sweep_summary"][g] for c in done if c["algo"] == m] for m in methods} for g in view["groups"]
+        table = per_seed_table(done, protocol, support)
+        titles = measure_titles(protocol, support)
+        measures = [m for m in view["measures"] if table[m].notna().any()]  # e.g. no values below the training range
+        auc_keys = [f"auc:{c}" for c in view["auc"]]
+        headline = view["headline"]
+        steps = sorted(table["env_steps"].unique().tolist())
+        n_by_method = {m: int((table["method"] == m).sum()) for m in methods}
+        stats = {(m, k): seed_statistics(_values(table, m, k)) for m in methods for k in (*measures, *auc_keys)}
+        compared = "causaldyna" in methods and "mbpo" in methods
+        comparisons = {
+            k: compare_seeds(_values(table, "causaldyna", k), _values(table, "mbpo", k))
+            for k in (headline, *auc_keys)
+            if compared
         }
-        aucs = {col: {m: [c["result"]["auc_ratio"][col] for c in done if c["algo"] == m] for m in methods} for col in view["auc"]}
-        steps = sorted({int(c["result"]["num_timesteps"]) for c in done})
 
-        boundaries = []
-        if protocol == "ood":
-            low, high = experiment["training_support"]
-            boundaries = [b for b in (low, high) if sweeps["value"].min() < b < sweeps["value"].max()]
-        legend_group = "unseen" if protocol == "ood" else "tail"
-        legend = {m: mean_std(per_method[legend_group][m])[0] for m in methods}
-        figures.append(
-            plot_fsr_sweep(
-                sweeps, out_dir / "fsr_sweep.png", boundaries, legend, legend_group, title=f"{env_id}: FSR per property value"
-            )
-        )
-        figures.append(
-            plot_learning_curves(
-                curves,
-                out_dir / "learning_curves.png",
-                view["curves"],
-                n_steps=steps[-1] if len(steps) == 1 else None,  # the budget, as in the table
-                titles=CURVE_TITLES,
-                suptitle=f"{env_id}: FSR during training",
-            )
-        )
-        if protocol == "unbalanced":
-            summary = pd.DataFrame([{"method": c["algo"], "seed": c["seed"], **c["result"]["sweep_summary"]} for c in done])
-            figures.append(plot_head_tail(summary, out_dir / "head_tail.png", title=f"{env_id}: head vs tail FSR"))
-
-        header = [
-            "method",
-            "seeds",
-            *(f"{g} FSR" for g in view["groups"]),
-            *(f"AUCRatio ({CURVE_TITLES[c]})" for c in view["auc"]),
+        # --- what the folder shows, in plain sentences ---
+        lines += ["## What this shows", ""]
+        if compared:
+            for key, comp in comparisons.items():
+                lines.append(f"- {_verdict(titles[key], comp)}")
+        else:
+            lines.append("- CausalDyna and MBPO are not both in this folder: no comparison between them.")
+        no_learning = [
+            m
+            for m in methods
+            if seed_statistics(_values(table, m, "curve_last")).mean <= seed_statistics(_values(table, m, "curve_first")).mean
         ]
-        paper_metric = "unseen" if protocol == "ood" else "tail"
-        header += [f"paper {paper_metric} FSR", "paper AUCRatio"]
-        lines += ["## Results (mean ± std over seeds)", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-        for m in methods:
-            row = [m, str(len(per_method[view["groups"][0]][m]))]
-            row += [_fmt(per_method[g][m]) for g in view["groups"]]
-            row += [_fmt(aucs[col][m]) for col in view["auc"]]
-            row += [paper_value(protocol, env_id, paper_metric, m), paper_value(protocol, env_id, "auc_ratio", m)]
-            lines.append("| " + " | ".join(row) + " |")
-        lines.append("")
-        if "causaldyna" in methods and "mbpo" in methods:
+        if no_learning:
             lines.append(
-                f"CausalDyna vs MBPO (ours): {paper_metric} FSR {_relative(per_method[paper_metric])}, "
-                f"AUCRatio ({CURVE_TITLES[view['auc'][0]]}) {_relative(aucs[view['auc'][0]])}. "
-                "Paper: unseen FSR +24% (PickingMass), +27% (PushingMass), about equal (PushingFriction); "
-                "unbalanced tail FSR +30% (PickingMass), AUCRatio about +17% (all tasks)."
+                f"- {', '.join(no_learning)}: the final learning-curve FSR ({CURVE_TITLES[view['learning']]}) is not above the "
+                "untrained policy's at the first evaluation: no learning is visible at this budget, so differences between "
+                "these methods are not differences in what they learned."
             )
-            lines.append("")
-        lines += [
-            f"FSR of an episode: mean fractional success over its last 20 steps. {' / '.join(view['groups'])} FSR: final sweep, "
-            "mean over the values of each group of the per-value mean. "
-            f"AUCRatio: paper Eq. 2 over env steps 1..N with N = the cell's budget ({', '.join(map(str, steps))}), "
-            "piecewise-constant curve (each evaluation holds until the next).",
-            "",
-        ]
+        lines.append(f"- {_budget_sentence(steps, paper_steps, paper_seeds, n_by_method)}")
+        if task is None:
+            lines.append(
+                "- The paper has no such env: this folder can show whether the mechanism helps here, not whether the "
+                "paper's TriFinger numbers hold."
+            )
+        lines.append("")
         if len(steps) > 1:
             lines += ["**Warning: the finished cells have different budgets; their AUCRatios are not comparable.**", ""]
+
+        # --- per-method summary ---
+        header = ["method", "n", *(titles[k] for k in (*measures, *auc_keys)), f"curve FSR first -> last ({view['learning']})"]
+        lines += [
+            "## Results: mean ± sample SD over seeds (ddof=1)",
+            "",
+            "| " + " | ".join(header) + " |",
+            "|" + "---|" * len(header),
+        ]
+        for m in methods:
+            first, last = (seed_statistics(_values(table, m, k)).mean for k in ("curve_first", "curve_last"))
+            row = [
+                m,
+                str(n_by_method[m]),
+                *(stats[(m, k)].format() for k in (*measures, *auc_keys)),
+                f"{first:.3f} -> {last:.3f}",
+            ]
+            lines.append("| " + " | ".join(row) + " |")
+        lines += [
+            "",
+            "FSR of an episode: mean fractional success over its last 20 steps. Group FSR: final sweep, mean over the "
+            "group's values of the per-value mean (each value counts the same). "
+            + (
+                "Out of distribution the headline is the unseen FSR above the training range: the paper's test range "
+                "(heavier objects, higher friction); values below the training range are reported apart. "
+                if protocol == "ood"
+                else "Head-tail gap: head FSR minus tail FSR, per seed. "
+            )
+            + f"AUCRatio: paper Eq. 2 over env steps 1..N with N = the cell's budget ({', '.join(f'{s:,}' for s in steps)}), "
+            "piecewise-constant curve (each evaluation holds until the next). The last column is the learning curve's "
+            f"first evaluation (step {int(table['curve_first_step'].min()):,}, the untrained policy) and last one.",
+            "",
+        ]
+
+        # --- the tests ---
+        lines += ["## CausalDyna vs MBPO", ""]
+        if not compared:
+            lines += ["Not both methods in this folder.", ""]
+        elif not all(c.meaningful for c in comparisons.values()):
+            lines += [
+                f"CausalDyna n = {n_by_method['causaldyna']}, MBPO n = {n_by_method['mbpo']}: fewer than "
+                f"{MIN_SEEDS_FOR_COMPARISON} seeds per method, **the comparison is not meaningful**. No test, interval or "
+                "percentage is given; the per-seed values are below.",
+                "",
+            ]
+        else:
+            lines += [
+                "| measure | CausalDyna | MBPO | difference of means [95% CI, Welch] | relative to MBPO's mean | "
+                "Mann-Whitney U (CausalDyna), exact two-sided p | Welch's t, two-sided p |",
+                "|---|---|---|---|---|---|---|",
+                *(_comparison_row(titles[k], comp) for k, comp in comparisons.items()),
+                "",
+                f"The headline measure is {titles[headline]}, the paper's; the AUCRatio rows are "
+                "further measures on the same cells, not separate evidence. The exact test's p accounts for ties "
+                "(the permutation distribution of U with midranks); 'smallest possible' is the p of a complete "
+                "separation of the two methods' seeds at these seed counts. The relative change is the difference "
+                "over MBPO's mean; read it with the interval and the test beside it.",
+                "",
+            ]
+
+        # --- the paper beside ours ---
+        lines += ["## The paper's numbers beside ours", ""]
+        if task is None:
+            lines += [
+                f"{env_id} is not a paper task. For reference, what the paper reports for this protocol on its TriFinger "
+                f"tasks (section 5.{section}):",
+                "",
+                *(f"- {paper.PAPER_TASK_NAMES[t]}: {' '.join(paper.PAPER_NOTES[protocol][t])}" for t in paper.PAPER_TASKS),
+                "",
+            ]
+        else:
+            lines += [
+                f"| measure | method | ours at {', '.join(f'{s:,}' for s in steps)} env steps (mean ± SD, n) | "
+                f"paper at our budget | paper at {paper_steps:,} env steps ({paper_seeds} seeds) |",
+                "|---|---|---|---|---|",
+            ]
+            for key in (k for k in (*measures, *auc_keys) if k in PAPER_METRICS or k == auc_keys[0]):
+                metric = PAPER_METRICS.get(key, "auc_ratio")
+                for m in methods:
+                    ours = f"{stats[(m, key)].format()} (n={stats[(m, key)].n})"
+                    lines.append(
+                        f"| {titles[key]} | {m} | {ours} | not in the text (figures only) | {paper.paper_value(protocol, env_id, metric, m)} |"
+                    )
+            lines += ["", *(f"- Paper: {note}" for note in paper.paper_notes(protocol, env_id)), ""]
+
+        # --- per seed ---
+        keys = (*measures, *auc_keys)
+        lines += [
+            "## Per-seed values",
+            "",
+            "| method | seed | env steps | "
+            + " | ".join(titles[k] for k in keys)
+            + f" | curve first -> last ({view['learning']}) |",
+            "|" + "---|" * (len(keys) + 4),
+        ]
+        for _, r in table.iterrows():
+            values = " | ".join("n/a" if pd.isna(r[k]) else f"{r[k]:.3f}" for k in keys)
+            lines.append(
+                f"| {r['method']} | {r['seed']} | {r['env_steps']:,} | {values} | {r['curve_first']:.3f} -> {r['curve_last']:.3f} |"
+            )
+        lines.append("")
+
+        figures += _figures(out_dir, done, table, protocol, env_id, support, steps, comparisons)
     else:
         lines += ["No finished cell yet.", ""]
 
