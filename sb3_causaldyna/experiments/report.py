@@ -371,8 +371,7 @@ def build_report(out_dir: str | Path) -> Path:
         if no_learning:
             lines.append(
                 f"- {', '.join(no_learning)}: the final learning-curve FSR ({CURVE_TITLES[view['learning']]}) is not above the "
-                "untrained policy's at the first evaluation: no learning is visible at this budget, so differences between "
-                "these methods are not differences in what they learned."
+                "untrained policy's at the first evaluation: no learning is visible at this budget."
             )
         lines.append(f"- {_budget_sentence(steps, paper_steps, paper_seeds, n_by_method)}")
         if task is None:
