@@ -14,9 +14,8 @@ import pytest
 from matplotlib.collections import LineCollection
 from scipy import stats
 
-from sb3_causaldyna.evaluation import metrics
+from sb3_causaldyna.evaluation import compare_seeds, mean_std, metrics, seed_statistics, support_group_fsr
 from sb3_causaldyna.evaluation import plots as plots_module
-from sb3_causaldyna.evaluation import compare_seeds, mean_std, seed_statistics, support_group_fsr
 from sb3_causaldyna.experiments import build_report, paper
 
 MASSES = (0.01, 0.02, 0.03, 0.04, 0.05, 0.07, 0.1)  # one value below the training range 0.015-0.045
