@@ -89,6 +89,16 @@ class PropertyEnv(gym.Env):
         self, preset: str | None = None, counterfactual_space: Mapping[str, DistributionLike] | None = None, **properties: Any
     ):
         super().__init__()
+        if counterfactual_space is not None and not isinstance(counterfactual_space, Mapping):
+            raise ValueError(
+                f"counterfactual_space={counterfactual_space!r}: the env takes a mapping property name -> distribution "
+                "(e.g. {'mass': {'low': 0.045, 'high': 0.1}}) or None"
+                + (
+                    "; 'env' is CausalDyna's value meaning 'what the env declares', not a gym.make argument"
+                    if counterfactual_space == "env"
+                    else ""
+                )
+            )
         preset = self.default_preset if preset == "default" else preset
         if preset is not None and preset not in self.presets:
             raise ValueError(f"preset={preset!r} is unknown; allowed are {sorted(self.presets)} or None")
@@ -120,6 +130,10 @@ class PropertyEnv(gym.Env):
 
     def sample_properties(self, options: Mapping[str, Any] | None = None) -> dict[str, float]:
         """Draw this episode's properties, applying per-episode overrides from ``options``."""
+        if options is not None and not isinstance(options, Mapping):
+            raise ValueError(
+                f"reset(options={options!r}): options must be a dict property name -> value (e.g. {{'mass': 0.05}}) or None"
+            )
         options = dict(options or {})
         self._check_property_names(options, "reset(options=...)")
         values = {}
@@ -139,6 +153,24 @@ class PropertyEnv(gym.Env):
     def _reset_simulation(self, properties: dict[str, float]) -> tuple[np.ndarray, dict]:
         """Start an episode with the given property values; return ``(obs, info)``."""
         raise NotImplementedError
+
+    def _check_action(self, action: Any) -> np.ndarray:
+        """``action`` as a float array of the action space's shape.
+
+        :raises ValueError: for an action of another shape (``None`` included) or with a non-finite
+            entry: it would otherwise propagate NaN into every later observation and reward.
+        """
+        shape = self.action_space.shape
+        array = np.asarray(action, dtype=np.float64) if action is not None else None
+        if array is None or array.shape != shape:
+            got = "None" if array is None else f"shape {array.shape}"
+            raise ValueError(
+                f"action={action!r}: {got}, expected shape {shape} ({type(self).__name__}.action_space={self.action_space})"
+            )
+        if not np.isfinite(array).all():
+            bad = np.flatnonzero(~np.isfinite(array)).tolist()
+            raise ValueError(f"action={action!r}: entries {bad} are not finite; every entry must be a finite number")
+        return array
 
     def compute_transition_reward(self, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
         """The reward of a batch of transitions, from the observations alone.

@@ -174,6 +174,8 @@ def as_distribution(spec: DistributionLike, name: str = "property", parameter: s
     elif isinstance(spec, bool):
         raise ValueError(f"{parameter}={spec!r}: expected a number or a distribution, not a bool")
     elif isinstance(spec, (int, float, np.floating, np.integer)):
+        if not math.isfinite(float(spec)):
+            raise ValueError(f"{parameter}={spec!r}: must be a finite number")
         dist = Fixed(float(spec))
     elif isinstance(spec, Mapping):
         keys = set(spec)

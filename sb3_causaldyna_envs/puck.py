@@ -76,8 +76,8 @@ class PuckMassEnv(PropertyEnv):
 
     def __init__(self, preset: str | None = "ood", episode_steps: int = 40, render_mode: str | None = None, **properties: Any):
         super().__init__(preset=preset, **properties)
-        if int(episode_steps) < 1:
-            raise ValueError(f"episode_steps={episode_steps!r} must be >= 1")
+        if isinstance(episode_steps, bool) or not isinstance(episode_steps, (int, np.integer)) or episode_steps < 1:
+            raise ValueError(f"episode_steps={episode_steps!r}: must be an integer >= 1")
         if render_mode not in (None, *self.metadata["render_modes"]):
             raise ValueError(f"render_mode={render_mode!r}; allowed are None or 'rgb_array'")
         self.episode_steps = int(episode_steps)
@@ -110,7 +110,8 @@ class PuckMassEnv(PropertyEnv):
         return box_overlap_fraction(pos, self.half_size, goal, self.half_size)
 
     def step(self, action: np.ndarray):
-        force = self.max_force * np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
+        action = self._check_action(action)
+        force = self.max_force * np.clip(action, -1.0, 1.0)
         obs = self._obs()
         self._vel = self._vel + self.dt * (force / self.properties["mass"] - self.drag * self._vel)
         new_pos = self._pos + self.dt * self._vel

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import re
 import warnings
 
 import gymnasium as gym
@@ -448,6 +449,42 @@ def test_bad_reset_options_raise():
         env.reset(options={"gravity": 9.81})
     with pytest.raises(ValueError, match=r"probs"):
         PushingMassEnv(mass={"values": [0.01], "probs": [2.0]})
+
+
+@pytest.mark.parametrize("env_id", ["PushingMass-v0", "PuckMass-v0"])
+def test_bad_actions_raise_instead_of_poisoning_the_episode(env_id):
+    env = gym.make(env_id).unwrapped
+    obs, _ = env.reset(seed=0)
+    shape = env.action_space.shape
+    bad = np.zeros(shape, np.float32)
+    bad[1] = np.nan
+    with pytest.raises(ValueError, match=r"action=.*entries \[1\] are not finite"):
+        env.step(bad)
+    bad[1] = np.inf
+    with pytest.raises(ValueError, match=r"entries \[1\] are not finite"):
+        env.step(bad)
+    with pytest.raises(ValueError, match=rf"action=None: None, expected shape {re.escape(str(shape))}"):
+        env.step(None)
+    with pytest.raises(ValueError, match=rf"action=.*: shape \(1,\), expected shape {re.escape(str(shape))}"):
+        env.step(np.ones(1))  # no silent broadcast
+    # the episode is intact: a good action still gives finite values
+    obs, reward, *_ = env.step(np.zeros(shape, np.float32))
+    assert np.isfinite(obs).all() and np.isfinite(reward)
+
+
+def test_bad_values_name_their_parameter():
+    with pytest.raises(ValueError, match=r"^mass=nan: must be a finite number"):
+        gym.make("PushingMass-v0", mass=float("nan"))
+    with pytest.raises(ValueError, match=r"counterfactual_space='env': .* mapping .*'env' is CausalDyna's value"):
+        gym.make("PushingMass-v0", counterfactual_space="env")
+    env = gym.make("PickingMass-v0")
+    with pytest.raises(ValueError, match=r"reset\(options=\[1\]\): options must be a dict"):
+        env.reset(options=[1])
+    with pytest.raises(ValueError, match=r"options\['mass'\]=inf: must be a finite number"):
+        env.reset(options={"mass": float("inf")})
+    for steps in (float("nan"), 2.5, 0, True):
+        with pytest.raises(ValueError, match=rf"episode_steps={steps!r}: must be an integer >= 1"):
+            gym.make("PuckMass-v0", episode_steps=steps)
 
 
 def test_render_and_close():

@@ -290,7 +290,7 @@ class TriFingerTaskEnv(PropertyEnv):
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
         if self._client is None:
             raise RuntimeError("step() called on a closed env")
-        action = np.asarray(action, dtype=np.float32).reshape(9)
+        action = self._check_action(action).astype(np.float32)
         obs = self._last_obs
         self.robot.step(denormalise_action(action), self.skip_frame)
         self._t += 1
