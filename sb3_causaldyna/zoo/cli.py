@@ -18,8 +18,15 @@ import rl_zoo3.enjoy
 import rl_zoo3.train
 
 import sb3_causaldyna_envs  # noqa: F401  (registers the task ids with Gymnasium)
-from sb3_causaldyna.zoo.exp_manager import SETUP_ERRORS, CausalDynaExperimentManager, ConfigurationError, one_line_message
+from sb3_causaldyna.zoo.exp_manager import (
+    SETUP_ERRORS,
+    CausalDynaExperimentManager,
+    ConfigurationError,
+    one_line_message,
+    replaced,
+)
 from sb3_causaldyna.zoo.registry import register_algorithms
+from sb3_causaldyna.zoo.tuning import DEFAULT_HEARTBEAT_INTERVAL
 
 #: Set to 1 to get Python's traceback instead of the one-line error message.
 TRACEBACK_ENV_VAR = "CAUSALDYNA_TRACEBACK"
@@ -30,11 +37,16 @@ TRAIN_HELP = f"""\
 causaldyna-train: rl-zoo3's train (all its options below) with the algorithms causaldyna and mbpo.
   - default --conf-file: the package's hyperparams/<algo>.yml (causaldyna.yml, mbpo.yml, sac.yml)
   - --optimize: objective = mean fractional success on the env's test distribution (counterfactual_space);
-    default --storage <log-folder>/<algo>/optuna/<study>.log and --study-name <algo>_<env>,
-    so rerunning the same command resumes the study
-Extra option of causaldyna-train:
+    default --storage <log-folder>/<algo>/optuna/<study>.log and
+    --study-name <algo>_<env>_<n_timesteps>-steps_<digest of the other settings trials share>,
+    so rerunning the same command resumes the study; a study with other settings is refused
+  - --progress alone shows the progress bar and the final lines; add --verbose 1 for SB3's logger tables
+Extra options of causaldyna-train:
   --final-eval-episodes N   episodes per group of the final fractional-success evaluation
                             (default {DEFAULT_FINAL_EVAL_EPISODES}; 0 skips it)
+  --heartbeat-interval S    --optimize: seconds between heartbeats of a running trial; a trial without
+                            one for 2*S seconds (its worker died) is failed and run again once
+                            (default {DEFAULT_HEARTBEAT_INTERVAL})
 Errors are reported in one line; set {TRACEBACK_ENV_VAR}=1 for the traceback.
 """
 
@@ -56,16 +68,6 @@ def _argv(prog: str, args: Sequence[str]) -> Iterator[None]:
         yield
     finally:
         sys.argv = saved
-
-
-@contextlib.contextmanager
-def _replaced(module: Any, name: str, value: Any) -> Iterator[None]:
-    saved = getattr(module, name)
-    setattr(module, name, value)
-    try:
-        yield
-    finally:
-        setattr(module, name, saved)
 
 
 def _pop_option(args: list[str], option: str, default: str) -> tuple[list[str], str]:
@@ -95,13 +97,37 @@ def _with_default_folder(args: list[str]) -> list[str]:
 class _TrainCall:
     """One ``train`` call: builds the manager rl-zoo3 asks for and remembers it."""
 
-    def __init__(self, final_eval_episodes: int):
-        self.final_eval_episodes = final_eval_episodes
+    def __init__(self, **manager_kwargs: Any):
+        self.manager_kwargs = manager_kwargs
         self.manager: CausalDynaExperimentManager | None = None
 
     def make_manager(self, *args: Any, **kwargs: Any) -> CausalDynaExperimentManager:
-        self.manager = CausalDynaExperimentManager(*args, final_eval_episodes=self.final_eval_episodes, **kwargs)
+        self.manager = CausalDynaExperimentManager(*args, **self.manager_kwargs, **kwargs)
         return self.manager
+
+
+def _int_option(args: list[str], option: str, default: int, minimum: int) -> tuple[list[str], int]:
+    """Remove ``option VALUE`` from ``args`` and return it as an integer >= ``minimum``."""
+    args, text = _pop_option(args, option, str(default))
+    try:
+        value = int(text)
+    except ValueError:
+        value = minimum - 1
+    if value < minimum:
+        raise ConfigurationError(f"{option} {text!r}: expected an integer >= {minimum}")
+    return args, value
+
+
+def _quiet_by_default(args: list[str]) -> list[str]:
+    """``--progress`` without a verbosity: the bar and the final lines, not SB3's logger table at every log interval.
+
+    ``-verbose N`` (rl-zoo3's single-dash style) is accepted as ``--verbose N``.
+    """
+    args = ["--verbose" if a == "-verbose" else a for a in args]
+    explicit = any(a == "--verbose" or a.startswith("--verbose=") for a in args)
+    if "--progress" in args and not explicit:
+        return [*args, "--verbose", "0"]
+    return args
 
 
 def train_main(argv: Sequence[str] | None = None) -> None:
@@ -113,20 +139,17 @@ def train_main(argv: Sequence[str] | None = None) -> None:
     prog = "causaldyna-train"
     args = list(sys.argv[1:] if argv is None else argv)
     try:
-        args, episodes = _pop_option(args, "--final-eval-episodes", str(DEFAULT_FINAL_EVAL_EPISODES))
-        final_eval_episodes = int(episodes)
-        if final_eval_episodes < 0:
-            raise ValueError
+        args, final_eval_episodes = _int_option(args, "--final-eval-episodes", DEFAULT_FINAL_EVAL_EPISODES, 0)
+        args, heartbeat_interval = _int_option(args, "--heartbeat-interval", DEFAULT_HEARTBEAT_INTERVAL, 1)
     except ConfigurationError as exc:
         _fail(prog, str(exc))
-    except ValueError:
-        _fail(prog, f"--final-eval-episodes {episodes!r}: expected an integer >= 0")
     if "-h" in args or "--help" in args:
         print(TRAIN_HELP)
+    args = _quiet_by_default(args)
     register_algorithms()
-    call = _TrainCall(final_eval_episodes)
+    call = _TrainCall(final_eval_episodes=final_eval_episodes, heartbeat_interval=heartbeat_interval)
     # train() builds its ExperimentManager from a module-level name: point it at ours for this call.
-    with _argv(prog, args), _replaced(rl_zoo3.train, "ExperimentManager", call.make_manager):
+    with _argv(prog, args), replaced(rl_zoo3.train, "ExperimentManager", call.make_manager):
         try:
             rl_zoo3.train.train()
         except ConfigurationError as exc:

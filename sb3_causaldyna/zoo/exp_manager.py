@@ -8,7 +8,13 @@
   itself, settings the model-based algorithms cannot honour), and errors raised while setting up
   (bad values, a missing entry, ...) become a :class:`ConfigurationError` with a one-line message;
 - ``--optimize`` persists by default in an Optuna journal file in the log folder, with a study name
-  derived from algo and env, so the same command resumes an interrupted study;
+  derived from algo, env, budget and a digest of the other settings trials must share, so the same
+  command resumes an interrupted study and another budget opens a study of its own; a named study
+  run with other settings is refused; running trials send heartbeats, so that a killed worker's
+  trial is failed and retried, and a resumed study's sampler is seeded anew
+  (:mod:`sb3_causaldyna.zoo.tuning`);
+- each run claims its run folder ``<env>_<id>`` atomically, so runs started together in one log
+  folder never share one, and a run that fails before its first step leaves none behind;
 - the evaluation env of ``--optimize`` draws the properties from the test distribution and scores
   episodes by their fractional success (:class:`~sb3_causaldyna.zoo.wrappers.CounterfactualFSRWrapper`);
 - after training, the final model is evaluated with :mod:`sb3_causaldyna.evaluation` and the mean
@@ -17,28 +23,33 @@
 
 from __future__ import annotations
 
+import contextlib
 import difflib
 import json
 import os
 import shutil
+import socket
 import threading
-import time
-from collections.abc import Mapping
-from pathlib import Path
+from collections.abc import Iterator, Mapping
 from typing import Any
 
 import gymnasium as gym
 import optuna
+import rl_zoo3.exp_manager
 import yaml
 from rl_zoo3.exp_manager import ExperimentManager
-from rl_zoo3.utils import ALGOS
+from rl_zoo3.hyperparams_opt import HYPERPARAMS_SAMPLER
+from rl_zoo3.utils import ALGOS, get_latest_run_id
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_causaldyna.evaluation import evaluate_plan, infer_protocol, learning_curve_plan, make_eval_env
 from sb3_causaldyna.experiments.config import HYPERPARAMS_DIR, NOT_APPLICABLE, RUNNER_KWARGS, constructor_parameters
+from sb3_causaldyna.zoo import tuning
+from sb3_causaldyna.zoo.callbacks import FractionalSuccessEvalCallback
 from sb3_causaldyna.zoo.registry import ZOO_ALGOS
 from sb3_causaldyna.zoo.wrappers import CounterfactualFSRWrapper
+from sb3_causaldyna_envs import PropertyEnv
 
 #: Keys of an rl-zoo3 entry that rl-zoo3 consumes itself (everything else goes to the constructor).
 ZOO_ENTRY_KEYS = frozenset(
@@ -83,6 +94,9 @@ FINAL_EVAL_SEED = 0
 
 FINAL_EVAL_FILE = "final_fractional_success.json"
 
+#: ``info`` keys of an episode's last step that the training env's ``Monitor`` writes to ``monitor.csv``.
+MONITOR_INFO_KEYWORDS = ("is_success", "episode_fractional_success")
+
 #: How the groups of :func:`~sb3_causaldyna.evaluation.learning_curve_plan` are printed.
 GROUP_NAMES = {
     "train": "training distribution",
@@ -103,36 +117,38 @@ def default_conf_file(algo: str) -> str | None:
     return str(path) if path.is_file() else None
 
 
-def default_study_name(algo: str, env_name: str) -> str:
-    """Study name used when ``--study-name`` is not given: one study per algo and env."""
-    return f"{algo}_{env_name}"
-
-
 def default_storage(log_folder: str, algo: str, study_name: str) -> str:
     """Journal file used when ``--storage`` is not given (rl-zoo3 opens a ``.log`` path as a JournalStorage)."""
     return os.path.join(log_folder, algo, "optuna", f"{study_name}.log")
 
 
-def open_storage(storage: str, attempts: int = 5) -> optuna.storages.BaseStorage:
-    """The Optuna storage for a ``--storage`` value, as rl-zoo3 opens it (``*.log``: journal file, else an RDB URL).
+@contextlib.contextmanager
+def replaced(owner: Any, name: str, value: Any) -> Iterator[None]:
+    """Set ``owner.name`` to ``value`` for the duration of the block (rl-zoo3 looks names up at call time)."""
+    saved = getattr(owner, name)
+    setattr(owner, name, value)
+    try:
+        yield
+    finally:
+        setattr(owner, name, saved)
 
-    Workers started together on a new database all try to create its tables, and all but one fail
-    ("table ... already exists"): opening is retried, by which time the tables exist.
 
-    :param storage: the ``--storage`` value.
-    :param attempts: tries for an RDB URL.
+class _OptunaInStorage:
+    """Stands in for the ``optuna`` module inside ``rl_zoo3.exp_manager`` while it optimises.
+
+    rl-zoo3 opens ``--storage`` itself, from the string, with neither heartbeat nor retries; here
+    ``create_study`` opens the study in the storage the manager opened instead, and every other
+    name is the real module's.
     """
-    if storage.endswith(".log"):
-        Path(storage).parent.mkdir(parents=True, exist_ok=True)
-        return optuna.storages.JournalStorage(optuna.storages.journal.JournalFileBackend(storage))
-    from sqlalchemy.exc import IntegrityError, OperationalError
 
-    for attempt in range(attempts - 1):
-        try:
-            return optuna.storages.RDBStorage(storage)
-        except (OperationalError, IntegrityError):
-            time.sleep(0.2 * (attempt + 1))
-    return optuna.storages.RDBStorage(storage)
+    def __init__(self, storage: optuna.storages.BaseStorage):
+        self._storage = storage
+
+    def create_study(self, *args: Any, **kwargs: Any) -> optuna.Study:
+        return optuna.create_study(*args, **{**kwargs, "storage": self._storage})
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(optuna, name)
 
 
 def check_hyperparameters(algo: str, hyperparams: Mapping[str, Any], where: str) -> None:
@@ -178,11 +194,19 @@ class CausalDynaExperimentManager(ExperimentManager):
 
     :param final_eval_episodes: episodes per value (finite distributions) or draws (continuous ones)
         of the final FSR evaluation, per group; 0 skips it.
+    :param heartbeat_interval: ``--optimize``: seconds between heartbeats of a running trial; a trial
+        without one for twice as long (its worker was killed) is failed and retried.
 
     After training, :attr:`final_fractional_success` holds the final evaluation (group -> mean FSR).
     """
 
-    def __init__(self, *args: Any, final_eval_episodes: int = 10, **kwargs: Any):
+    def __init__(
+        self,
+        *args: Any,
+        final_eval_episodes: int = 10,
+        heartbeat_interval: int = tuning.DEFAULT_HEARTBEAT_INTERVAL,
+        **kwargs: Any,
+    ):
         super().__init__(*args, **kwargs)
         if kwargs.get("config") is None:
             conf = default_conf_file(self.algo)
@@ -190,16 +214,18 @@ class CausalDynaExperimentManager(ExperimentManager):
                 self.config = conf
                 # args.yml then says which file was used, so the run can be reproduced
                 self.args.conf_file = conf
-        if self.optimize_hyperparameters:
-            self.study_name = self.study_name or default_study_name(self.algo, self.env_name)
-            self.storage = self.storage or default_storage(self.log_folder, self.algo, self.study_name)
         self.final_eval_episodes = int(final_eval_episodes)
+        self.heartbeat_interval = int(heartbeat_interval)
         self.final_fractional_success: dict[str, float] | None = None
+        self._uuid_str = kwargs.get("uuid_str", "")
+        self._created_run_folder = False
+        self._saved_hyperparams: dict[str, Any] = {}
         # --n-jobs runs trials in threads: create_envs swaps env_wrapper for the optimisation eval env
         # (under the lock), and each thread collects the test episodes of its own trial.
         self._env_lock = threading.RLock()
         self._trial_local = threading.local()
         self._test_distribution: dict[str, Any] | None = None
+        self._sampler_seed: int | None = None
 
     # ------------------------------------------------------------------------------ setting up
     @property
@@ -212,25 +238,58 @@ class CausalDynaExperimentManager(ExperimentManager):
         check_hyperparameters(self.algo, hyperparams, self._entry_description)
         if self.n_timesteps <= 0 and "n_timesteps" not in hyperparams:
             raise ConfigurationError(f"{self._entry_description}: no n_timesteps; add it to the entry or pass -n")
+        self._saved_hyperparams = dict(saved_hyperparams)
         return hyperparams, saved_hyperparams
 
+    def create_log_folder(self) -> None:
+        """Claim the run folder ``<env>_<id>`` by creating it, taking the next id while it exists.
+
+        rl-zoo3 picks ``<latest id + 1>`` when the manager is built, by listing the log folder, so
+        two runs starting at once in one log folder would pick the same one and write into each
+        other's files. ``os.mkdir`` fails for all but one of them; the others list again.
+        """
+        os.makedirs(self.log_path, exist_ok=True)
+        while True:
+            try:
+                os.mkdir(self.save_path)
+                break
+            except FileExistsError:
+                run_id = get_latest_run_id(self.log_path, self.env_name) + 1
+                self.save_path = os.path.join(self.log_path, f"{self.env_name}_{run_id}{self._uuid_str}")
+        self._created_run_folder = True
+        self.params_path = f"{self.save_path}/{self.env_name}"
+        os.makedirs(self.params_path, exist_ok=True)
+
+    def _remove_run_folder(self) -> None:
+        """A run that never started leaves no run folder behind (it would shift the run ids and show up in rl_zoo3.plots)."""
+        if self._created_run_folder:
+            shutil.rmtree(self.save_path, ignore_errors=True)
+            self._created_run_folder = False
+
     def setup_experiment(self) -> tuple[BaseAlgorithm, dict[str, Any]] | None:
-        new_run_folder = not os.path.exists(self.save_path)
         try:
             results = super().setup_experiment()
             if results is None:
                 self._check_construction()
                 self._test_distribution = self._read_test_distribution()
         except BaseException as exc:
-            # a run that never started leaves no empty run folder behind (it would shift the run ids
-            # and show up in rl_zoo3.plots)
-            if new_run_folder:
-                shutil.rmtree(self.save_path, ignore_errors=True)
+            self._remove_run_folder()
             if isinstance(exc, SETUP_ERRORS) and not isinstance(exc, ConfigurationError):
                 where = f"(hyperparameters: {self._entry_description})"
                 raise ConfigurationError(f"{self.algo} on {self.env_name.gym_id}: {one_line_message(exc)} {where}") from exc
             raise
         return results
+
+    def learn(self, model: BaseAlgorithm) -> None:
+        try:
+            super().learn(model)
+        except SETUP_ERRORS as exc:
+            # before the first step, learn() is still setting up (logger formats such as tensorboard,
+            # callbacks): that is a configuration problem, reported in one line, and the run is not a run
+            if model.num_timesteps > 0:
+                raise
+            self._remove_run_folder()
+            raise ConfigurationError(f"{self.algo} on {self.env_name.gym_id}: {one_line_message(exc)}") from exc
 
     def _check_construction(self) -> None:
         """Build the algorithm once with the file's values: a bad value fails now, not as a pruned trial each time.
@@ -246,13 +305,35 @@ class CausalDynaExperimentManager(ExperimentManager):
             env.close()
 
     def _preprocess_hyperparams(self, hyperparams: dict[str, Any]) -> tuple[dict[str, Any], Any, list, Any]:
+        user_monitor_kwargs = "monitor_kwargs" in hyperparams
         result = super()._preprocess_hyperparams(hyperparams)
         if self._eval_env_kwargs_args is None:
             # rl-zoo3 means "eval env kwargs = env kwargs unless --eval-env-kwargs is given", but leaves the
             # eval env without the entry's env_kwargs when none are given on the command line: the
             # evaluation (and the tuning objective) must see the same env as training.
             self.eval_env_kwargs = self.env_kwargs
+        if not user_monitor_kwargs and self._is_property_env():
+            # monitor.csv gets the episode's success flag and FSR: rl_zoo3.plots.plot_train -y success reads
+            # the former, pandas / SB3's load_results both
+            self.monitor_kwargs = {"info_keywords": MONITOR_INFO_KEYWORDS}
         return result
+
+    def _is_property_env(self) -> bool:
+        """Whether the env follows the package's property-env contract (and reports fractional success)."""
+        env = gym.make(self.env_name.gym_id, **self.env_kwargs)
+        try:
+            return isinstance(env.unwrapped, PropertyEnv)
+        finally:
+            env.close()
+
+    def create_callbacks(self) -> None:
+        # rl-zoo3 builds its eval callback from the module-level name, always with verbose=1: ours keeps the
+        # best model by fractional success, records it in evaluations.npz, and is as verbose as the run
+        def eval_callback(*args: Any, **kwargs: Any) -> FractionalSuccessEvalCallback:
+            return FractionalSuccessEvalCallback(*args, **{"verbose": min(self.verbose, 1), **kwargs})
+
+        with replaced(rl_zoo3.exp_manager, "EvalCallback", eval_callback):
+            super().create_callbacks()
 
     def _make_single_eval_env(self) -> gym.Env:
         env = make_eval_env(self.env_name.gym_id, self.eval_env_kwargs)
@@ -285,6 +366,8 @@ class CausalDynaExperimentManager(ExperimentManager):
 
     # ------------------------------------------------------------------------------ tuning
     def objective(self, trial: optuna.Trial) -> float:
+        # which worker ran the trial (a retried trial names the worker that reran it)
+        trial.set_user_attr(tuning.WORKER_ATTR, f"{socket.gethostname()}:{os.getpid()}")
         records: list[dict[str, float]] = []
         self._trial_local.records = records
         try:
@@ -295,22 +378,73 @@ class CausalDynaExperimentManager(ExperimentManager):
                 # the evidence of what the objective measured: property values and FSR of every test episode
                 trial.set_user_attr("test_episodes", records)
 
-    def hyperparameters_optimization(self) -> None:
+    def _create_sampler(self, sampler_method: str) -> optuna.samplers.BaseSampler:
+        if self._sampler_seed is None:
+            return super()._create_sampler(sampler_method)
+        seed, self.seed = self.seed, self._sampler_seed
         try:
-            study = optuna.create_study(
-                storage=open_storage(self.storage), study_name=self.study_name, load_if_exists=True, direction="maximize"
-            )
+            return super()._create_sampler(sampler_method)
+        finally:
+            self.seed = seed
+
+    def _tuned_names(self) -> set[str]:
+        """The constructor kwargs the sampler sets (drawn once from a throw-away in-memory study)."""
+        verbosity = optuna.logging.get_verbosity()
+        optuna.logging.set_verbosity(optuna.logging.WARNING)
+        try:
+            trial = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=0)).ask()
+        finally:
+            optuna.logging.set_verbosity(verbosity)
+        additional_args = {
+            "using_her_replay_buffer": False,
+            "her_kwargs": self._hyperparams.get("replay_buffer_kwargs", {}),
+        }
+        sampled = HYPERPARAMS_SAMPLER[self.algo](trial, self.n_actions, self.n_envs, additional_args)
+        return set(sampled) | set(trial.params)
+
+    def comparable_settings(self) -> dict[str, Any]:
+        """What the trials of one study share (:func:`~sb3_causaldyna.zoo.tuning.comparable_settings`)."""
+        return tuning.comparable_settings(
+            self.n_timesteps,
+            self.n_evaluations,
+            self.n_eval_episodes,
+            self._saved_hyperparams,
+            self._tuned_names(),
+            self.env_kwargs,
+            self.eval_env_kwargs,
+        )
+
+    def hyperparameters_optimization(self) -> None:
+        settings = self.comparable_settings()
+        self.study_name = self.study_name or tuning.default_study_name(self.algo, str(self.env_name), settings)
+        self.storage = self.storage or default_storage(self.log_folder, self.algo, self.study_name)
+        try:
+            storage = tuning.open_storage(self.storage, heartbeat_interval=self.heartbeat_interval)
+            study = optuna.create_study(storage=storage, study_name=self.study_name, load_if_exists=True, direction="maximize")
         except Exception as exc:  # optuna / SQLAlchemy raise many types for a bad URL or file
             raise ConfigurationError(f"--storage {self.storage!r}: {one_line_message(exc)}") from exc
+        try:
+            tuning.check_comparable(study, settings)
+        except ValueError as exc:
+            raise ConfigurationError(str(exc)) from exc
         if self._test_distribution:
             objective = f"mean fractional success on the test distribution (counterfactual_space) {self._test_distribution}"
         else:
             objective = "mean episode return (the env declares no counterfactual_space)"
         if "objective" not in study.user_attrs:
             study.set_user_attr("objective", objective)
-        print(f"Optuna study {self.study_name!r} in {self.storage} (the same command resumes it); objective: {objective}")
-        super().hyperparameters_optimization()
-        best = optuna.load_study(storage=open_storage(self.storage), study_name=self.study_name).best_trial
+        # a killed worker's trial is failed (and queued again) now, not when this worker's first trial ends,
+        # so that it does not count as running towards --max-total-trials
+        tuning.fail_stale_trials(study)
+        n_existing = len(study.get_trials(deepcopy=False))
+        self._sampler_seed = tuning.resumed_sampler_seed(self.seed, n_existing)
+        resumed = f", resumed with {n_existing} trials (sampler seed {self._sampler_seed})" if n_existing else ""
+        print(
+            f"Optuna study {self.study_name!r} in {self.storage}{resumed} (the same command resumes it); objective: {objective}"
+        )
+        with replaced(rl_zoo3.exp_manager, "optuna", _OptunaInStorage(storage)):
+            super().hyperparameters_optimization()
+        best = optuna.load_study(storage=storage, study_name=self.study_name).best_trial
         print(f"Best trial {best.number}: objective {best.value:.3f} ({objective}); params {best.params}")
 
     # ------------------------------------------------------------------------------ final evaluation

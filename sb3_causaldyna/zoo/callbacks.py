@@ -1,0 +1,113 @@
+"""SB3's ``EvalCallback`` measuring the paper's metric: what ``causaldyna-train --eval-freq`` uses."""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+import numpy as np
+from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
+
+#: The ``info`` key of an episode's last step holding its fractional success (the paper's episode FSR).
+EPISODE_FSR_KEY = "episode_fractional_success"
+
+
+class FractionalSuccessEvalCallback(EvalCallback):
+    """:class:`~stable_baselines3.common.callbacks.EvalCallback` that also records the episodes' fractional success
+    and keeps the best model by it.
+
+    The property envs put ``info["episode_fractional_success"]`` (mean fractional success over the
+    episode's last 20 steps) and ``info["is_success"]`` on the last step of every episode. At every
+    evaluation this callback
+
+    - adds ``fractional_success`` (one row of per-episode FSRs per evaluation, like ``results``) to
+      ``evaluations.npz``, beside SB3's ``results``, ``ep_lengths`` and ``successes`` (``is_success``),
+      so that ``python -m rl_zoo3.plots.all_plots -k fractional_success`` (or ``-k successes``) plots it;
+    - logs ``eval/fractional_success`` (and SB3 logs ``eval/success_rate``);
+    - saves ``best_model.zip`` when the mean FSR beats the best so far (the reward when the env
+      reports no FSR), and only then calls ``callback_on_new_best``.
+
+    It takes :class:`~stable_baselines3.common.callbacks.EvalCallback`'s arguments. :attr:`best_score` is
+    the best mean FSR so far (the best mean reward for envs without FSR).
+    """
+
+    def __init__(
+        self,
+        eval_env: Any,
+        callback_on_new_best: BaseCallback | None = None,
+        best_model_save_path: str | None = None,
+        **kwargs: Any,
+    ):
+        # SB3's _on_step keeps the best model by reward: it gets neither the path nor the
+        # callback, and this class does both by FSR after each evaluation
+        super().__init__(eval_env, **kwargs)
+        self.fsr_best_model_save_path = best_model_save_path
+        self.fsr_callback_on_new_best = callback_on_new_best
+        if callback_on_new_best is not None:
+            callback_on_new_best.parent = self
+        self._fsr_buffer: list[float] = []
+        self.evaluations_fractional_success: list[list[float]] = []
+        self.best_score = -np.inf
+        self.last_mean_fractional_success: float | None = None
+
+    def _init_callback(self) -> None:
+        super()._init_callback()
+        if self.fsr_best_model_save_path is not None:
+            os.makedirs(self.fsr_best_model_save_path, exist_ok=True)
+        if self.fsr_callback_on_new_best is not None:
+            self.fsr_callback_on_new_best.init_callback(self.model)
+
+    def _log_success_callback(self, locals_: dict[str, Any], globals_: dict[str, Any]) -> None:
+        super()._log_success_callback(locals_, globals_)
+        if not locals_["done"]:
+            return
+        fsr = locals_["info"].get(EPISODE_FSR_KEY)
+        if fsr is None:
+            return
+        self._fsr_buffer.append(float(fsr))
+        if len(self._fsr_buffer) == self.n_eval_episodes:
+            # the last episode of this evaluation (evaluate_policy calls back for counted episodes
+            # only): record now, so that the logger dump at the end of SB3's evaluation carries it
+            self.logger.record("eval/fractional_success", float(np.mean(self._fsr_buffer)))
+
+    def _on_step(self) -> bool:
+        evaluating = self.eval_freq > 0 and self.n_calls % self.eval_freq == 0
+        if evaluating:
+            self._fsr_buffer = []
+        continue_training = super()._on_step()
+        if not evaluating:
+            return continue_training
+
+        if self._fsr_buffer:
+            score = float(np.mean(self._fsr_buffer))
+            self.last_mean_fractional_success = score
+            self.evaluations_fractional_success.append(list(self._fsr_buffer))
+            if self.log_path is not None:
+                self._save_evaluations()
+            if self.verbose >= 1:
+                print(f"Mean fractional success: {score:.2f}")
+        else:
+            score = self.last_mean_reward
+        if score > self.best_score:
+            if self.verbose >= 1:
+                print("New best mean fractional success!" if self._fsr_buffer else "New best mean reward!")
+            if self.fsr_best_model_save_path is not None:
+                self.model.save(os.path.join(self.fsr_best_model_save_path, "best_model"))
+            self.best_score = score
+            if self.fsr_callback_on_new_best is not None:
+                continue_training = self.fsr_callback_on_new_best.on_step() and continue_training
+        return continue_training
+
+    def _save_evaluations(self) -> None:
+        """``evaluations.npz`` as SB3 writes it, plus ``fractional_success``."""
+        assert self.log_path is not None
+        extra: dict[str, Any] = {"fractional_success": self.evaluations_fractional_success}
+        if self.evaluations_successes:
+            extra["successes"] = self.evaluations_successes
+        np.savez(
+            self.log_path,
+            timesteps=self.evaluations_timesteps,
+            results=self.evaluations_results,
+            ep_lengths=self.evaluations_length,
+            **extra,
+        )
