@@ -59,13 +59,23 @@ ALGOS = tuple(CLASSES)
 BIN = Path(sys.executable).parent
 
 
-def cli(command: str, *args: str, cwd: Path, timeout: float = 120) -> subprocess.CompletedProcess:
-    """Run a console script of the package (``python -m sb3_causaldyna.zoo <command>`` if it is not installed)."""
+def command_prefix(command: str) -> list[str]:
+    """A console script of the package (``python -m sb3_causaldyna.zoo <command>`` if it is not installed)."""
     script = BIN / f"causaldyna-{command}"
-    prefix = [str(script)] if script.exists() else [sys.executable, "-m", "sb3_causaldyna.zoo", command]
-    env = {**os.environ, "MPLBACKEND": "Agg", "PYTHONUNBUFFERED": "1"}
+    return [str(script)] if script.exists() else [sys.executable, "-m", "sb3_causaldyna.zoo", command]
+
+
+def cli_env(**extra: str) -> dict[str, str]:
+    env = {**os.environ, "MPLBACKEND": "Agg", "PYTHONUNBUFFERED": "1", **extra}
     env.pop("CAUSALDYNA_TRACEBACK", None)
-    return subprocess.run([*prefix, *args], cwd=cwd, capture_output=True, text=True, timeout=timeout, env=env)
+    return env
+
+
+def cli(command: str, *args: str, cwd: Path, timeout: float = 120, **env: str) -> subprocess.CompletedProcess:
+    """Run a console script of the package, with ``env`` added to the environment."""
+    return subprocess.run(
+        [*command_prefix(command), *args], cwd=cwd, capture_output=True, text=True, timeout=timeout, env=cli_env(**env)
+    )
 
 
 def train_args(algo: str, *extra: str, n: int = 400) -> list[str]:
@@ -381,11 +391,13 @@ def test_optimize_default_storage_objective_on_test_distribution_and_resume(tmp_
 def test_two_workers_share_one_study(tmp_path: Path) -> None:
     url = f"sqlite:///{tmp_path / 'study.db'}"
     base = optimize_args(2, "--pruner", "none", "--storage", url, "--study-name", "shared", n=200)
-    script = BIN / "causaldyna-train"
-    prefix = [str(script)] if script.exists() else [sys.executable, "-m", "sb3_causaldyna.zoo", "train"]
     workers = [
         subprocess.Popen(
-            [*prefix, *base, "--seed", str(seed)], cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+            [*command_prefix("train"), *base, "--seed", str(seed)],
+            cwd=tmp_path,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
         )
         for seed in (11, 12)
     ]

@@ -27,6 +27,7 @@ from sb3_causaldyna.zoo.exp_manager import (
 )
 from sb3_causaldyna.zoo.registry import register_algorithms
 from sb3_causaldyna.zoo.tuning import DEFAULT_HEARTBEAT_INTERVAL
+from sb3_causaldyna.zoo.wrappers import EpisodeFSRRecorder
 
 #: Set to 1 to get Python's traceback instead of the one-line error message.
 TRACEBACK_ENV_VAR = "CAUSALDYNA_TRACEBACK"
@@ -172,11 +173,25 @@ def _run_tool(prog: str, args: Sequence[str], run: Callable[[], Any]) -> None:
 
 
 def enjoy_main(argv: Sequence[str] | None = None) -> None:
-    """``causaldyna-enjoy``: rl-zoo3's ``enjoy`` (``-f`` defaults to ``logs``).
+    """``causaldyna-enjoy``: rl-zoo3's ``enjoy`` (``-f`` defaults to ``logs``), ending with the episodes' mean
+    fractional success (the paper's metric) after rl-zoo3's mean reward.
 
     :param argv: the arguments (default: ``sys.argv[1:]``).
     """
-    _run_tool("causaldyna-enjoy", sys.argv[1:] if argv is None else argv, rl_zoo3.enjoy.enjoy)
+    recorders: list[EpisodeFSRRecorder] = []
+    create_test_env = rl_zoo3.enjoy.create_test_env
+
+    def recorded_test_env(*args: Any, **kwargs: Any) -> EpisodeFSRRecorder:
+        recorders.append(EpisodeFSRRecorder(create_test_env(*args, **kwargs)))
+        return recorders[-1]
+
+    # enjoy() builds its env from a module-level name
+    with replaced(rl_zoo3.enjoy, "create_test_env", recorded_test_env):
+        _run_tool("causaldyna-enjoy", sys.argv[1:] if argv is None else argv, rl_zoo3.enjoy.enjoy)
+    for recorder in recorders:
+        summary = recorder.summary()
+        if summary is not None:
+            print(summary)
 
 
 def record_video_main(argv: Sequence[str] | None = None) -> None:

@@ -14,7 +14,10 @@
   trial is failed and retried, and a resumed study's sampler is seeded anew
   (:mod:`sb3_causaldyna.zoo.tuning`);
 - each run claims its run folder ``<env>_<id>`` atomically, so runs started together in one log
-  folder never share one, and a run that fails before its first step leaves none behind;
+  folder never share one, and a run that fails while setting up (a bad value, ``-tb`` without
+  tensorboard) leaves none behind;
+- the eval callback records the episodes' fractional success in ``evaluations.npz`` and keeps
+  ``best_model.zip`` by it, and ``monitor.csv`` gets ``is_success`` and ``episode_fractional_success``;
 - the evaluation env of ``--optimize`` draws the properties from the test distribution and scores
   episodes by their fractional success (:class:`~sb3_causaldyna.zoo.wrappers.CounterfactualFSRWrapper`);
 - after training, the final model is evaluated with :mod:`sb3_causaldyna.evaluation` and the mean
@@ -40,6 +43,7 @@ import yaml
 from rl_zoo3.exp_manager import ExperimentManager
 from rl_zoo3.hyperparams_opt import HYPERPARAMS_SAMPLER
 from rl_zoo3.utils import ALGOS, get_latest_run_id
+from stable_baselines3.common import logger as sb3_logger
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.vec_env import VecEnv
 
@@ -247,7 +251,11 @@ class CausalDynaExperimentManager(ExperimentManager):
         rl-zoo3 picks ``<latest id + 1>`` when the manager is built, by listing the log folder, so
         two runs starting at once in one log folder would pick the same one and write into each
         other's files. ``os.mkdir`` fails for all but one of them; the others list again.
+        ``--optimize`` writes nothing there (trials log nothing, the report goes to ``<log folder>/<algo>``),
+        so it gets none: an empty one would be taken for the latest run by enjoy and the plots.
         """
+        if self.optimize_hyperparameters:
+            return
         os.makedirs(self.log_path, exist_ok=True)
         while True:
             try:
@@ -267,6 +275,11 @@ class CausalDynaExperimentManager(ExperimentManager):
             self._created_run_folder = False
 
     def setup_experiment(self) -> tuple[BaseAlgorithm, dict[str, Any]] | None:
+        if self.tensorboard_log is not None and not self.optimize_hyperparameters and sb3_logger.SummaryWriter is None:
+            # SB3 would find out when learn() starts, after the run folder was made, with a traceback
+            raise ConfigurationError(
+                f"-tb {os.path.dirname(self.tensorboard_log)!r}: tensorboard cannot be imported; pip install tensorboard"
+            )
         try:
             results = super().setup_experiment()
             if results is None:
@@ -279,17 +292,6 @@ class CausalDynaExperimentManager(ExperimentManager):
                 raise ConfigurationError(f"{self.algo} on {self.env_name.gym_id}: {one_line_message(exc)} {where}") from exc
             raise
         return results
-
-    def learn(self, model: BaseAlgorithm) -> None:
-        try:
-            super().learn(model)
-        except SETUP_ERRORS as exc:
-            # before the first step, learn() is still setting up (logger formats such as tensorboard,
-            # callbacks): that is a configuration problem, reported in one line, and the run is not a run
-            if model.num_timesteps > 0:
-                raise
-            self._remove_run_folder()
-            raise ConfigurationError(f"{self.algo} on {self.env_name.gym_id}: {one_line_message(exc)}") from exc
 
     def _check_construction(self) -> None:
         """Build the algorithm once with the file's values: a bad value fails now, not as a pruned trial each time.
@@ -349,6 +351,8 @@ class CausalDynaExperimentManager(ExperimentManager):
 
     # ------------------------------------------------------------------------------ envs
     def create_envs(self, n_envs: int, eval_env: bool = False, no_log: bool = False) -> VecEnv:
+        # --optimize has no run folder to write a monitor.csv into (see create_log_folder)
+        no_log = no_log or self.optimize_hyperparameters
         with self._env_lock:
             if not (eval_env and self.optimize_hyperparameters and self._test_distribution):
                 return super().create_envs(n_envs, eval_env, no_log)

@@ -1,10 +1,14 @@
-"""The evaluation env of ``--optimize``: the test distribution, scored by fractional success."""
+"""Env wrappers of the zoo: the evaluation env of ``--optimize`` (the test distribution, scored by FSR), and the
+recorder of episode FSRs that ``causaldyna-enjoy`` reports."""
 
 from __future__ import annotations
 
 from typing import Any
 
 import gymnasium as gym
+import numpy as np
+from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
+from stable_baselines3.common.vec_env.base_vec_env import VecEnvStepReturn
 
 from sb3_causaldyna.evaluation.fractional_success import LAST_N_STEPS, episode_fractional_success
 
@@ -68,3 +72,36 @@ class CounterfactualFSRWrapper(gym.Wrapper):
             # evaluate_policy trusts Monitor's episode return over the step rewards
             info["episode"] = {**info["episode"], "r": fsr}
         return obs, fsr, terminated, truncated, info
+
+
+class EpisodeFSRRecorder(VecEnvWrapper):
+    """Collect the fractional success of every episode a VecEnv finishes (``info["episode_fractional_success"]``).
+
+    ``causaldyna-enjoy`` wraps rl-zoo3's test env with it and reports the mean of
+    :attr:`episode_fsr`, the paper's metric, beside rl-zoo3's mean reward.
+
+    :param venv: the VecEnv (its envs follow the property-env contract; episodes without the key are skipped).
+    """
+
+    KEY = "episode_fractional_success"
+
+    def __init__(self, venv: VecEnv):
+        super().__init__(venv)
+        self.episode_fsr: list[float] = []
+
+    def reset(self) -> Any:
+        return self.venv.reset()
+
+    def step_wait(self) -> VecEnvStepReturn:
+        obs, rewards, dones, infos = self.venv.step_wait()
+        for done, info in zip(dones, infos, strict=True):
+            if done and self.KEY in info:
+                self.episode_fsr.append(float(info[self.KEY]))
+        return obs, rewards, dones, infos
+
+    def summary(self) -> str | None:
+        """``Mean fractional success: m +/- s (n episodes)``, or ``None`` when no episode reported one."""
+        if not self.episode_fsr:
+            return None
+        values = np.asarray(self.episode_fsr)
+        return f"Mean fractional success: {values.mean():.2f} +/- {values.std():.2f} ({len(values)} episodes)"
