@@ -18,6 +18,7 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import optuna
+import pandas as pd
 import pytest
 import torch as th
 import yaml
@@ -103,12 +104,24 @@ def check_ok(result: subprocess.CompletedProcess) -> None:
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[Path, subprocess.CompletedProcess]]:
     """One tiny training run per algorithm, in one log folder (causaldyna through the console script,
-    mbpo through ``python -m sb3_causaldyna.zoo train``, sac through the console script)."""
+    mbpo through ``python -m sb3_causaldyna.zoo train``, sac through the console script and with
+    ``-verbose 1``, which brings back SB3's logger tables)."""
     root = tmp_path_factory.mktemp("zoo")
     runs = {}
     for algo in ALGOS:
+        verbose = ["-verbose", "1"] if algo == "sac" else []
         args = train_args(
-            algo, "--seed", "0", "--eval-freq", "200", "--eval-episodes", "2", "--final-eval-episodes", "3", "--progress"
+            algo,
+            "--seed",
+            "0",
+            "--eval-freq",
+            "200",
+            "--eval-episodes",
+            "2",
+            "--final-eval-episodes",
+            "3",
+            "--progress",
+            *verbose,
         )
         if algo == "mbpo":
             env = {**os.environ, "PYTHONUNBUFFERED": "1"}
@@ -155,6 +168,17 @@ def test_train_writes_zoo_layout_and_model_loads(trained, algo: str) -> None:
     assert env.action_space.contains(action)
 
     assert "400/400" in result.stdout  # --progress: rl-zoo3's progress bar
+    # quiet by default with --progress: no SB3 logger table (they show with -verbose 1)
+    tables = [line for line in result.stdout.splitlines() if line.startswith("| ")]
+    assert bool(tables) == (algo == "sac"), tables[:5]
+
+    # rl-zoo3's tools see the paper's metric: monitor.csv and evaluations.npz carry fractional success
+    monitor = pd.read_csv(run / "0.monitor.csv", skiprows=1)
+    assert {"is_success", "episode_fractional_success"} <= set(monitor.columns) and len(monitor) == 10
+    assert monitor["episode_fractional_success"].between(0, 1).all()
+    assert evaluations["fractional_success"].shape == evaluations["results"].shape == (2, 2)
+    assert evaluations["successes"].shape == (2, 2)
+    assert ((evaluations["fractional_success"] >= 0) & (evaluations["fractional_success"] <= 1)).all()
     # the run ends with the final FSR evaluation and the model path
     lines = result.stdout.strip().splitlines()
     assert lines[-1] == f"Saved model: logs/{algo}/{ENV_ID}_1/{ENV_ID}.zip"
@@ -172,6 +196,10 @@ def test_enjoy_record_video_and_plots(trained) -> None:
     enjoy = cli("enjoy", "--algo", "causaldyna", "--env", ENV_ID, "--no-render", "-n", "90", "--num-threads", "1", cwd=root)
     check_ok(enjoy)
     assert "Mean reward" in enjoy.stdout and f"logs/causaldyna/{ENV_ID}_1/{ENV_ID}.zip" in enjoy.stdout
+    # and the paper's metric, over the episodes enjoy ran (90 steps: two 40-step episodes)
+    assert "Success rate: " in enjoy.stdout  # rl-zoo3's own line, from info["is_success"]
+    fsr_line = enjoy.stdout.strip().splitlines()[-1]
+    assert re.fullmatch(r"Mean fractional success: \d\.\d\d \+/- \d\.\d\d \(2 episodes\)", fsr_line), fsr_line
 
     video = cli("record-video", "--algo", "causaldyna", "--env", ENV_ID, "-n", "20", cwd=root)
     check_ok(video)
@@ -204,6 +232,149 @@ def test_enjoy_record_video_and_plots(trained) -> None:
     with open(f"{out}.pkl", "rb") as f:
         results = pickle.load(f)
     assert {f"{algo.upper()}-logs" for algo in ALGOS} <= set(results[ENV_ID])
+
+    # rl-zoo3's plots of fractional success: all_plots on the evaluations' key, plot_train on monitor.csv's is_success
+    fsr_out = root / "all_plots_fsr"
+    plots = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "rl_zoo3.plots.all_plots",
+            "-a",
+            "causaldyna",
+            "-e",
+            ENV_ID,
+            "-f",
+            "logs",
+            "-k",
+            "fractional_success",
+        ]
+        + ["--no-display", "-o", str(fsr_out)],
+        cwd=root,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=cli_env(),
+    )
+    check_ok(plots)
+    with open(f"{fsr_out}.pkl", "rb") as f:
+        fsr_results = pickle.load(f)
+    evaluations = np.load(root / "logs" / "causaldyna" / f"{ENV_ID}_1" / "evaluations.npz")
+    curve = fsr_results[ENV_ID]["CAUSALDYNA-logs"]
+    assert np.allclose(np.ravel(curve["mean"]), evaluations["fractional_success"].mean(axis=1))
+    train_plot = subprocess.run(
+        [sys.executable, "-m", "rl_zoo3.plots.plot_train", "-a", "causaldyna", "-e", ENV_ID, "-f", "logs", "-y", "success"]
+        + ["-w", "2"],
+        cwd=root,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=cli_env(),
+    )
+    check_ok(train_plot)
+    assert "No data available" not in train_plot.stdout
+
+
+def test_run_folder_is_claimed_atomically(tmp_path: Path) -> None:
+    """rl-zoo3 picks ``<env>_<latest + 1>`` when a manager is built: two built before either creates it pick the same id."""
+    register_algorithms()
+    managers = [
+        CausalDynaExperimentManager(argparse.Namespace(conf_file=None), "causaldyna", ENV_ID, str(tmp_path), verbose=0)
+        for _ in range(2)
+    ]
+    assert managers[0].save_path == managers[1].save_path  # the race
+    for manager in managers:
+        manager.create_log_folder()
+    assert [Path(m.save_path).name for m in managers] == [f"{ENV_ID}_1", f"{ENV_ID}_2"]
+    assert all(Path(m.params_path) == Path(m.save_path) / ENV_ID and Path(m.params_path).is_dir() for m in managers)
+
+
+def test_concurrent_runs_get_own_folders_with_tensorboard_and_quiet_progress(tmp_path: Path) -> None:
+    """Two runs started at once in one log folder, one with -tb (tensorboard is a dependency), one with --verbose 1."""
+    common = ["--seed", "0", "--progress", "--eval-freq", "-1", "--final-eval-episodes", "1"]
+    runs = [
+        subprocess.Popen(
+            [*command_prefix("train"), *train_args("causaldyna", *common, *extra)],
+            cwd=tmp_path,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            env=cli_env(),
+        )
+        for extra in (["-tb", "tb"], ["--verbose", "1"])
+    ]
+    outputs = [run.communicate(timeout=240) for run in runs]
+    for run, (out, err) in zip(runs, outputs, strict=True):
+        assert run.returncode == 0, f"{out[-2000:]}\n{err[-2000:]}"
+    saved = [out.strip().splitlines()[-1] for out, _ in outputs]
+    assert sorted(saved) == [f"Saved model: logs/causaldyna/{ENV_ID}_{i}/{ENV_ID}.zip" for i in (1, 2)]
+    for line in saved:
+        run_folder = tmp_path / Path(line.removeprefix("Saved model: ")).parent
+        assert (run_folder / f"{ENV_ID}.zip").is_file() and (run_folder / "0.monitor.csv").is_file()
+        assert len(pd.read_csv(run_folder / "0.monitor.csv", skiprows=1)) == 10  # one run's episodes, not two
+
+    quiet, verbose = (out.splitlines() for out, _ in outputs)
+    assert not [line for line in quiet if line.startswith("| ")]  # the bar and the final lines
+    assert "400/400" in "\n".join(quiet) and quiet[-3].startswith("Final mean fractional success (1 episodes, training")
+    assert any(line.startswith("|    actor_loss") for line in verbose)  # SB3's tables, asked for
+
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    (events,) = (tmp_path / "tb" / ENV_ID).glob("*/events.out.tfevents.*")
+    accumulator = EventAccumulator(str(events))
+    accumulator.Reload()
+    assert {"train/actor_loss", "model/holdout_mse", "rollout/ep_rew_mean"} <= set(accumulator.Tags()["scalars"])
+
+
+def test_tensorboard_missing_is_one_line_error_and_no_run_folder(tmp_path: Path) -> None:
+    """What a -tb run does where tensorboard cannot be imported (hidden here by a package that fails to import)."""
+    hidden = tmp_path / "hide" / "tensorboard"
+    hidden.mkdir(parents=True)
+    (hidden / "__init__.py").write_text("raise ImportError('tensorboard hidden by the test')\n")
+    result = cli("train", *train_args("causaldyna", "-tb", "tb", "--progress"), cwd=tmp_path, PYTHONPATH=str(hidden.parent))
+    assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr[-2000:]
+    assert result.stderr.strip().splitlines()[-1] == (
+        "causaldyna-train: error: -tb 'tb': tensorboard cannot be imported; pip install tensorboard"
+    )
+    assert not list((tmp_path / "logs" / "causaldyna").glob(f"{ENV_ID}_*")) and not (tmp_path / "tb").exists()
+
+
+class NegatedReward(gym.Wrapper):
+    """Reward and fractional success disagree: the better a policy pushes, the lower its reward."""
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        return obs, -reward, terminated, truncated, info
+
+
+def test_eval_callback_keeps_the_best_model_by_fractional_success(tmp_path: Path) -> None:
+    from stable_baselines3.common.logger import configure
+
+    from sb3_causaldyna.zoo.callbacks import FractionalSuccessEvalCallback
+
+    # the wrapper inside the Monitor: the episode returns SB3 evaluates are the negated ones
+    eval_env = make_vec_env(lambda: NegatedReward(gym.make(ENV_ID)), n_envs=1, seed=3)
+    model = SAC("MlpPolicy", gym.make(ENV_ID), policy_kwargs={"net_arch": [8]}, device="cpu")
+    model.set_logger(configure(None, []))
+    callback = FractionalSuccessEvalCallback(
+        eval_env, n_eval_episodes=4, eval_freq=1, log_path=str(tmp_path), best_model_save_path=str(tmp_path), verbose=0
+    )
+    callback.init_callback(model)
+    best = tmp_path / "best_model.zip"
+
+    model.predict = push_to_goal  # first evaluation: the controller (high FSR, low negated reward)
+    callback.on_step()
+    assert best.is_file()
+    best.unlink()
+    model.predict = lambda obs, *args, **kwargs: (np.zeros((len(obs), 2), dtype=np.float32), None)  # then: standing still
+    callback.on_step()
+
+    evaluations = np.load(tmp_path / "evaluations.npz")
+    fsr, reward = evaluations["fractional_success"].mean(axis=1), evaluations["results"].mean(axis=1)
+    assert fsr[0] > fsr[1] and reward[1] > reward[0]  # the check is not vacuous: the two measures disagree
+    assert not best.exists()  # the reward improved, the FSR did not: no new best model
+    assert callback.best_score == pytest.approx(fsr[0])
+    assert evaluations["successes"].shape == (2, 4)
 
 
 # ------------------------------------------------------------------------------------ hyperparameter files
@@ -359,8 +530,7 @@ def optimize_args(n_trials: int, *extra: str, n: int = 300) -> list[str]:
 
 def test_optimize_default_storage_objective_on_test_distribution_and_resume(tmp_path: Path) -> None:
     check_ok(result := cli("train", *optimize_args(2, "--pruner", "median", "--seed", "1"), cwd=tmp_path))
-    journal = tmp_path / "logs" / "causaldyna" / "optuna" / f"causaldyna_{ENV_ID}.log"
-    assert journal.is_file(), result.stdout[-2000:]
+    (journal,) = (tmp_path / "logs" / "causaldyna" / "optuna").glob(f"causaldyna_{ENV_ID}_300-steps_*.log")
     reports = list((tmp_path / "logs" / "causaldyna").glob(f"report_{ENV_ID}_2-trials-300-random-median_*.csv"))
     assert len(reports) == 1 and (reports[0].with_suffix(".pkl")).is_file()
     assert "Best trial" in result.stdout
@@ -368,7 +538,7 @@ def test_optimize_default_storage_objective_on_test_distribution_and_resume(tmp_
     # the same command resumes the study (here: one more trial)
     check_ok(cli("train", *optimize_args(1, "--pruner", "median", "--seed", "2"), cwd=tmp_path))
     storage = optuna.storages.JournalStorage(optuna.storages.journal.JournalFileBackend(str(journal)))
-    study = optuna.load_study(study_name=f"causaldyna_{ENV_ID}", storage=storage)
+    study = optuna.load_study(study_name=journal.stem, storage=storage)
     trials = study.get_trials()
     assert [t.number for t in trials] == [0, 1, 2]
     assert "counterfactual_space" in study.user_attrs["objective"]
