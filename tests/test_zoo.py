@@ -206,50 +206,11 @@ def test_enjoy_record_video_and_plots(trained) -> None:
     assert list((root / "logs" / "causaldyna" / f"{ENV_ID}_1" / "videos").glob("*.mp4"))
 
     pytest.importorskip("scipy", reason="rl_zoo3.plots.all_plots imports scipy")
+    # rl-zoo3's plots of fractional success: all_plots on the evaluations' key (plot_train on monitor.csv's is_success below)
     out = root / "all_plots"
     plots = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "rl_zoo3.plots.all_plots",
-            "-a",
-            *ALGOS,
-            "-e",
-            ENV_ID,
-            "-f",
-            "logs",
-            "--no-display",
-            "-o",
-            str(out),
-        ],
-        cwd=root,
-        capture_output=True,
-        text=True,
-        timeout=120,
-        env={**os.environ, "MPLBACKEND": "Agg"},
-    )
-    check_ok(plots)
-    with open(f"{out}.pkl", "rb") as f:
-        results = pickle.load(f)
-    assert {f"{algo.upper()}-logs" for algo in ALGOS} <= set(results[ENV_ID])
-
-    # rl-zoo3's plots of fractional success: all_plots on the evaluations' key, plot_train on monitor.csv's is_success
-    fsr_out = root / "all_plots_fsr"
-    plots = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "rl_zoo3.plots.all_plots",
-            "-a",
-            "causaldyna",
-            "-e",
-            ENV_ID,
-            "-f",
-            "logs",
-            "-k",
-            "fractional_success",
-        ]
-        + ["--no-display", "-o", str(fsr_out)],
+        [sys.executable, "-m", "rl_zoo3.plots.all_plots", "-a", *ALGOS, "-e", ENV_ID, "-f", "logs", "-k", "fractional_success"]
+        + ["--no-display", "-o", str(out)],
         cwd=root,
         capture_output=True,
         text=True,
@@ -257,10 +218,11 @@ def test_enjoy_record_video_and_plots(trained) -> None:
         env=cli_env(),
     )
     check_ok(plots)
-    with open(f"{fsr_out}.pkl", "rb") as f:
-        fsr_results = pickle.load(f)
+    with open(f"{out}.pkl", "rb") as f:
+        results = pickle.load(f)
+    assert {f"{algo.upper()}-logs" for algo in ALGOS} <= set(results[ENV_ID])
     evaluations = np.load(root / "logs" / "causaldyna" / f"{ENV_ID}_1" / "evaluations.npz")
-    curve = fsr_results[ENV_ID]["CAUSALDYNA-logs"]
+    curve = results[ENV_ID]["CAUSALDYNA-logs"]
     assert np.allclose(np.ravel(curve["mean"]), evaluations["fractional_success"].mean(axis=1))
     train_plot = subprocess.run(
         [sys.executable, "-m", "rl_zoo3.plots.plot_train", "-a", "causaldyna", "-e", ENV_ID, "-f", "logs", "-y", "success"]
