@@ -90,6 +90,7 @@ def postgres_url() -> Iterator[str]:
 
 
 # ------------------------------------------------------------------------------------ units
+@pytest.mark.filterwarnings("ignore:Heartbeat of storage is supposed to be used with Study.optimize")
 def test_journal_heartbeat_fails_a_stale_trial_and_queues_it_again(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     storage = tuning.open_storage(str(tmp_path / "study.log"), heartbeat_interval=HEARTBEAT)
     assert storage.get_heartbeat_interval() == HEARTBEAT
@@ -107,7 +108,7 @@ def test_journal_heartbeat_fails_a_stale_trial_and_queues_it_again(tmp_path: Pat
     failed, retry = study.get_trials()
     assert failed.state == TrialState.FAIL
     assert retry.state == TrialState.WAITING and retry.params == {"x": x}
-    assert optuna.storages.RetryHeartbeatStaleTrialCallback.retried_trial_number(retry) == failed.number
+    assert retry.system_attrs["failed_trial"] == failed.number  # RetryHeartbeatStaleTrialCallback's record
     # the next trial of any worker is the retry, with the same parameters
     assert study.ask().number == retry.number
 
