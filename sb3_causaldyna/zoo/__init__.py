@@ -9,6 +9,7 @@ Console scripts (and ``python -m sb3_causaldyna.zoo train|enjoy|record-video ...
 Importing this module imports rl-zoo3 (``import sb3_causaldyna`` does not).
 """
 
+from sb3_causaldyna.zoo.callbacks import FractionalSuccessEvalCallback
 from sb3_causaldyna.zoo.cli import enjoy_main, main, record_video_main, train_main
 from sb3_causaldyna.zoo.exp_manager import (
     CausalDynaExperimentManager,
@@ -22,17 +23,22 @@ from sb3_causaldyna.zoo.registry import (
     sample_causaldyna_params,
     sample_mbpo_params,
 )
-from sb3_causaldyna.zoo.wrappers import CounterfactualFSRWrapper
+from sb3_causaldyna.zoo.tuning import JournalFileStorageWithHeartbeat, open_storage
+from sb3_causaldyna.zoo.wrappers import CounterfactualFSRWrapper, EpisodeFSRRecorder
 
 __all__ = [
     "ZOO_ALGOS",
     "CausalDynaExperimentManager",
     "ConfigurationError",
     "CounterfactualFSRWrapper",
+    "EpisodeFSRRecorder",
+    "FractionalSuccessEvalCallback",
+    "JournalFileStorageWithHeartbeat",
     "check_hyperparameters",
     "default_conf_file",
     "enjoy_main",
     "main",
+    "open_storage",
     "record_video_main",
     "register_algorithms",
     "sample_causaldyna_params",
