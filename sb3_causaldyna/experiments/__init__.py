@@ -2,13 +2,14 @@
 
 - :mod:`~sb3_causaldyna.experiments.config` -- rl-zoo3 YAML hyperparameters and the algorithm name table;
 - :mod:`~sb3_causaldyna.experiments.cell` -- one (method, seed) cell: checkpoints, resume, records;
-- :mod:`~sb3_causaldyna.experiments.runner` -- ``causaldyna-experiment`` (``python -m sb3_causaldyna.experiments``);
+- :mod:`~sb3_causaldyna.experiments.runner` -- ``causaldyna-experiment`` (``python -m sb3_causaldyna.experiments``): validation, local and Ray backends;
+- :mod:`~sb3_causaldyna.experiments.control` -- folder locks, stop requests (SIGINT / SIGTERM / stop file);
 - :mod:`~sb3_causaldyna.experiments.report` -- plots and ``report.md``; :mod:`~sb3_causaldyna.experiments.paper` -- the paper's numbers.
 """
 
 from sb3_causaldyna.experiments.config import ALGORITHMS, AlgoConfig, get_algorithm_class, load_config, parse_overrides
 from sb3_causaldyna.experiments.report import build_report
-from sb3_causaldyna.experiments.runner import main, resolve_env_id, run_experiment
+from sb3_causaldyna.experiments.runner import main, prepare_experiment, resolve_env_id, run_experiment
 
 __all__ = [
     "ALGORITHMS",
@@ -18,6 +19,7 @@ __all__ = [
     "load_config",
     "main",
     "parse_overrides",
+    "prepare_experiment",
     "resolve_env_id",
     "run_experiment",
 ]

@@ -5,24 +5,47 @@ A cell lives in ``<out>/<algo>/seed_<seed>/``:
 - ``config.json`` -- what identifies the cell (protocol, env, hyperparameters, evaluation settings);
   a rerun with different values is refused rather than mixing two experiments in one curve;
 - ``learning_curve.csv`` -- ``timesteps, fsr_<group>..., eval_time_s`` (see :class:`FractionalSuccessCallback`);
-- ``sweep.csv`` -- the final FSR sweep, one row per episode;
-- ``result.json`` -- status, counters, wall time, summaries, versions, machine and the command of every session;
+- ``sweep.csv`` -- the final FSR sweep, one row per episode, computed from ``model.zip``;
+- ``model.zip`` -- the final model (the one the sweep and the result describe; ``CausalDyna.load`` etc.);
+- ``result.json`` -- status (``running``, ``finished``, ``interrupted``, ``failed``), counters, wall time,
+  summaries, versions, machine and the command of every session;
 - ``checkpoint/state.json`` + ``checkpoint/step_<n>/`` -- ``model.zip`` (``model.save``: policy,
-  dynamics model, optimisers, counters), ``replay_buffer.pkl`` and ``curve.csv`` at step ``n``;
-- ``logs/session_<k>/`` -- SB3's logger output (``progress.csv``, ``log.txt``) of the k-th session.
+  dynamics model, optimisers, counters), ``replay_buffer.pkl``, ``curve.csv`` and ``checkpoint.json``
+  (counters, wall time, size and SHA-256 of each file) at step ``n``; the latest two are kept;
+- ``logs/session_<k>/`` -- SB3's logger output (``progress.csv``, ``log.txt``) of the k-th session;
+- ``.lock`` -- held by the process running the cell.
 
-A checkpoint is written in full under a temporary name and then renamed; ``state.json`` points to
-the latest complete one and is replaced last, so a kill at any moment leaves a usable checkpoint.
+**When a checkpoint is taken.** At the start of a rollout (``on_rollout_start``): after the previous
+env step's transition is stored and its ``train()`` has run, so a checkpoint at step ``n`` holds
+exactly the first ``n`` transitions and every update made on them, and a resume drops nothing. They
+are taken every ``checkpoint_interval_s`` seconds of wall time (default 15 minutes) and/or every
+``checkpoint_freq`` env steps, on a stop request (SIGINT, SIGTERM, the experiment's stop file), and at
+the end (the final model, after the last update).
+
+**How it is written.** In full under a temporary name, every file flushed to disk, then renamed;
+``state.json`` names the latest complete checkpoint and the one before, and is replaced last, so a
+kill at any moment leaves a usable checkpoint. A checkpoint that fails to load (a truncated or
+corrupt file: checked against the sizes and hashes of its ``checkpoint.json``) is moved aside as
+``damaged_step_<n>`` with a warning naming the file, and the cell resumes from the previous one.
+
+Checkpoints of the earlier format (``state.json`` + ``step_<n>/`` without ``checkpoint.json``, taken in
+``on_step``, i.e. before that step's transition was stored) resume as they are.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import hashlib
 import json
 import os
+import platform
+import re
 import shutil
 import time
 import traceback
+import warnings
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -34,7 +57,15 @@ from sb3_causaldyna.evaluation.callbacks import FractionalSuccessCallback
 from sb3_causaldyna.evaluation.fractional_success import sweep_fractional_success
 from sb3_causaldyna.evaluation.metrics import auc_ratio, summarize_sweep
 from sb3_causaldyna.experiments.config import AlgoConfig
+from sb3_causaldyna.experiments.control import (
+    STOP_FILE,
+    FolderBusy,
+    FolderLock,
+    handle_stop_signals,
+    stop_requested,
+)
 from sb3_causaldyna.experiments.records import (
+    fsync_path,
     machine_description,
     read_json,
     software_versions,
@@ -48,6 +79,12 @@ from sb3_causaldyna.experiments.records import (
 EVAL_SEED = 10_000
 
 THREAD_ENV_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "NUMEXPR_NUM_THREADS")
+
+#: Default wall time between two checkpoints of a cell (seconds).
+DEFAULT_CHECKPOINT_INTERVAL_S = 15 * 60.0
+CHECKPOINT_FILES = ("model.zip", "replay_buffer.pkl", "curve.csv")
+CHECKPOINT_INFO = "checkpoint.json"
+_STEP_DIR = re.compile(r"step_(\d+)(?:_\d+)?")
 
 
 def limit_threads() -> None:
@@ -72,9 +109,10 @@ class CellSpec:
     :param eval_freq: env steps between learning-curve evaluations.
     :param eval_episodes: episodes per value / draws per group at each evaluation.
     :param sweep_episodes: episodes per value of the final sweep.
-    :param checkpoint_freq: env steps between checkpoints.
+    :param checkpoint_freq: env steps between checkpoints (``None``: no step-based checkpoints).
     :param device: torch device.
     :param command: the command line, recorded with every session.
+    :param checkpoint_interval_s: wall-time seconds between checkpoints (``None``: no time-based checkpoints).
     """
 
     out_dir: str
@@ -86,9 +124,10 @@ class CellSpec:
     eval_freq: int
     eval_episodes: int
     sweep_episodes: int
-    checkpoint_freq: int
+    checkpoint_freq: int | None
     device: str = "cpu"
     command: str = ""
+    checkpoint_interval_s: float | None = DEFAULT_CHECKPOINT_INTERVAL_S
 
     @property
     def algo(self) -> str:
@@ -118,91 +157,358 @@ class CellSpec:
         }
 
 
-class CellCheckpointCallback(BaseCallback):
-    """Saves model, replay buffer and curve every ``save_freq`` env steps.
+class CheckpointError(RuntimeError):
+    """No checkpoint of a cell can be loaded."""
 
-    :param directory: the cell's ``checkpoint/`` folder.
-    :param save_freq: env steps between checkpoints.
-    :param curve: the learning-curve callback whose rows are saved with the model.
-    :param wall_time_before: wall time of the cell's work before this session (seconds).
+
+class CellInterrupted(Exception):
+    """Raised out of ``learn()`` at a consistent point after a stop request (the checkpoint is written).
+
+    :param reason: what asked for the stop (``"SIGINT"``, ``"SIGTERM"``, ``"stop file"``).
     """
 
-    def __init__(self, directory: Path, save_freq: int, curve: FractionalSuccessCallback, wall_time_before: float):
+    def __init__(self, reason: str):
+        super().__init__(reason)
+        self.reason = reason
+
+
+@dataclass
+class Checkpoint:
+    """One complete checkpoint folder and what is known about it.
+
+    :param directory: the ``step_<n>`` folder.
+    :param info: its ``checkpoint.json`` (``num_timesteps``, ``wall_time_s``, ``files``, ...) or, for the
+        earlier format, what ``state.json`` says about it.
+    """
+
+    directory: Path
+    info: dict[str, Any]
+
+    @property
+    def num_timesteps(self) -> int:
+        return int(self.info["num_timesteps"])
+
+    @property
+    def wall_time_s(self) -> float:
+        return float(self.info.get("wall_time_s") or 0.0)
+
+    def verify(self) -> None:
+        """Check every file against the size and SHA-256 of ``checkpoint.json`` (nothing to check in the earlier format).
+
+        :raises CheckpointError: naming the first file that is missing, truncated or altered.
+        """
+        for name in CHECKPOINT_FILES:
+            path = self.directory / name
+            if not path.is_file():
+                raise CheckpointError(f"{path}: missing")
+            expected = (self.info.get("files") or {}).get(name)
+            if expected is None:
+                continue
+            size = path.stat().st_size
+            if size != expected["size"]:
+                raise CheckpointError(f"{path}: {size} bytes, {expected['size']} written (truncated or altered)")
+            if _sha256(path) != expected["sha256"]:
+                raise CheckpointError(f"{path}: its SHA-256 differs from the one written (corrupt)")
+
+
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+@contextlib.contextmanager
+def _naming(path: Path) -> Iterator[None]:
+    """Re-raise any error as a :class:`CheckpointError` that names ``path``."""
+    try:
+        yield
+    except CheckpointError:
+        raise
+    except Exception as exc:
+        raise CheckpointError(f"{path}: {type(exc).__name__}: {exc}") from exc
+
+
+class CheckpointStore:
+    """The ``checkpoint/`` folder of a cell: write, list and load its checkpoints (see the module docstring).
+
+    :param directory: the folder.
+    """
+
+    def __init__(self, directory: str | os.PathLike):
+        self.directory = Path(directory)
+
+    def read_state(self) -> dict[str, Any] | None:
+        """``state.json``, or ``None`` if it is missing or unreadable (a warning says so)."""
+        try:
+            return read_json(self.directory / "state.json")
+        except (OSError, ValueError) as exc:
+            warnings.warn(
+                f"{self.directory / 'state.json'} is unreadable ({exc}); looking for checkpoints in {self.directory}",
+                stacklevel=2,
+            )
+            return None
+
+    def candidates(self) -> list[Checkpoint]:
+        """Complete checkpoints, the one to resume from first: those ``state.json`` names, then any other, latest first."""
+        found: list[Checkpoint] = []
+        state = self.read_state()
+        if state:
+            entries = [state, *state.get("previous", [])]
+            for entry in entries:
+                directory = self.directory / entry["directory"]
+                if (directory / "model.zip").is_file():
+                    info = read_json(directory / CHECKPOINT_INFO) if (directory / CHECKPOINT_INFO).is_file() else None
+                    found.append(Checkpoint(directory, info or {k: v for k, v in entry.items() if k != "previous"}))
+        listed = {c.directory.name for c in found}
+        others = []
+        for directory in self.directory.glob("step_*"):
+            match = _STEP_DIR.fullmatch(directory.name)
+            if match is None or directory.name in listed or not (directory / "model.zip").is_file():
+                continue
+            info = None
+            with contextlib.suppress(OSError, ValueError):
+                info = read_json(directory / CHECKPOINT_INFO)
+            others.append(Checkpoint(directory, info or {"num_timesteps": int(match[1])}))
+        others.sort(key=lambda c: (c.num_timesteps, c.directory.stat().st_mtime), reverse=True)
+        return found + others
+
+    def latest(self) -> Checkpoint | None:
+        """The checkpoint to resume from (not verified), or ``None``."""
+        candidates = self.candidates()
+        return candidates[0] if candidates else None
+
+    def save(self, model: Any, curve: pd.DataFrame, wall_time_s: float, previous: Checkpoint | None) -> Checkpoint:
+        """Write a complete checkpoint at ``model.num_timesteps`` and point ``state.json`` to it.
+
+        :param model: the algorithm.
+        :param curve: the learning curve so far.
+        :param wall_time_s: the cell's wall time up to now.
+        :param previous: the checkpoint this one follows (kept as the fallback).
+        :return: the new checkpoint.
+        """
+        step = int(model.num_timesteps)
+        self.directory.mkdir(parents=True, exist_ok=True)
+        final = self.directory / f"step_{step}"
+        k = 0
+        while final.exists():  # a second checkpoint at the same step (e.g. the final curve point added)
+            k += 1
+            final = self.directory / f"step_{step}_{k}"
+        tmp = self.directory / f".{final.name}.tmp"
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir()
+        model.save(tmp / "model.zip")
+        model.save_replay_buffer(tmp / "replay_buffer.pkl")
+        write_csv(tmp / "curve.csv", curve)
+        files = {}
+        for name in CHECKPOINT_FILES:
+            fsync_path(tmp / name)
+            files[name] = {"size": (tmp / name).stat().st_size, "sha256": _sha256(tmp / name)}
+        info = {
+            "num_timesteps": step,
+            "n_evaluations": len(curve),
+            "episodes": int(getattr(model, "_episode_num", 0)),
+            "n_updates": int(getattr(model, "_n_updates", 0)),
+            "replay_buffer_size": int(model.replay_buffer.size()) if getattr(model, "replay_buffer", None) is not None else None,
+            "wall_time_s": float(wall_time_s),
+            "saved_at": time.strftime("%Y-%m-%dT%H:%M:%S"),
+            "files": files,
+        }
+        write_json(tmp / CHECKPOINT_INFO, info)
+        fsync_path(tmp)
+        os.replace(tmp, final)
+        fsync_path(self.directory)
+        checkpoint = Checkpoint(final, info)
+        kept = [checkpoint]
+        if previous is not None and previous.directory.is_dir():
+            kept.append(previous)
+        state = {k: v for k, v in info.items() if k != "files"}
+        state.update(directory=final.name, format=2, previous=[self._entry(c) for c in kept[1:]])
+        write_json(self.directory / "state.json", state)
+        self._prune({c.directory.name for c in kept})
+        return checkpoint
+
+    @staticmethod
+    def _entry(checkpoint: Checkpoint) -> dict[str, Any]:
+        return {
+            "directory": checkpoint.directory.name,
+            "num_timesteps": checkpoint.num_timesteps,
+            "wall_time_s": checkpoint.wall_time_s,
+        }
+
+    def _prune(self, keep: set[str]) -> None:
+        for old in self.directory.glob("step_*"):
+            if old.name not in keep:
+                shutil.rmtree(old, ignore_errors=True)
+        for tmp in self.directory.glob(".step_*.tmp"):
+            shutil.rmtree(tmp, ignore_errors=True)
+
+    def load(self, cls: type, env: Any, device: str) -> tuple[Any, Checkpoint, list[dict[str, Any]], list[str]]:
+        """Load the latest usable checkpoint: model, replay buffer, curve.
+
+        A checkpoint that fails (a file missing, truncated, corrupt or unloadable) is moved aside as
+        ``damaged_step_<n>`` once an older one loads, and ``state.json`` then points to the older one.
+
+        :param cls: the algorithm class.
+        :param env: the training env.
+        :param device: torch device.
+        :return: ``(model, checkpoint, curve rows, messages about the checkpoints that failed)``.
+        :raises CheckpointError: if none loads (nothing is moved or deleted then).
+        """
+        failures: list[tuple[Checkpoint, str]] = []
+        for checkpoint in self.candidates():
+            try:
+                checkpoint.verify()
+                with _naming(checkpoint.directory / "model.zip"):
+                    model = cls.load(checkpoint.directory / "model.zip", env=env, device=device)
+                with _naming(checkpoint.directory / "replay_buffer.pkl"):
+                    model.load_replay_buffer(checkpoint.directory / "replay_buffer.pkl")
+                with _naming(checkpoint.directory / "curve.csv"):
+                    rows = pd.read_csv(checkpoint.directory / "curve.csv").to_dict("records")
+                if int(model.num_timesteps) != checkpoint.num_timesteps:
+                    raise CheckpointError(
+                        f"{checkpoint.directory / 'model.zip'}: the model has {model.num_timesteps} steps, "
+                        f"the checkpoint's record says {checkpoint.num_timesteps}"
+                    )
+            except CheckpointError as exc:
+                failures.append((checkpoint, str(exc)))
+                continue
+            messages = []
+            for damaged, why in failures:
+                aside = damaged.directory.with_name(f"damaged_{damaged.directory.name}")
+                shutil.rmtree(aside, ignore_errors=True)
+                os.replace(damaged.directory, aside)
+                messages.append(
+                    f"checkpoint {damaged.directory.name} is unusable ({why}); moved to {aside.name}, resuming from {checkpoint.directory.name}"
+                )
+            if failures:
+                state = {k: v for k, v in checkpoint.info.items() if k != "files"}
+                state.update(directory=checkpoint.directory.name, format=2, previous=[])
+                write_json(self.directory / "state.json", state)
+            return model, checkpoint, rows, messages
+        if not failures:
+            raise CheckpointError(f"{self.directory}: no checkpoint")
+        details = "; ".join(why for _, why in failures)
+        raise CheckpointError(
+            f"no usable checkpoint in {self.directory} ({details}); to restart this cell from step 0, delete {self.directory}"
+        )
+
+
+class CellCheckpointCallback(BaseCallback):
+    """Checkpoints a cell at the start of each rollout when one is due, and stops it when asked.
+
+    At ``on_rollout_start`` the previous step's transition is in the replay buffer and its
+    ``train()`` has run, so the checkpoint is exactly the state after ``num_timesteps`` steps.
+
+    :param store: the cell's checkpoints.
+    :param curve: the learning-curve callback whose rows are saved with the model.
+    :param wall_time_before: wall time of the cell's work before this session (seconds).
+    :param save_freq: env steps between checkpoints (``None``: none by steps).
+    :param save_interval_s: wall-time seconds between checkpoints (``None``: none by time).
+    :param previous: the checkpoint the session resumed from.
+    :param stop_file: a file whose existence asks for a stop.
+    """
+
+    def __init__(
+        self,
+        store: CheckpointStore,
+        curve: FractionalSuccessCallback,
+        wall_time_before: float,
+        save_freq: int | None = None,
+        save_interval_s: float | None = DEFAULT_CHECKPOINT_INTERVAL_S,
+        previous: Checkpoint | None = None,
+        stop_file: str | os.PathLike | None = None,
+    ):
         super().__init__()
-        if int(save_freq) < 1:
-            raise ValueError(f"save_freq={save_freq!r} must be >= 1")
-        self.directory = directory
-        self.save_freq = int(save_freq)
+        if save_freq is not None and int(save_freq) < 1:
+            raise ValueError(f"save_freq={save_freq!r} must be >= 1 or None")
+        if save_interval_s is not None and not float(save_interval_s) > 0:
+            raise ValueError(f"save_interval_s={save_interval_s!r} must be > 0 or None")
+        self.store = store
         self.curve = curve
         self.wall_time_before = wall_time_before
+        self.save_freq = None if save_freq is None else int(save_freq)
+        self.save_interval_s = None if save_interval_s is None else float(save_interval_s)
+        self.latest = previous
+        self.stop_file = stop_file
         self.session_start = time.perf_counter()
-        self.directory.mkdir(parents=True, exist_ok=True)
-        state = read_checkpoint_state(directory)
-        self.last_saved = int(state["num_timesteps"]) if state else 0
+        self.last_save_time = time.monotonic()
+        self.last_saved = previous.num_timesteps if previous is not None else 0
 
     @property
     def wall_time_s(self) -> float:
         """Wall time of the cell's work up to now."""
         return self.wall_time_before + time.perf_counter() - self.session_start
 
-    def _on_step(self) -> bool:
-        if self.model.num_timesteps >= (self.last_saved // self.save_freq + 1) * self.save_freq:
+    def due(self, num_timesteps: int) -> bool:
+        """Whether a checkpoint is due at ``num_timesteps`` (by steps or by wall time)."""
+        if num_timesteps <= self.last_saved:
+            return False
+        if self.save_freq is not None and num_timesteps >= (self.last_saved // self.save_freq + 1) * self.save_freq:
+            return True
+        return self.save_interval_s is not None and time.monotonic() - self.last_save_time >= self.save_interval_s
+
+    def _on_rollout_start(self) -> None:
+        reason = stop_requested(self.stop_file)
+        if (reason and self.model.num_timesteps > self.last_saved) or self.due(self.model.num_timesteps):
             self.save(self.model)
+        if reason:
+            raise CellInterrupted(reason)
+
+    def _on_step(self) -> bool:
         return True
 
-    def save(self, model: Any) -> None:
-        """Write a complete checkpoint at ``model.num_timesteps`` and point ``state.json`` to it."""
-        step = int(model.num_timesteps)
-        state = read_checkpoint_state(self.directory)
-        if state and int(state["num_timesteps"]) == step:
-            return
-        final = self.directory / f"step_{step}"
-        tmp = self.directory / f".step_{step}.tmp"
-        shutil.rmtree(tmp, ignore_errors=True)
-        tmp.mkdir()
-        model.save(tmp / "model.zip")
-        model.save_replay_buffer(tmp / "replay_buffer.pkl")
-        write_csv(tmp / "curve.csv", self.curve.curve_frame())
-        shutil.rmtree(final, ignore_errors=True)
-        os.replace(tmp, final)
-        write_json(
-            self.directory / "state.json",
-            {
-                "num_timesteps": step,
-                "directory": final.name,
-                "n_evaluations": len(self.curve.curve),
-                "episodes": int(getattr(model, "_episode_num", 0)),
-                "n_updates": int(getattr(model, "_n_updates", 0)),
-                "wall_time_s": self.wall_time_s,
-                "saved_at": time.strftime("%Y-%m-%dT%H:%M:%S"),
-            },
-        )
-        for old in self.directory.glob("step_*"):
-            if old != final:
-                shutil.rmtree(old, ignore_errors=True)
-        self.last_saved = step
+    def save(self, model: Any) -> Checkpoint:
+        """Write a checkpoint of ``model`` now."""
+        self.latest = self.store.save(model, self.curve.curve_frame(), self.wall_time_s, self.latest)
+        self.last_saved = self.latest.num_timesteps
+        self.last_save_time = time.monotonic()
+        return self.latest
 
 
 def read_checkpoint_state(directory: Path) -> dict[str, Any] | None:
-    """The ``state.json`` of a checkpoint folder, or ``None`` when it has no complete checkpoint."""
-    state = read_json(Path(directory) / "state.json")
+    """The ``state.json`` of a checkpoint folder, or ``None`` when it names no complete checkpoint."""
+    state = CheckpointStore(directory).read_state()
     if state is None or not (Path(directory) / state["directory"] / "model.zip").is_file():
         return None
     return state
 
 
-def check_identity(spec: CellSpec) -> None:
-    """Write ``config.json`` on the first run; refuse a rerun whose settings differ."""
-    path = spec.cell_dir / "config.json"
-    previous = read_json(path)
-    current = json.loads(json.dumps(to_jsonable(spec.identity())))  # as it reads back from the file
+def identity_conflict(spec: CellSpec) -> str | None:
+    """Why the cell folder of ``spec`` was trained with other settings (``None`` if it was not, or is new). Reads only."""
+    previous = read_json(spec.cell_dir / "config.json")
     if previous is None:
-        write_json(path, current)
-        return
+        return None
+    current = json.loads(json.dumps(to_jsonable(spec.identity())))  # as it reads back from the file
     diff = sorted(k for k in set(previous) | set(current) if previous.get(k) != current.get(k))
-    if diff:
-        details = "; ".join(f"{k}: was {previous.get(k)!r}, now {current.get(k)!r}" for k in diff)
-        raise ValueError(f"{spec.cell_dir} was trained with other settings ({details}); use another --out or the same settings")
+    if not diff:
+        return None
+    details = "; ".join(f"{k}: was {previous.get(k)!r}, now {current.get(k)!r}" for k in diff)
+    return f"{spec.cell_dir} was trained with other settings ({details}); use another --out or the same settings"
+
+
+def check_identity(spec: CellSpec) -> None:
+    """Refuse a rerun whose settings differ; write ``config.json`` on the first run."""
+    conflict = identity_conflict(spec)
+    if conflict:
+        raise ValueError(conflict)
+    path = spec.cell_dir / "config.json"
+    if not path.is_file():
+        write_json(path, json.loads(json.dumps(to_jsonable(spec.identity()))))
+
+
+def build_model(config: AlgoConfig, env: Any, seed: int, device: str) -> Any:
+    """A new model of ``config`` on ``env`` (the algorithm's constructor validates the hyperparameters).
+
+    :raises ValueError: for a CUDA device where CUDA is not available (SB3 would fall back to the CPU silently).
+    """
+    if str(device).startswith("cuda"):
+        import torch
+
+        if not torch.cuda.is_available():
+            raise ValueError(f"device={device!r}: CUDA is not available on {platform.node()}")
+    return config.algorithm_class(config.policy, env, seed=seed, device=device, verbose=0, **config.model_kwargs())
 
 
 def run_cell(spec: CellSpec, verbose: int = 1) -> dict[str, Any]:
@@ -211,32 +517,81 @@ def run_cell(spec: CellSpec, verbose: int = 1) -> dict[str, Any]:
     A finished cell with at least ``total_timesteps`` steps is skipped; an unfinished one, or a
     finished one given a larger budget, continues from its latest checkpoint (``load``,
     ``load_replay_buffer``, ``learn(remaining, reset_num_timesteps=False)``). A resumed run is not
-    bit-identical to an uninterrupted one (the env restarts its episode and the RNGs are reseeded).
+    bit-identical to an uninterrupted one (the env restarts its episode, the RNGs are reseeded and a
+    model-based method refits its model at its first update), but no transition or update is lost.
+
+    A stop request (SIGINT / SIGTERM in this process, or the experiment's stop file) checkpoints at
+    the end of the current step and returns ``status="interrupted"``; a second signal stops at once
+    (the cell then resumes from its previous checkpoint).
 
     :param spec: the cell.
     :param verbose: 1 prints a line when the cell starts and ends.
-    :return: the cell's ``result.json`` content (``status``: ``"finished"``, ``"skipped"`` or ``"failed"``).
+    :return: the cell's ``result.json`` content, with ``cell`` (its name); ``status``: ``"finished"``,
+        ``"skipped"``, ``"interrupted"``, ``"failed"``, ``"not started"`` (a stop was requested before it
+        began) or ``"busy"`` (another process runs it; nothing was written).
     """
     limit_threads()
+    stop_file = Path(spec.out_dir) / STOP_FILE
+    reason = stop_requested(stop_file)
+    if reason:
+        return {"cell": spec.name, "status": "not started", "reason": reason}
     spec.cell_dir.mkdir(parents=True, exist_ok=True)
-    result_path = spec.cell_dir / "result.json"
     try:
-        check_identity(spec)
-        result = read_json(result_path) or {}
-        if result.get("status") == "finished" and int(result["num_timesteps"]) >= spec.total_timesteps:
-            if verbose:
-                print(
-                    f"[{spec.name}] finished with {result['num_timesteps']} >= {spec.total_timesteps} steps: skipped", flush=True
-                )
-            return {**result, "status": "skipped"}
-        return _train_and_record(spec, result, verbose)
-    except Exception as exc:  # record and go on with the other cells; the rerun resumes from the checkpoint
-        result = read_json(result_path) or {}
-        result.update(status="failed", error=f"{type(exc).__name__}: {exc}", traceback=traceback.format_exc())
-        write_json(result_path, result)
+        lock = FolderLock(spec.cell_dir / ".lock", f"cell {spec.cell_dir}", spec.command).acquire()
+    except FolderBusy as exc:
         if verbose:
-            print(f"[{spec.name}] FAILED: {type(exc).__name__}: {exc}", flush=True)
-        return result
+            print(f"[{spec.name}] not started: {exc}", flush=True)
+        return {"cell": spec.name, "status": "busy", "error": str(exc)}
+    result_path = spec.cell_dir / "result.json"
+
+    def first_signal(name: str) -> None:
+        print(
+            f"[{spec.name}] {name}: checkpointing at the end of the current step, then stopping (again: stop at once)", flush=True
+        )
+
+    try:
+        with handle_stop_signals(first_signal):
+            try:
+                check_identity(spec)
+                result = read_json(result_path) or {}
+                if result.get("status") == "finished" and int(result["num_timesteps"]) >= spec.total_timesteps:
+                    if verbose:
+                        print(
+                            f"[{spec.name}] finished with {result['num_timesteps']} >= {spec.total_timesteps} steps: skipped",
+                            flush=True,
+                        )
+                    return {**result, "cell": spec.name, "status": "skipped"}
+                return {**_train_and_record(spec, result, verbose), "cell": spec.name}
+            except KeyboardInterrupt as exc:  # a second signal: stop now, keep the last checkpoint
+                result = read_json(result_path) or {}
+                latest = CheckpointStore(spec.cell_dir / "checkpoint").latest()
+                at = latest.num_timesteps if latest else 0
+                result.update(status="interrupted", interrupted_by=str(exc), num_timesteps=at, resumes_from=at)
+                write_json(result_path, result)
+                if verbose:
+                    print(f"[{spec.name}] stopped at once; it resumes from its checkpoint at step {at}", flush=True)
+                return {**result, "cell": spec.name}
+            except Exception as exc:  # record and go on with the other cells; the rerun resumes from the checkpoint
+                result = read_json(result_path) or {}
+                result.update(status="failed", error=f"{type(exc).__name__}: {exc}", traceback=traceback.format_exc())
+                write_json(result_path, result)
+                if verbose:
+                    print(f"[{spec.name}] FAILED: {type(exc).__name__}: {exc}", flush=True)
+                return {**result, "cell": spec.name}
+    finally:
+        lock.release()
+
+
+def _publish(source: Path, target: Path) -> None:
+    """Make ``target`` a copy of ``source`` atomically (a hard link where the file system allows)."""
+    tmp = target.with_name(f".{target.name}.tmp")
+    tmp.unlink(missing_ok=True)
+    try:
+        os.link(source, tmp)
+    except OSError:
+        shutil.copy2(source, tmp)
+        fsync_path(tmp)
+    os.replace(tmp, target)
 
 
 def _train_and_record(spec: CellSpec, result: dict[str, Any], verbose: int) -> dict[str, Any]:
@@ -245,89 +600,130 @@ def _train_and_record(spec: CellSpec, result: dict[str, Any], verbose: int) -> d
     from stable_baselines3.common.logger import configure
 
     config = spec.config
-    cls = config.algorithm_class
-    checkpoint_dir = spec.cell_dir / "checkpoint"
-    state = read_checkpoint_state(checkpoint_dir)
+    store = CheckpointStore(spec.cell_dir / "checkpoint")
     sessions = list(result.get("sessions", []))
     env = make_vec_env(spec.env_id, n_envs=config.n_envs, seed=spec.seed, env_kwargs=config.env_kwargs)
     eval_env = gym.make(spec.env_id, **config.env_kwargs)
+    try:
+        resumed: Checkpoint | None = None
+        notes: list[str] = []
+        if store.latest() is None:
+            model = build_model(config, env, spec.seed, spec.device)
+            curve_rows: list[dict[str, Any]] = []
+            wall_before = 0.0
+        else:
+            model, resumed, curve_rows, notes = store.load(config.algorithm_class, env, spec.device)
+            for note in notes:
+                warnings.warn(f"[{spec.name}] {note}", stacklevel=2)
+                print(f"[{spec.name}] WARNING: {note}", flush=True)
+            # a fresh stream for the continued part (the saved RNG states are not restored by load)
+            model.set_random_seed(spec.seed + int(model.num_timesteps))
+            wall_before = resumed.wall_time_s
 
-    if state is None:
-        model = cls(config.policy, env, seed=spec.seed, device=spec.device, verbose=0, **config.model_kwargs())
-        curve_rows: list[dict[str, Any]] = []
-        wall_before = 0.0
-    else:
-        folder = checkpoint_dir / state["directory"]
-        model = cls.load(folder / "model.zip", env=env, device=spec.device)
-        model.load_replay_buffer(folder / "replay_buffer.pkl")
-        if int(model.num_timesteps) != int(state["num_timesteps"]):
-            raise RuntimeError(f"{folder}: the model has {model.num_timesteps} steps, state.json says {state['num_timesteps']}")
-        # a fresh stream for the continued part (the saved RNG states are not restored by load)
-        model.set_random_seed(spec.seed + int(model.num_timesteps))
-        curve_rows = pd.read_csv(folder / "curve.csv").to_dict("records")
-        wall_before = float(state["wall_time_s"])
-
-    start_steps = int(model.num_timesteps)
-    model.set_logger(configure(str(spec.cell_dir / "logs" / f"session_{len(sessions)}"), ["csv", "log"]))
-    curve = FractionalSuccessCallback(
-        eval_env,
-        spec.eval_freq,
-        spec.eval_episodes,
-        protocol=spec.protocol,
-        seed=EVAL_SEED,
-        csv_path=spec.cell_dir / "learning_curve.csv",
-        curve=curve_rows,
-    )
-    checkpoint = CellCheckpointCallback(checkpoint_dir, spec.checkpoint_freq, curve, wall_before)
-    session = {
-        "command": spec.command,
-        "started": time.strftime("%Y-%m-%dT%H:%M:%S"),
-        "from_timesteps": start_steps,
-        "pid": os.getpid(),
-        "resumed": state is not None,
-    }
-    result.update(
-        status="running", total_timesteps=spec.total_timesteps, num_timesteps=start_steps, sessions=[*sessions, session]
-    )
-    write_json(spec.cell_dir / "result.json", result)
-    if verbose:
-        print(
-            f"[{spec.name}] {'resuming at' if state else 'starting at'} {start_steps} -> {spec.total_timesteps} steps", flush=True
+        start_steps = int(model.num_timesteps)
+        model.set_logger(configure(str(spec.cell_dir / "logs" / f"session_{len(sessions)}"), ["csv", "log"]))
+        curve = FractionalSuccessCallback(
+            eval_env,
+            spec.eval_freq,
+            spec.eval_episodes,
+            protocol=spec.protocol,
+            seed=EVAL_SEED,
+            csv_path=spec.cell_dir / "learning_curve.csv",
+            curve=curve_rows,
         )
+        checkpoint = CellCheckpointCallback(
+            store,
+            curve,
+            wall_before,
+            save_freq=spec.checkpoint_freq,
+            save_interval_s=spec.checkpoint_interval_s,
+            previous=resumed,
+            stop_file=Path(spec.out_dir) / STOP_FILE,
+        )
+        session = {
+            "command": spec.command,
+            "started": time.strftime("%Y-%m-%dT%H:%M:%S"),
+            "from_timesteps": start_steps,
+            "pid": os.getpid(),
+            "host": platform.node(),
+            "resumed": resumed is not None,
+        }
+        if resumed is not None:
+            session["checkpoint"] = resumed.directory.name
+        if notes:
+            session["checkpoint_fallbacks"] = notes
+        result.update(
+            status="running", total_timesteps=spec.total_timesteps, num_timesteps=start_steps, sessions=[*sessions, session]
+        )
+        for key in ("error", "traceback", "interrupted_by", "resumes_from"):
+            result.pop(key, None)
+        write_json(spec.cell_dir / "result.json", result)
+        if verbose:
+            print(
+                f"[{spec.name}] {'resuming at' if resumed else 'starting at'} {start_steps} -> {spec.total_timesteps} steps",
+                flush=True,
+            )
 
-    remaining = spec.total_timesteps - start_steps
-    if remaining > 0:
-        model.learn(remaining, callback=[curve, checkpoint], reset_num_timesteps=state is None, progress_bar=False)
-    checkpoint.save(model)
-    write_csv(spec.cell_dir / "learning_curve.csv", curve.curve_frame())
+        remaining = spec.total_timesteps - start_steps
+        try:
+            if remaining > 0:
+                model.learn(remaining, callback=[curve, checkpoint], reset_num_timesteps=resumed is None, progress_bar=False)
+            n_steps = int(model.num_timesteps)
+            added_point = not curve.curve or int(curve.curve[-1]["timesteps"]) < n_steps
+            if added_point:  # the curve reaches the end of training
+                curve.init_callback(model)
+                curve.evaluate(n_steps)
+            if remaining > 0 or added_point:
+                checkpoint.save(model)  # the final model: after the last update, with the whole curve
+            reason = stop_requested(checkpoint.stop_file)
+            if reason:
+                raise CellInterrupted(reason)
+        except CellInterrupted as stop:
+            at = checkpoint.last_saved
+            session.update(
+                ended=time.strftime("%Y-%m-%dT%H:%M:%S"), to_timesteps=at, wall_time_s=checkpoint.wall_time_s - wall_before
+            )
+            result.update(
+                status="interrupted",
+                interrupted_by=stop.reason,
+                num_timesteps=at,
+                resumes_from=at,
+                wall_time_s=checkpoint.wall_time_s,
+            )
+            write_json(spec.cell_dir / "result.json", result)
+            if verbose:
+                print(f"[{spec.name}] interrupted ({stop.reason}): checkpoint at step {at}", flush=True)
+            return result
+        write_csv(spec.cell_dir / "learning_curve.csv", curve.curve_frame())
+        _publish(checkpoint.latest.directory / "model.zip", spec.cell_dir / "model.zip")
 
-    sweep = sweep_fractional_success(model, eval_env, n_episodes=spec.sweep_episodes, seed=EVAL_SEED)
-    write_csv(spec.cell_dir / "sweep.csv", sweep)
-    frame = curve.curve_frame()
-    n_steps = int(model.num_timesteps)
-    session.update(
-        ended=time.strftime("%Y-%m-%dT%H:%M:%S"), to_timesteps=n_steps, wall_time_s=checkpoint.wall_time_s - wall_before
-    )
-    result.update(
-        status="finished",
-        num_timesteps=n_steps,
-        wall_time_s=checkpoint.wall_time_s,
-        sweep_summary=summarize_sweep(sweep, eval_env, spec.protocol),
-        auc_ratio={c: auc_ratio(frame["timesteps"], frame[c], n_steps) for c in curve.columns},
-        versions=software_versions(),
-        machine=machine_description(),
-        command=spec.command,
-        hyperparams=config.entry,
-        overrides=config.overrides,
-    )
-    result.pop("error", None)
-    result.pop("traceback", None)
-    write_json(spec.cell_dir / "result.json", result)
-    env.close()
-    eval_env.close()
-    if verbose:
-        print(f"[{spec.name}] finished at {n_steps} steps in {result['wall_time_s']:.0f} s", flush=True)
-    return result
+        sweep = sweep_fractional_success(model, eval_env, n_episodes=spec.sweep_episodes, seed=EVAL_SEED)
+        write_csv(spec.cell_dir / "sweep.csv", sweep)
+        frame = curve.curve_frame()
+        session.update(
+            ended=time.strftime("%Y-%m-%dT%H:%M:%S"), to_timesteps=n_steps, wall_time_s=checkpoint.wall_time_s - wall_before
+        )
+        result.update(
+            status="finished",
+            num_timesteps=n_steps,
+            wall_time_s=checkpoint.wall_time_s,
+            sweep_summary=summarize_sweep(sweep, eval_env, spec.protocol),
+            auc_ratio={c: auc_ratio(frame["timesteps"], frame[c], n_steps) for c in curve.columns},
+            versions=software_versions(),
+            machine=machine_description(),
+            command=spec.command,
+            hyperparams=config.entry,
+            overrides=config.overrides,
+            model="model.zip",
+            checkpoint=checkpoint.latest.directory.name,
+        )
+        write_json(spec.cell_dir / "result.json", result)
+        if verbose:
+            print(f"[{spec.name}] finished at {n_steps} steps in {result['wall_time_s']:.0f} s", flush=True)
+        return result
+    finally:
+        env.close()
+        eval_env.close()
 
 
 def spec_to_dict(spec: CellSpec) -> dict[str, Any]:

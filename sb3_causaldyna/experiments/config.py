@@ -23,8 +23,10 @@ from __future__ import annotations
 import ast
 import contextlib
 import copy
+import difflib
 import importlib
 import inspect
+import re
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -99,22 +101,46 @@ def read_entry(algo: str, env_id: str, directory: str | Path | None = None) -> d
     return copy.deepcopy(dict(entries[env_id]))
 
 
+#: ``key=value`` or ``key:value`` (rl-zoo3's ``-params`` form): the key is a Python name, so the first
+#: ``=`` or ``:`` after it separates (``policy_kwargs:dict(net_arch=[8])`` and ``policy_kwargs=dict(...)`` both work).
+_OVERRIDE = re.compile(r"\s*(?P<key>[A-Za-z_][A-Za-z0-9_]*)\s*[=:](?P<value>.*)", re.DOTALL)
+
+#: Names users reach for that are something else here.
+KEY_HINTS: dict[str, str] = {
+    "alpha": "the paper's alpha (the share of counterfactual rollouts) is `counterfactual_ratio` here; "
+    "SAC's entropy coefficient is `ent_coef`",
+}
+
+
 def parse_overrides(items: Iterable[str]) -> dict[str, Any]:
-    """Parse ``key=value`` strings of the command line.
+    """Parse ``key=value`` (or rl-zoo3's ``key:value``) strings of the command line.
 
     Values are Python literals (``0.5``, ``[64, 64]``, ``True``, ``"x"``); anything else stays a
     string (so ``policy_kwargs=dict(net_arch=[32])`` is ``eval``'d later like the YAML's).
+
+    :raises ValueError: for an item without a key and a separator, or a key given twice.
     """
     out: dict[str, Any] = {}
     for item in items:
-        key, sep, value = item.partition("=")
-        if not sep or not key.strip():
-            raise ValueError(f"--hyperparams {item!r}: expected key=value")
+        match = _OVERRIDE.fullmatch(item)
+        if match is None:
+            raise ValueError(f"--hyperparams {item!r}: expected key=value or key:value (e.g. learning_starts=1000)")
+        key, value = match["key"], match["value"].strip()
+        if key in out:
+            raise ValueError(f"--hyperparams: {key!r} is given twice")
         try:
-            out[key.strip()] = ast.literal_eval(value)
+            out[key] = ast.literal_eval(value)
         except (ValueError, SyntaxError):
-            out[key.strip()] = value
+            out[key] = value
     return out
+
+
+def unknown_key_hint(key: str, allowed: Iterable[str]) -> str:
+    """``"; did you mean 'x'?"`` (or a fixed hint such as ``alpha``'s) for an unknown key; ``""`` without one."""
+    if key in KEY_HINTS:
+        return f"; {KEY_HINTS[key]}"
+    close = difflib.get_close_matches(key, sorted(allowed), n=1)
+    return f"; did you mean {close[0]!r}?" if close else ""
 
 
 def constructor_parameters(cls: type) -> frozenset[str]:
@@ -153,7 +179,9 @@ def split_overrides(overrides: Mapping[str, Any], algos: Sequence[str]) -> dict[
         if key in REJECTED_KEYS:
             raise ValueError(f"--hyperparams {key}=...: not supported: {REJECTED_KEYS[key]}")
         if key not in known:
-            raise ValueError(f"--hyperparams {key}=...: not a parameter of any of {sorted(ALGORITHMS)}")
+            raise ValueError(
+                f"--hyperparams {key}=...: not a parameter of any of {sorted(ALGORITHMS)}{unknown_key_hint(key, known)}"
+            )
     return {algo: {k: v for k, v in overrides.items() if k in keys[algo]} for algo in algos}
 
 
@@ -235,7 +263,8 @@ def load_config(
             raise ValueError(f"{where}: key {key!r} is set by the runner for every cell; remove it")
         if key not in allowed:
             raise ValueError(
-                f"{where}: key {key!r} is neither an rl-zoo3 key nor a parameter of {algo}; allowed are {sorted(allowed)}"
+                f"{where}: key {key!r} is neither an rl-zoo3 key nor a parameter of {algo}{unknown_key_hint(key, allowed)}; "
+                f"allowed are {sorted(allowed)}"
             )
     if entry.get("normalize") not in (None, False):
         raise ValueError(

@@ -88,13 +88,27 @@ def to_jsonable(value: Any) -> Any:
 
 
 def write_json(path: str | os.PathLike, data: Mapping[str, Any]) -> None:
-    """Write ``data`` as indented JSON, atomically (non-JSON values become their ``repr``, NaN becomes null)."""
+    """Write ``data`` as indented JSON, atomically and flushed to disk (non-JSON values become their ``repr``, NaN becomes null)."""
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
     with open(tmp, "w") as f:
         json.dump(to_jsonable(data), f, indent=2, sort_keys=False)
         f.write("\n")
+        f.flush()
+        os.fsync(f.fileno())
     os.replace(tmp, path)
+
+
+def fsync_path(path: str | os.PathLike) -> None:
+    """Flush a file, or a folder's entries, to disk (so that a rename after it never exposes a file the disk lost)."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    except OSError:  # some file systems cannot fsync a folder; the file data was flushed already
+        if Path(path).is_file():
+            raise
+    finally:
+        os.close(fd)
 
 
 def read_json(path: str | os.PathLike) -> dict[str, Any] | None:

@@ -4,6 +4,7 @@
 
     causaldyna-experiment ood --env PuckMass-v0 --algos causaldyna mbpo sac --seeds 0 1 2 --timesteps 30000 --out results/puck-ood
     causaldyna-experiment unbalanced --env PuckMass-v0 --out results/puck-unbalanced
+    causaldyna-experiment ood --env PushingMass-v0 --seeds 0 1 2 3 4 --out /shared/pushing-ood --backend ray --address auto
     causaldyna-experiment report --out results/puck-ood
 
 Env ids: the protocol picks the setting. With ``unbalanced``, a base id (``PuckMass-v0``) becomes
@@ -12,9 +13,13 @@ match the protocol (the env's preset is checked), so ``ood --env PuckMassUnbalan
 
 Every cell (method x seed) gets the same budget, evaluation and checkpoint settings; hyperparameters
 come from ``sb3_causaldyna/hyperparams/<algo>.yml`` (see :mod:`sb3_causaldyna.experiments.config`),
-with ``--hyperparams key=value`` applied to every method that has the key. Cells run in parallel
-processes, one torch thread each. Rerunning the same command skips finished cells and resumes the
-others from their last checkpoint; a larger ``--timesteps`` extends finished cells.
+with ``--hyperparams key=value`` (or rl-zoo3's ``-params key:value``) applied to every method that has
+the key. Everything is checked before anything is written: the arguments, the env, every method's
+hyperparameters (each model is built once), the folder and every existing cell. Cells run in parallel
+processes, one torch thread each (``--backend local``, the default) or as Ray tasks
+(``--backend ray``). Rerunning the same command skips finished cells and resumes the others from
+their last checkpoint; a larger ``--timesteps`` extends finished cells. One runner at a time holds
+an experiment folder (a lock); Ctrl-C or SIGTERM checkpoints every running cell and stops.
 """
 
 from __future__ import annotations
@@ -26,31 +31,65 @@ import re
 import sys
 import time
 from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 from sb3_causaldyna.evaluation.protocols import check_protocol, infer_protocol, training_support, varied_property
-from sb3_causaldyna.experiments.cell import THREAD_ENV_VARS, CellSpec, limit_threads, run_cell
-from sb3_causaldyna.experiments.config import ALGORITHMS, load_config, parse_overrides, split_overrides
+from sb3_causaldyna.experiments.cell import (
+    DEFAULT_CHECKPOINT_INTERVAL_S,
+    THREAD_ENV_VARS,
+    CellSpec,
+    build_model,
+    identity_conflict,
+    limit_threads,
+    run_cell,
+)
+from sb3_causaldyna.experiments.config import ALGORITHMS, AlgoConfig, load_config, parse_overrides, split_overrides
+from sb3_causaldyna.experiments.control import (
+    STOP_FILE,
+    FolderBusy,
+    FolderLock,
+    RunnerError,
+    clear_stop_file,
+    handle_stop_signals,
+    ignore_sigint_and_die_with_parent,
+    request_stop_file,
+    reset_stop_request,
+    stop_requested,
+    stop_signal,
+)
 from sb3_causaldyna.experiments.records import available_cores, command_line, read_json, write_json
 from sb3_causaldyna.experiments.report import build_report
 
+PROG = "causaldyna-experiment"
 #: Learning-curve evaluations per budget when ``--eval-freq`` is not given.
 DEFAULT_EVALUATIONS = 25
-#: Evaluations between checkpoints when ``--checkpoint-freq`` is not given.
-DEFAULT_EVALS_PER_CHECKPOINT = 5
+DEFAULT_CHECKPOINT_MINUTES = DEFAULT_CHECKPOINT_INTERVAL_S / 60
+BACKENDS = ("local", "ray")
+#: Files of the runner's own in a folder that is not an experiment folder yet (a run stopped before writing experiment.json).
+_RUNNER_FILES = frozenset({".lock", STOP_FILE})
 
 
 def resolve_env_id(env_id: str, protocol: str) -> str:
     """The env id a protocol runs on (see the module docstring for the rule).
 
-    :raises ValueError: if the id names the other setting or the unbalanced variant is not registered.
+    :raises ValueError: if the id is not registered, names the other setting, or the unbalanced variant is not registered.
     """
+    import importlib
+
     import gymnasium as gym
 
     import sb3_causaldyna_envs  # noqa: F401  (registers the ids)
 
     check_protocol(protocol)
+    module, _, name = env_id.rpartition(":")
+    try:
+        if module:
+            importlib.import_module(module)
+        gym.spec(name)
+    except (ImportError, gym.error.Error) as exc:
+        raise ValueError(f"--env {env_id}: {exc}") from None
     match = re.fullmatch(r"(?P<prefix>.*?)(?P<name>[^:/]+?)(?P<unbalanced>Unbalanced)?-v(?P<version>\d+)", env_id)
     if match is None:
         return env_id
@@ -60,7 +99,7 @@ def resolve_env_id(env_id: str, protocol: str) -> str:
         )
     if protocol == "unbalanced" and not match["unbalanced"]:
         candidate = f"{match['prefix']}{match['name']}Unbalanced-v{match['version']}"
-        if candidate not in gym.registry:
+        if candidate.rpartition(":")[2] not in gym.registry:
             raise ValueError(f"--env {env_id}: the unbalanced protocol needs {candidate}, which is not registered")
         return candidate
     return env_id
@@ -80,6 +119,20 @@ def _check_env(env_id: str, protocol: str, env_kwargs: dict[str, Any]) -> tuple[
         env.close()
 
 
+def _check_construction(config: AlgoConfig) -> None:
+    """Build the model once on the env, so that a bad hyperparameter value fails now, not inside every cell."""
+    from stable_baselines3.common.env_util import make_vec_env
+
+    env = make_vec_env(config.env_id, n_envs=config.n_envs, seed=0, env_kwargs=config.env_kwargs)
+    try:
+        build_model(config, env, seed=0, device="cpu")
+    except (ValueError, TypeError, KeyError, AssertionError) as exc:
+        overrides = f" with --hyperparams {config.overrides}" if config.overrides else ""
+        raise ValueError(f"{config.algo} on {config.env_id}{overrides}: {type(exc).__name__}: {exc}") from exc
+    finally:
+        env.close()
+
+
 @contextlib.contextmanager
 def _child_thread_env() -> Iterator[None]:
     """Thread limits in the environment the worker processes inherit (they must hold before torch is imported there)."""
@@ -95,7 +148,13 @@ def _child_thread_env() -> Iterator[None]:
                 os.environ[var] = value
 
 
-def run_cells(specs: Sequence[CellSpec], n_jobs: int, verbose: int = 1) -> list[dict[str, Any]]:
+def _init_worker() -> None:
+    """Initializer of the local worker processes."""
+    limit_threads()
+    ignore_sigint_and_die_with_parent()
+
+
+def _run_local(specs: Sequence[CellSpec], n_jobs: int, verbose: int) -> list[dict[str, Any]]:
     """Run cells, ``n_jobs`` at a time in separate processes (in this process when ``n_jobs == 1``)."""
     if n_jobs <= 1 or len(specs) <= 1:
         return [run_cell(spec, verbose) for spec in specs]
@@ -103,19 +162,399 @@ def run_cells(specs: Sequence[CellSpec], n_jobs: int, verbose: int = 1) -> list[
     from concurrent.futures import ProcessPoolExecutor
     from concurrent.futures.process import BrokenProcessPool
 
-    results: list[dict[str, Any]] = []
     # spawn, not fork: a forked child would inherit the parent's torch thread pools
-    with (
-        _child_thread_env(),
-        ProcessPoolExecutor(min(n_jobs, len(specs)), mp_context=mp.get_context("spawn"), initializer=limit_threads) as pool,
-    ):
-        futures = [(spec, pool.submit(run_cell, spec, verbose)) for spec in specs]
+    pool = ProcessPoolExecutor(min(n_jobs, len(specs)), mp_context=mp.get_context("spawn"), initializer=_init_worker)
+    results: list[dict[str, Any]] = []
+    try:
+        with _child_thread_env():
+            futures = [(spec, pool.submit(run_cell, spec, verbose)) for spec in specs]
         for spec, future in futures:
             try:
                 results.append(future.result())
             except BrokenProcessPool as exc:  # a worker died (killed, out of memory): its checkpoint stays for the rerun
-                results.append({"status": "failed", "error": f"{spec.name}: worker process died: {exc}"})
+                results.append({"cell": spec.name, "status": "failed", "error": f"{spec.name}: worker process died: {exc}"})
+    except KeyboardInterrupt:  # a second signal: stop the workers at once (their checkpoints stay)
+        for process in list(getattr(pool, "_processes", {}).values()):  # the executor has no public handle on them
+            with contextlib.suppress(OSError):
+                process.kill()
+        pool.shutdown(wait=False, cancel_futures=True)
+        raise
+    pool.shutdown()
     return results
+
+
+def _ray_cell(spec: CellSpec, verbose: int) -> dict[str, Any]:
+    """A cell as a Ray task: a Ray worker process runs cells of several runs, so an old stop request is forgotten."""
+    import platform
+
+    reset_stop_request()
+    if not (Path(spec.out_dir) / "experiment.json").is_file():
+        return {
+            "cell": spec.name,
+            "status": "failed",
+            "error": f"{spec.name}: the experiment folder {spec.out_dir} is not visible on {platform.node()}: "
+            "put --out on storage that every node mounts at the same path",
+        }
+    return run_cell(spec, verbose)
+
+
+@dataclass(frozen=True)
+class RayOptions:
+    """How cells run on Ray.
+
+    :param address: the cluster (``"auto"``, ``"ray://host:10001"``, ...); ``None`` starts a local instance (``ray.init()``).
+    :param cpus_per_cell: CPUs reserved per cell.
+    :param gpus_per_cell: GPUs (a fraction is allowed) reserved per cell.
+    :param max_retries: how often Ray reruns a cell whose worker died (node lost, killed); each rerun resumes from the checkpoint.
+    :param num_cpus: CPUs of a local instance (``None``: all).
+    """
+
+    address: str | None = None
+    cpus_per_cell: float = 1.0
+    gpus_per_cell: float = 0.0
+    max_retries: int = 3
+    num_cpus: int | None = None
+
+
+def _run_ray(specs: Sequence[CellSpec], options: RayOptions, verbose: int) -> list[dict[str, Any]]:
+    """Run every cell as a Ray task (1 CPU and ``gpus_per_cell`` GPUs each), in an instance already initialised or one started here."""
+    import ray
+
+    started = not ray.is_initialized()
+    if started:
+        if options.address is not None:
+            ray.init(address=options.address, log_to_driver=bool(verbose))
+        else:
+            ray.init(num_cpus=options.num_cpus, log_to_driver=bool(verbose))
+    task = ray.remote(num_cpus=options.cpus_per_cell, num_gpus=options.gpus_per_cell, max_retries=options.max_retries)(_ray_cell)
+    refs = [task.remote(spec, verbose) for spec in specs]
+    index = {ref: i for i, ref in enumerate(refs)}
+    results: list[dict[str, Any] | None] = [None] * len(specs)
+    pending = list(refs)
+    try:
+        while pending:
+            done, pending = ray.wait(pending, num_returns=1, timeout=1.0)
+            for ref in done:
+                spec = specs[index[ref]]
+                try:
+                    results[index[ref]] = ray.get(ref)
+                except ray.exceptions.RayError as exc:  # the task itself failed (worker lost more than max_retries times, ...)
+                    error = " ".join(str(exc).split())[:500]
+                    results[index[ref]] = {"cell": spec.name, "status": "failed", "error": f"{spec.name}: Ray: {error}"}
+    except KeyboardInterrupt:  # a second signal: stop the cells at once (their checkpoints stay)
+        for ref in pending:
+            with contextlib.suppress(Exception):
+                ray.cancel(ref, force=True)
+        raise
+    finally:
+        if started:
+            ray.shutdown()
+    return [r for r in results if r is not None]
+
+
+def run_cells(
+    specs: Sequence[CellSpec], n_jobs: int, verbose: int = 1, backend: str = "local", ray_options: RayOptions | None = None
+) -> list[dict[str, Any]]:
+    """Run cells on a backend: ``"local"`` processes (``n_jobs`` at a time) or ``"ray"`` tasks."""
+    if backend == "ray":
+        return _run_ray(specs, ray_options or RayOptions(num_cpus=n_jobs), verbose)
+    return _run_local(specs, n_jobs, verbose)
+
+
+def _check_positive(name: str, value: float | None, minimum: float = 1) -> None:
+    if value is not None and not value >= minimum:
+        raise ValueError(f"{name}={value!r} must be >= {minimum}")
+
+
+def _existing_record(out: Path) -> dict[str, Any] | None:
+    """The record of an experiment folder; ``None`` for a new or empty folder.
+
+    :raises RunnerError: for a folder that is not an experiment folder (the runner never writes into one).
+    """
+    if out.exists() and not out.is_dir():
+        raise RunnerError(f"--out {out} is a file, not a folder")
+    try:
+        record = read_json(out / "experiment.json")
+    except ValueError as exc:
+        raise RunnerError(f"--out {out}: experiment.json is unreadable ({exc})") from None
+    if record is not None:
+        return record
+    foreign = sorted(p.name for p in out.iterdir() if p.name not in _RUNNER_FILES) if out.is_dir() else []
+    if foreign:
+        shown = ", ".join(foreign[:5]) + (", ..." if len(foreign) > 5 else "")
+        raise RunnerError(
+            f"--out {out} is not an experiment folder (no experiment.json; it holds {shown}): the runner writes only into "
+            "a new or empty folder or one it wrote itself; give another --out"
+        )
+    return None
+
+
+@dataclass
+class ExperimentPlan:
+    """A validated experiment, ready to run: nothing was written to make it (see :func:`prepare_experiment`).
+
+    :param out: the experiment folder.
+    :param protocol: ``"ood"`` or ``"unbalanced"``.
+    :param env_id: the resolved env id.
+    :param specs: the cells, in the order they are started.
+    :param record: ``experiment.json`` as this run will write it.
+    :param n_jobs: parallel processes (local backend, or the CPUs of a local Ray instance).
+    :param backend: ``"local"`` or ``"ray"``.
+    :param ray_options: Ray settings.
+    :param command: the command line, recorded.
+    :param report: write the report at the end.
+    :param verbose: 1 prints one line per cell event.
+    """
+
+    out: Path
+    protocol: str
+    env_id: str
+    specs: list[CellSpec]
+    record: dict[str, Any]
+    n_jobs: int
+    backend: str = "local"
+    ray_options: RayOptions = field(default_factory=RayOptions)
+    command: str = ""
+    report: bool = True
+    verbose: int = 1
+
+    def check_folder(self) -> None:
+        """Refuse a folder that is not an experiment folder, holds another experiment, or holds cells with other settings. Reads only.
+
+        :raises RunnerError: naming what differs.
+        """
+        record = _existing_record(self.out)
+        if record is not None:
+            for key in ("protocol", "env_id"):
+                if record.get(key, self.record[key]) != self.record[key]:
+                    raise RunnerError(
+                        f"{self.out} holds a {record[key]!r} experiment ({key}), not {self.record[key]!r}; use another --out"
+                    )
+        conflicts = [c for c in map(identity_conflict, self.specs) if c]
+        if conflicts:
+            more = f" (and {len(conflicts) - 1} more cells)" if len(conflicts) > 1 else ""
+            raise RunnerError(conflicts[0] + more)
+
+    def run(self) -> list[dict[str, Any]]:
+        """Take the folder's lock, write the record, run every cell, write the report; return the cells' results.
+
+        :raises FolderBusy: if another runner holds the folder.
+        :raises RunnerError: if the folder changed since :func:`prepare_experiment` in a way that refuses this run.
+        """
+        created = not self.out.exists()
+        self.out.mkdir(parents=True, exist_ok=True)
+        lock = FolderLock(self.out / ".lock", f"experiment folder {self.out}", self.command)
+        try:
+            lock.acquire()
+        except FolderBusy:
+            if created:
+                with contextlib.suppress(OSError):
+                    (self.out / ".lock").unlink()
+                    self.out.rmdir()
+            raise
+        try:
+            self.check_folder()  # again, under the lock: the folder may have changed since the plan was made
+            record = read_json(self.out / "experiment.json") or {}
+            write_json(self.out / "experiment.json", _merge_record(record, self.record))
+            reset_stop_request()
+            clear_stop_file(self.out)
+
+            def first_signal(name: str) -> None:
+                print(
+                    f"{PROG}: {name}: every running cell checkpoints at the end of its current step and stops "
+                    f"(send {name} again to stop at once, losing the work since each cell's last checkpoint)",
+                    file=sys.stderr,
+                    flush=True,
+                )
+                request_stop_file(self.out, name)
+
+            with handle_stop_signals(first_signal):
+                results = run_cells(self.specs, self.n_jobs, self.verbose, self.backend, self.ray_options)
+                if self.report:
+                    path = build_report(self.out)
+                    if self.verbose:
+                        print(f"report: {path}", flush=True)
+            return results
+        finally:
+            clear_stop_file(self.out)
+            lock.release()
+
+
+def _merge_record(previous: dict[str, Any], current: dict[str, Any]) -> dict[str, Any]:
+    """``experiment.json`` after this run: methods and seeds accumulate, the invocations are appended."""
+    merged = {**previous, **current}
+    merged["algos"] = list(dict.fromkeys([*previous.get("algos", []), *current["algos"]]))
+    merged["seeds"] = sorted(set(previous.get("seeds", [])) | set(current["seeds"]))
+    merged["invocations"] = [*previous.get("invocations", []), *current["invocations"]]
+    return merged
+
+
+def prepare_experiment(
+    protocol: str,
+    env_id: str,
+    out: str | Path,
+    algos: Sequence[str] = ("causaldyna", "mbpo", "sac"),
+    seeds: Sequence[int] = (0, 1, 2),
+    timesteps: int | None = None,
+    hyperparams: dict[str, Any] | None = None,
+    n_jobs: int | None = None,
+    eval_freq: int | None = None,
+    eval_episodes: int = 10,
+    sweep_episodes: int = 10,
+    checkpoint_freq: int | None = None,
+    checkpoint_minutes: float | None = DEFAULT_CHECKPOINT_MINUTES,
+    device: str = "cpu",
+    hyperparams_dir: str | Path | None = None,
+    command: str | None = None,
+    report: bool = True,
+    verbose: int = 1,
+    backend: str = "local",
+    address: str | None = None,
+    cpus_per_cell: float = 1.0,
+    gpus_per_cell: float = 0.0,
+    max_retries: int = 3,
+) -> ExperimentPlan:
+    """Check everything about an experiment and return its plan; writes nothing.
+
+    Checked: every argument, the env (registered, of the protocol's setting), every method's
+    hyperparameters (each model is built once on the env, so a bad value fails here, not in its
+    cells), the folder (new, empty, or an experiment folder of the same protocol and env) and every
+    existing cell (the same settings). See :func:`run_experiment` for the parameters.
+
+    :raises ValueError: for a bad argument or hyperparameter.
+    :raises RunnerError: for a folder or cell that refuses this run.
+    :raises ImportError: for ``backend="ray"`` without Ray installed.
+    """
+    check_protocol(protocol)
+    if backend not in BACKENDS:
+        raise ValueError(f"--backend {backend!r}: allowed are {list(BACKENDS)}")
+    env_id = resolve_env_id(env_id, protocol)
+    out = Path(out).absolute()  # absolute: cells may run in other processes, other folders, other machines
+    if command is None:  # called from Python, not from main(): record the call
+        command = f"run_experiment({protocol!r}, {env_id!r}, out={str(out)!r}, algos={list(algos)}, seeds={list(seeds)}, timesteps={timesteps!r}, hyperparams={hyperparams!r})"
+    overrides = dict(hyperparams or {})
+    if not algos or not seeds:
+        raise ValueError("--algos and --seeds need at least one value each")
+    if len(set(seeds)) != len(seeds) or len(set(algos)) != len(algos):
+        raise ValueError(f"duplicate values in --algos {list(algos)} or --seeds {list(seeds)}")
+    unknown = [a for a in algos if a not in ALGORITHMS]
+    if unknown:
+        raise ValueError(f"--algos {unknown}: unknown; allowed are {sorted(ALGORITHMS)}")
+    for name, value, minimum in (
+        ("--timesteps", timesteps, 1),
+        ("--eval-freq", eval_freq, 1),
+        ("--eval-episodes", eval_episodes, 1),
+        ("--sweep-episodes", sweep_episodes, 1),
+        ("--checkpoint-freq", checkpoint_freq, 1),
+        ("--checkpoint-minutes", checkpoint_minutes, 0),
+        ("--n-jobs", n_jobs, 1),
+        ("--cpus-per-cell", cpus_per_cell, 0.01),
+        ("--gpus-per-cell", gpus_per_cell, 0),
+        ("--max-retries", max_retries, 0),
+    ):
+        _check_positive(name, value, minimum)
+    _check_backend(backend, device, address, n_jobs, gpus_per_cell)
+
+    applied = split_overrides(overrides, algos)
+    configs = {algo: load_config(algo, env_id, applied[algo], hyperparams_dir) for algo in algos}
+    if timesteps is None:
+        budgets = {algo: c.n_timesteps for algo, c in configs.items()}
+        if None in budgets.values() or len(set(budgets.values())) != 1:
+            raise ValueError(f"the YAML budgets (n_timesteps) differ or are missing: {budgets}; give --timesteps")
+        timesteps = next(iter(budgets.values()))
+    for config in configs.values():  # the records show the budget actually used
+        config.entry["n_timesteps"] = int(timesteps)
+    env_kwargs = {algo: c.env_kwargs for algo, c in configs.items()}
+    if len({repr(sorted(k.items())) for k in env_kwargs.values()}) != 1:
+        raise ValueError(f"env_kwargs differ between methods ({env_kwargs}): the methods would not solve the same task")
+    support = _check_env(env_id, protocol, next(iter(env_kwargs.values())))
+    for config in configs.values():
+        _check_construction(config)
+
+    existing = _existing_record(out)
+    if eval_freq is None:
+        # an experiment keeps the curve grid it started with (its cells' config.json hold it); a new one gets DEFAULT_EVALUATIONS points
+        recorded = (existing or {}).get("eval_freq")
+        eval_freq = int(recorded) if recorded else max(1, int(timesteps) // DEFAULT_EVALUATIONS)
+    interval_s = float(checkpoint_minutes) * 60 if checkpoint_minutes else None
+    specs = [
+        CellSpec(
+            out_dir=str(out),
+            protocol=protocol,
+            env_id=env_id,
+            config=configs[algo],
+            seed=int(seed),
+            total_timesteps=int(timesteps),
+            eval_freq=int(eval_freq),
+            eval_episodes=int(eval_episodes),
+            sweep_episodes=int(sweep_episodes),
+            checkpoint_freq=None if checkpoint_freq is None else int(checkpoint_freq),
+            device=device,
+            command=command,
+            checkpoint_interval_s=interval_s,
+        )
+        for seed in seeds
+        for algo in algos
+    ]
+    record = {
+        "protocol": protocol,
+        "env_id": env_id,
+        "algos": list(algos),
+        "seeds": sorted(int(s) for s in seeds),
+        "timesteps": int(timesteps),
+        "eval_freq": int(eval_freq),
+        "eval_episodes": int(eval_episodes),
+        "sweep_episodes": int(sweep_episodes),
+        "checkpoint_freq": checkpoint_freq,
+        "checkpoint_minutes": checkpoint_minutes,
+        "overrides": overrides,
+        "overrides_applied": applied,
+        "training_support": list(support),
+        "invocations": [
+            {"command": command, "started": time.strftime("%Y-%m-%dT%H:%M:%S"), "timesteps": int(timesteps), "backend": backend}
+        ],
+    }
+    plan = ExperimentPlan(
+        out,
+        protocol,
+        env_id,
+        specs,
+        record,
+        n_jobs=int(n_jobs or available_cores()),
+        backend=backend,
+        ray_options=RayOptions(address, cpus_per_cell, gpus_per_cell, max_retries, None if address else n_jobs),
+        command=command,
+        report=report,
+        verbose=verbose,
+    )
+    plan.check_folder()
+    return plan
+
+
+def _check_backend(backend: str, device: str, address: str | None, n_jobs: int | None, gpus_per_cell: float) -> None:
+    if backend == "local":
+        if address is not None or gpus_per_cell:
+            raise ValueError("--address and --gpus-per-cell apply to --backend ray")
+        if str(device).startswith("cuda"):
+            import torch
+
+            if not torch.cuda.is_available():
+                raise ValueError(f"--device {device}: CUDA is not available here")
+        return
+    try:
+        import ray  # noqa: F401
+    except ImportError:
+        raise ImportError("--backend ray needs Ray: pip install 'sb3-causaldyna[ray]' (or pip install ray)") from None
+    if address is not None and n_jobs is not None:
+        raise ValueError("--n-jobs sets the CPUs of a local Ray instance; with --address the cluster's resources decide")
+    if str(device).startswith("cuda") and not gpus_per_cell:
+        raise ValueError(
+            f"--device {device} with --backend ray needs --gpus-per-cell > 0 (Ray hides the GPUs from tasks that reserve none)"
+        )
+    if gpus_per_cell and not str(device).startswith("cuda"):
+        raise ValueError(
+            f"--gpus-per-cell {gpus_per_cell} reserves GPUs for cells that run on --device {device}; give --device cuda"
+        )
 
 
 def run_experiment(
@@ -131,124 +570,106 @@ def run_experiment(
     eval_episodes: int = 10,
     sweep_episodes: int = 10,
     checkpoint_freq: int | None = None,
+    checkpoint_minutes: float | None = DEFAULT_CHECKPOINT_MINUTES,
     device: str = "cpu",
     hyperparams_dir: str | Path | None = None,
     command: str | None = None,
     report: bool = True,
     verbose: int = 1,
+    backend: str = "local",
+    address: str | None = None,
+    cpus_per_cell: float = 1.0,
+    gpus_per_cell: float = 0.0,
+    max_retries: int = 3,
 ) -> list[dict[str, Any]]:
     """Train and evaluate every (method, seed) cell of one protocol, then write the report.
 
+    Everything is checked first (:func:`prepare_experiment`); a refused run writes nothing.
+
     :param protocol: ``"ood"`` or ``"unbalanced"``.
     :param env_id: the env id (resolved by :func:`resolve_env_id`).
-    :param out: the experiment folder.
+    :param out: the experiment folder: new, empty, or one this runner wrote.
     :param algos: method names of :data:`~sb3_causaldyna.experiments.config.ALGORITHMS`.
     :param seeds: training seeds.
     :param timesteps: the budget of every cell (default: the YAML's ``n_timesteps``, which must then agree between methods).
     :param hyperparams: overrides, applied to every method that has the key.
-    :param n_jobs: parallel processes (default: the cores available).
-    :param eval_freq: env steps between learning-curve points (default: 1/25 of the YAML budget of the first method).
+    :param n_jobs: parallel processes (default: the cores available); with Ray and no ``address``, the CPUs of the local instance.
+    :param eval_freq: env steps between learning-curve points (default: the experiment's recorded one, or ``timesteps / 25``).
+        The curve always has a point at the end of training as well.
     :param eval_episodes: episodes per value / draws per group at each point.
     :param sweep_episodes: episodes per value of the final sweep.
-    :param checkpoint_freq: env steps between checkpoints (default: 5 evaluations).
+    :param checkpoint_freq: env steps between checkpoints (default: none by steps).
+    :param checkpoint_minutes: wall-time minutes between checkpoints (default 15; ``None`` or 0: none by time).
     :param device: torch device of every cell.
     :param hyperparams_dir: folder of the YAML files (default: the package's).
     :param command: the command line to record (default: a description of this call).
     :param report: write the report at the end.
     :param verbose: 1 prints one line per cell event.
-    :return: the result of every cell.
+    :param backend: ``"local"`` (processes on this machine) or ``"ray"`` (one Ray task per cell).
+    :param address: Ray cluster address (``None``: a Ray instance already initialised in this process, or a new local one).
+    :param cpus_per_cell: CPUs Ray reserves per cell.
+    :param gpus_per_cell: GPUs Ray reserves per cell (a fraction shares a GPU; needs ``device="cuda"``).
+    :param max_retries: Ray reruns of a cell whose worker died; each resumes from the cell's checkpoint.
+    :return: the result of every cell (``status``: finished, skipped, interrupted, failed, not started, busy).
     """
-    check_protocol(protocol)
-    env_id = resolve_env_id(env_id, protocol)
-    out = Path(out)
-    if command is None:  # called from Python, not from main(): record the call
-        command = f"run_experiment({protocol!r}, {env_id!r}, out={str(out)!r}, algos={list(algos)}, seeds={list(seeds)}, timesteps={timesteps!r}, hyperparams={hyperparams!r})"
-    overrides = dict(hyperparams or {})
-    if not algos or not seeds:
-        raise ValueError("--algos and --seeds need at least one value each")
-    if len(set(seeds)) != len(seeds) or len(set(algos)) != len(algos):
-        raise ValueError(f"duplicate values in --algos {list(algos)} or --seeds {list(seeds)}")
-    applied = split_overrides(overrides, algos)
-    configs = {algo: load_config(algo, env_id, applied[algo], hyperparams_dir) for algo in algos}
-    if timesteps is None:
-        budgets = {algo: c.n_timesteps for algo, c in configs.items()}
-        if None in budgets.values() or len(set(budgets.values())) != 1:
-            raise ValueError(f"the YAML budgets (n_timesteps) differ or are missing: {budgets}; give --timesteps")
-        timesteps = next(iter(budgets.values()))
-    default_budget = configs[algos[0]].n_timesteps or timesteps
-    for config in configs.values():  # the records show the budget actually used
-        config.entry["n_timesteps"] = int(timesteps)
-    eval_freq = int(eval_freq or max(1, default_budget // DEFAULT_EVALUATIONS))
-    checkpoint_freq = int(checkpoint_freq or eval_freq * DEFAULT_EVALS_PER_CHECKPOINT)
-    for name, value in (
-        ("--timesteps", timesteps),
-        ("--eval-freq", eval_freq),
-        ("--eval-episodes", eval_episodes),
-        ("--sweep-episodes", sweep_episodes),
-        ("--checkpoint-freq", checkpoint_freq),
-    ):
-        if int(value) < 1:
-            raise ValueError(f"{name}={value!r} must be >= 1")
-    env_kwargs = {algo: c.env_kwargs for algo, c in configs.items()}
-    if len({repr(sorted(k.items())) for k in env_kwargs.values()}) != 1:
-        raise ValueError(f"env_kwargs differ between methods ({env_kwargs}): the methods would not solve the same task")
-    support = _check_env(env_id, protocol, next(iter(env_kwargs.values())))
+    return prepare_experiment(
+        protocol,
+        env_id,
+        out,
+        algos,
+        seeds,
+        timesteps,
+        hyperparams,
+        n_jobs,
+        eval_freq,
+        eval_episodes,
+        sweep_episodes,
+        checkpoint_freq,
+        checkpoint_minutes,
+        device,
+        hyperparams_dir,
+        command,
+        report,
+        verbose,
+        backend,
+        address,
+        cpus_per_cell,
+        gpus_per_cell,
+        max_retries,
+    ).run()
 
-    out.mkdir(parents=True, exist_ok=True)
-    record = read_json(out / "experiment.json") or {}
-    for key, value in (("protocol", protocol), ("env_id", env_id)):
-        if record.get(key, value) != value:
-            raise ValueError(f"{out} holds a {record[key]!r} experiment ({key}), not {value!r}; use another --out")
-    record.update(
-        protocol=protocol,
-        env_id=env_id,
-        algos=list(dict.fromkeys([*record.get("algos", []), *algos])),
-        seeds=sorted(set(record.get("seeds", [])) | set(seeds)),
-        timesteps=timesteps,
-        eval_freq=eval_freq,
-        eval_episodes=eval_episodes,
-        sweep_episodes=sweep_episodes,
-        checkpoint_freq=checkpoint_freq,
-        overrides=overrides,
-        overrides_applied=applied,
-        training_support=list(support),
-        invocations=[
-            *record.get("invocations", []),
-            {"command": command, "started": time.strftime("%Y-%m-%dT%H:%M:%S"), "timesteps": timesteps},
-        ],
-    )
-    write_json(out / "experiment.json", record)
 
-    specs = [
-        CellSpec(
-            str(out),
-            protocol,
-            env_id,
-            configs[algo],
-            seed,
-            timesteps,
-            eval_freq,
-            eval_episodes,
-            sweep_episodes,
-            checkpoint_freq,
-            device,
-            command,
-        )
-        for seed in seeds
-        for algo in algos
-    ]
-    results = run_cells(specs, n_jobs or available_cores(), verbose)
-    if report:
-        path = build_report(out)
-        if verbose:
-            print(f"report: {path}", flush=True)
-    return results
+class UsageError(Exception):
+    """A command-line error found by argparse (reported in one line)."""
+
+
+class _ArgumentParser(argparse.ArgumentParser):
+    """argparse, with errors raised (``main`` prints them in one line) instead of usage + exit."""
+
+    def error(self, message: str) -> NoReturn:
+        raise UsageError(f"{message} (see {self.prog} --help)")
+
+
+def _int(text: str) -> int:
+    """An integer, also written as ``3e4`` or ``1_000`` (as YAML budgets are)."""
+    try:
+        value = float(text.replace("_", ""))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"invalid integer: {text!r}") from None
+    if not value.is_integer():
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer")
+    return int(value)
 
 
 def build_parser() -> argparse.ArgumentParser:
-    """The command-line parser of ``causaldyna-experiment``."""
-    parser = argparse.ArgumentParser(
-        prog="causaldyna-experiment", description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
+    """The command-line parser of ``causaldyna-experiment``.
+
+    rl-zoo3's forms are accepted beside the runner's: ``-n`` / ``--n-timesteps`` for ``--timesteps``,
+    ``--seed`` for ``--seeds``, ``--algo`` for ``--algos``, ``-f`` / ``--log-folder`` for ``--out`` and
+    ``-params key:value`` for ``--hyperparams key=value``.
+    """
+    parser = _ArgumentParser(
+        prog=PROG, description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
     )
     sub = parser.add_subparsers(dest="protocol", required=True)
     for protocol, help_text in (
@@ -261,71 +682,160 @@ def build_parser() -> argparse.ArgumentParser:
             required=True,
             help="env id; a base id gets the protocol's variant (PuckMass-v0 -> PuckMassUnbalanced-v0 for unbalanced)",
         )
-        p.add_argument("--algos", nargs="+", default=["causaldyna", "mbpo", "sac"], choices=sorted(ALGORITHMS))
-        p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
-        p.add_argument("--timesteps", type=int, default=None, help="budget of every cell (default: the YAML's n_timesteps)")
-        p.add_argument("--out", required=True, help="experiment folder (rerun with the same one to resume)")
+        p.add_argument("--algos", "--algo", nargs="+", default=["causaldyna", "mbpo", "sac"], choices=sorted(ALGORITHMS))
+        p.add_argument("--seeds", "--seed", nargs="+", type=_int, default=[0, 1, 2])
+        p.add_argument(
+            "--timesteps",
+            "-n",
+            "--n-timesteps",
+            type=_int,
+            default=None,
+            help="budget of every cell (default: the YAML's n_timesteps)",
+        )
+        p.add_argument("--out", "-f", "--log-folder", required=True, help="experiment folder (rerun with the same one to resume)")
         p.add_argument(
             "--hyperparams",
+            "-params",
             nargs="+",
             default=[],
             metavar="KEY=VALUE",
-            help="overrides, applied to every method that has the key",
+            help="overrides (key=value or key:value), applied to every method that has the key",
         )
         p.add_argument("--hyperparams-dir", default=None, help="folder of <algo>.yml (default: the package's)")
-        p.add_argument("--n-jobs", type=int, default=None, help="parallel processes (default: the cores available)")
+        p.add_argument("--n-jobs", type=_int, default=None, help="parallel processes (default: the cores available)")
         p.add_argument(
             "--eval-freq",
-            type=int,
+            type=_int,
             default=None,
-            help=f"env steps between learning-curve points (default: YAML budget / {DEFAULT_EVALUATIONS})",
+            help=f"env steps between learning-curve points (default: the experiment's, or --timesteps / {DEFAULT_EVALUATIONS}); "
+            "the curve also gets a point at the end",
         )
-        p.add_argument("--eval-episodes", type=int, default=10, help="episodes per value / draws per group at each point")
-        p.add_argument("--sweep-episodes", type=int, default=10, help="episodes per value of the final sweep")
+        p.add_argument("--eval-episodes", type=_int, default=10, help="episodes per value / draws per group at each point")
+        p.add_argument("--sweep-episodes", type=_int, default=10, help="episodes per value of the final sweep")
         p.add_argument(
-            "--checkpoint-freq",
-            type=int,
-            default=None,
-            help=f"env steps between checkpoints (default: {DEFAULT_EVALS_PER_CHECKPOINT} evaluations)",
+            "--checkpoint-freq", type=_int, default=None, help="env steps between checkpoints (default: none by steps)"
+        )
+        p.add_argument(
+            "--checkpoint-minutes",
+            type=float,
+            default=DEFAULT_CHECKPOINT_MINUTES,
+            help=f"wall-time minutes between checkpoints (default: {DEFAULT_CHECKPOINT_MINUTES:g}; 0: none by time)",
         )
         p.add_argument("--device", default="cpu")
+        p.add_argument("--backend", choices=BACKENDS, default="local", help="local processes (default) or one Ray task per cell")
+        p.add_argument("--address", default=None, help="Ray cluster address (default: start a local Ray instance)")
+        p.add_argument("--cpus-per-cell", type=float, default=1.0, help="CPUs Ray reserves per cell (default 1)")
+        p.add_argument(
+            "--gpus-per-cell", type=float, default=0.0, help="GPUs Ray reserves per cell, e.g. 0.25 (needs --device cuda)"
+        )
+        p.add_argument(
+            "--max-retries",
+            type=_int,
+            default=3,
+            help="Ray reruns of a cell whose worker died, each from its checkpoint (default 3)",
+        )
         p.add_argument("--no-report", action="store_true", help="skip the report at the end")
         p.add_argument("-q", "--quiet", action="store_true")
     p = sub.add_parser("report", help="(re)build the report of an experiment folder")
-    p.add_argument("--out", required=True)
+    p.add_argument("--out", "-f", "--log-folder", required=True)
     return parser
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of ``causaldyna-experiment``; returns the exit status (1 if a cell failed)."""
-    argv = list(sys.argv[1:] if argv is None else argv)
-    args = build_parser().parse_args(argv)
-    if args.protocol == "report":
-        print(build_report(args.out))
-        return 0
-    results = run_experiment(
-        args.protocol,
-        args.env,
-        args.out,
-        algos=args.algos,
-        seeds=args.seeds,
-        timesteps=args.timesteps,
-        hyperparams=parse_overrides(args.hyperparams),
-        n_jobs=args.n_jobs,
-        eval_freq=args.eval_freq,
-        eval_episodes=args.eval_episodes,
-        sweep_episodes=args.sweep_episodes,
-        checkpoint_freq=args.checkpoint_freq,
-        device=args.device,
-        hyperparams_dir=args.hyperparams_dir,
-        command=command_line(argv),
-        report=not args.no_report,
-        verbose=0 if args.quiet else 1,
-    )
-    failed = [r for r in results if r.get("status") == "failed"]
+def _fail(message: str, exc: BaseException | None = None, prog: str = PROG) -> int:
+    """Print a one-line error (``CAUSALDYNA_TRACEBACK=1``: the traceback instead) and return exit status 2."""
+    from sb3_causaldyna.zoo.cli import TRACEBACK_ENV_VAR
+
+    if exc is not None and os.environ.get(TRACEBACK_ENV_VAR) == "1":
+        raise exc
+    print(f"{prog}: error: {' '.join(message.split())}", file=sys.stderr)
+    return 2
+
+
+def _summary(results: Sequence[dict[str, Any]], command: str) -> int:
+    """Print what did not finish, and how to resume; return the exit status."""
+    failed = [r for r in results if r.get("status") in ("failed", "busy")]
     for r in failed:
-        print(f"failed: {r.get('error')}", file=sys.stderr)
+        print(f"{PROG}: {r.get('cell', '?')}: {r['status']}: {r.get('error')}", file=sys.stderr)
+    stopped = [r for r in results if r.get("status") in ("interrupted", "not started")]
+    reason = stop_requested()
+    if stopped or reason:
+        parts = [
+            f"{r.get('cell')} checkpointed at step {r.get('resumes_from', r.get('num_timesteps'))}"
+            if r.get("status") == "interrupted"
+            else f"{r.get('cell')} not started"
+            for r in stopped
+        ]
+        print(f"{PROG}: interrupted ({reason or 'stop file'}): {', '.join(parts) or 'no cell was running'}.", file=sys.stderr)
+        print(f"{PROG}: rerun the same command to resume:\n    {command}", file=sys.stderr, flush=True)
+        signum = stop_signal()
+        return 128 + signum if signum else 1
     return 1 if failed else 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``causaldyna-experiment``.
+
+    :return: the exit status: 0 when every cell finished (or was finished already), 1 if a cell failed,
+        2 for an error in the command, its values or the folder (one line, nothing written), and
+        128 + the signal's number (130 for Ctrl-C) after a stop request.
+    """
+    argv = list(sys.argv[1:] if argv is None else argv)
+    command = command_line(argv)
+    try:
+        args = build_parser().parse_args(argv)
+        if args.protocol == "report":
+            print(build_report(args.out))
+            return 0
+        plan = prepare_experiment(
+            args.protocol,
+            args.env,
+            args.out,
+            algos=args.algos,
+            seeds=args.seeds,
+            timesteps=args.timesteps,
+            hyperparams=parse_overrides(args.hyperparams),
+            n_jobs=args.n_jobs,
+            eval_freq=args.eval_freq,
+            eval_episodes=args.eval_episodes,
+            sweep_episodes=args.sweep_episodes,
+            checkpoint_freq=args.checkpoint_freq,
+            checkpoint_minutes=args.checkpoint_minutes,
+            device=args.device,
+            hyperparams_dir=args.hyperparams_dir,
+            command=command,
+            report=not args.no_report,
+            verbose=0 if args.quiet else 1,
+            backend=args.backend,
+            address=args.address,
+            cpus_per_cell=args.cpus_per_cell,
+            gpus_per_cell=args.gpus_per_cell,
+            max_retries=args.max_retries,
+        )
+    except UsageError as exc:
+        return _fail(str(exc))
+    except RunnerError as exc:
+        return _fail(str(exc), exc)
+    except KeyboardInterrupt:
+        print(f"{PROG}: interrupted before any cell started; nothing was written", file=sys.stderr)
+        return 130
+    except Exception as exc:
+        # imported here: the zoo imports rl-zoo3's experiment manager and Optuna, which a run does not need
+        from sb3_causaldyna.zoo.exp_manager import SETUP_ERRORS, one_line_message
+
+        if isinstance(exc, SETUP_ERRORS):
+            return _fail(one_line_message(exc), exc)
+        raise
+    try:
+        results = plan.run()
+    except RunnerError as exc:
+        return _fail(str(exc), exc)
+    except KeyboardInterrupt:  # a second signal: stopped at once
+        print(
+            f"{PROG}: stopped at once; every cell resumes from its last checkpoint when you rerun:\n    {command}",
+            file=sys.stderr,
+        )
+        return 128 + (stop_signal() or 2)
+    return _summary(results, command)
 
 
 if __name__ == "__main__":
