@@ -65,6 +65,8 @@ from sb3_causaldyna.experiments.report import build_report
 PROG = "causaldyna-experiment"
 #: Learning-curve evaluations per budget when ``--eval-freq`` is not given.
 DEFAULT_EVALUATIONS = 25
+#: Episodes per value / draws per group of a new experiment's evaluations and final sweep.
+DEFAULT_EPISODES = 10
 DEFAULT_CHECKPOINT_MINUTES = DEFAULT_CHECKPOINT_INTERVAL_S / 60
 BACKENDS = ("local", "ray")
 #: Files of the runner's own in a folder that is not an experiment folder yet (a run stopped before writing experiment.json).
@@ -399,8 +401,8 @@ def prepare_experiment(
     hyperparams: dict[str, Any] | None = None,
     n_jobs: int | None = None,
     eval_freq: int | None = None,
-    eval_episodes: int = 10,
-    sweep_episodes: int = 10,
+    eval_episodes: int | None = None,
+    sweep_episodes: int | None = None,
     checkpoint_freq: int | None = None,
     checkpoint_minutes: float | None = DEFAULT_CHECKPOINT_MINUTES,
     device: str = "cpu",
@@ -471,11 +473,13 @@ def prepare_experiment(
     for config in configs.values():
         _check_construction(config)
 
-    existing = _existing_record(out)
+    # an experiment keeps the evaluation settings it started with (its cells' config.json hold them);
+    # a new one gets DEFAULT_EVALUATIONS curve points over its budget and 10 episodes
+    existing = _existing_record(out) or {}
     if eval_freq is None:
-        # an experiment keeps the curve grid it started with (its cells' config.json hold it); a new one gets DEFAULT_EVALUATIONS points
-        recorded = (existing or {}).get("eval_freq")
-        eval_freq = int(recorded) if recorded else max(1, int(timesteps) // DEFAULT_EVALUATIONS)
+        eval_freq = int(existing.get("eval_freq") or max(1, int(timesteps) // DEFAULT_EVALUATIONS))
+    eval_episodes = int(existing.get("eval_episodes") or DEFAULT_EPISODES) if eval_episodes is None else eval_episodes
+    sweep_episodes = int(existing.get("sweep_episodes") or DEFAULT_EPISODES) if sweep_episodes is None else sweep_episodes
     interval_s = float(checkpoint_minutes) * 60 if checkpoint_minutes else None
     specs = [
         CellSpec(
@@ -567,8 +571,8 @@ def run_experiment(
     hyperparams: dict[str, Any] | None = None,
     n_jobs: int | None = None,
     eval_freq: int | None = None,
-    eval_episodes: int = 10,
-    sweep_episodes: int = 10,
+    eval_episodes: int | None = None,
+    sweep_episodes: int | None = None,
     checkpoint_freq: int | None = None,
     checkpoint_minutes: float | None = DEFAULT_CHECKPOINT_MINUTES,
     device: str = "cpu",
@@ -596,8 +600,8 @@ def run_experiment(
     :param n_jobs: parallel processes (default: the cores available); with Ray and no ``address``, the CPUs of the local instance.
     :param eval_freq: env steps between learning-curve points (default: the experiment's recorded one, or ``timesteps / 25``).
         The curve always has a point at the end of training as well.
-    :param eval_episodes: episodes per value / draws per group at each point.
-    :param sweep_episodes: episodes per value of the final sweep.
+    :param eval_episodes: episodes per value / draws per group at each point (default: the experiment's recorded one, or 10).
+    :param sweep_episodes: episodes per value of the final sweep (default: the experiment's recorded one, or 10).
     :param checkpoint_freq: env steps between checkpoints (default: none by steps).
     :param checkpoint_minutes: wall-time minutes between checkpoints (default 15; ``None`` or 0: none by time).
     :param device: torch device of every cell.
@@ -710,8 +714,18 @@ def build_parser() -> argparse.ArgumentParser:
             help=f"env steps between learning-curve points (default: the experiment's, or --timesteps / {DEFAULT_EVALUATIONS}); "
             "the curve also gets a point at the end",
         )
-        p.add_argument("--eval-episodes", type=_int, default=10, help="episodes per value / draws per group at each point")
-        p.add_argument("--sweep-episodes", type=_int, default=10, help="episodes per value of the final sweep")
+        p.add_argument(
+            "--eval-episodes",
+            type=_int,
+            default=None,
+            help=f"episodes per value / draws per group at each point (default: the experiment's, or {DEFAULT_EPISODES})",
+        )
+        p.add_argument(
+            "--sweep-episodes",
+            type=_int,
+            default=None,
+            help=f"episodes per value of the final sweep (default: the experiment's, or {DEFAULT_EPISODES})",
+        )
         p.add_argument(
             "--checkpoint-freq", type=_int, default=None, help="env steps between checkpoints (default: none by steps)"
         )
