@@ -12,15 +12,14 @@ from pathlib import Path
 
 import pandas as pd
 import pytest
+from runner_helpers import TINY, checkpoint_counts
 
 from sb3_causaldyna.experiments import load_config, parse_overrides, resolve_env_id, run_experiment
 from sb3_causaldyna.experiments.config import split_overrides
 from sb3_causaldyna.experiments.runner import main
 
 ALGOS = ["sac", "causaldyna", "mbpo"]
-#: tiny, fast cells: a few gradient steps and one short model fit
-TINY = {"learning_starts": 100, "gradient_steps": 1, "model_train_freq": 100, "model_max_epochs": 1}
-TINY_ARGS = [f"{k}={v}" for k, v in TINY.items()]
+TINY_ARGS = [f"{k}={v}" for k, v in TINY.items()]  # the runner's own form (test_experiments_reliability uses rl-zoo3's)
 EVAL = {"eval_freq": 100, "eval_episodes": 1, "sweep_episodes": 1, "checkpoint_freq": 100}
 
 
@@ -176,4 +175,6 @@ def test_killed_run_resumes_from_checkpoint(tmp_path):
     assert result["command"] == shlex.join(["causaldyna-experiment", *args])
     assert result["sessions"][-1]["from_timesteps"] == killed_at and result["sessions"][-1]["resumed"]
     assert pd.read_csv(out / "sac" / "seed_0" / "learning_curve.csv")["timesteps"].tolist() == list(range(0, 1300, 100))
+    # every transition and update is there: the resume dropped none (the work after the checkpoint was redone)
+    assert checkpoint_counts(out / "sac" / "seed_0") == (1200, 1200, 1100)
     assert len(read(out / "experiment.json")["invocations"]) == 2

@@ -37,10 +37,10 @@ def test_final_model_reproduces_the_sweep_and_resume_is_lossless(tmp_path):
     # every transition stored and every update made (train() from step 101 on, one gradient step each)
     assert checkpoint_counts(cell) == (300, 300, 200)
     result = read(cell / "result.json")
-    assert result["model"] == "model.zip" and (cell / "checkpoint" / result["checkpoint"] / "model.zip").is_file()
+    assert result["model"] == "checkpoint/step_300/model.zip"
 
     # the sweep recomputed from the saved model equals the recorded one
-    model = CausalDyna.load(cell / "model.zip", device="cpu")
+    model = CausalDyna.load(cell / result["model"], device="cpu")
     recomputed = sweep_fractional_success(model, gym.make("PuckMass-v0"), n_episodes=1, seed=EVAL_SEED)
     recomputed.to_csv(tmp_path / "recomputed.csv", index=False)
     pd.testing.assert_frame_equal(pd.read_csv(tmp_path / "recomputed.csv"), pd.read_csv(cell / "sweep.csv"))
@@ -151,9 +151,9 @@ def test_resumes_an_experiment_of_the_previous_runner(tmp_path):
         assert result["status"] == "finished" and result["num_timesteps"] == 500
         assert [(s["from_timesteps"], s["resumed"]) for s in result["sessions"]] == [(0, False), (resumed_from, True)]
         assert curve_rows(cell) == [0, 100, 200, 300, 400, 500]
-        # the old checkpoint at step n lacked step n's update (it was taken before it); every later one is there
-        # (the replay buffer, 500 transitions, is full)
-        assert checkpoint_counts(cell) == (500, 500, 500 - 100 - 1)
+        # the old checkpoint at step n lacked step n's transition and update (it was taken before them);
+        # every step after it is complete
+        assert checkpoint_counts(cell) == (500, 500 - 1, 500 - 100 - 1)
     assert len(read(out / "experiment.json")["invocations"]) == 2
 
 
@@ -208,6 +208,12 @@ def test_input_errors_are_one_line_exit_2_and_write_nothing(tmp_path, capsys, ex
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith("causaldyna-experiment") and message in err and "Traceback" not in err
     assert not out.exists()
+
+
+def test_report_of_a_folder_that_is_not_an_experiment_is_one_line(tmp_path, capsys):
+    assert main(["report", "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "experiment.json" in err and not (tmp_path / "report.md").exists()
 
 
 def test_train_cli_forms_are_accepted():

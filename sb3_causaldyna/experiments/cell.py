@@ -5,8 +5,8 @@ A cell lives in ``<out>/<algo>/seed_<seed>/``:
 - ``config.json`` -- what identifies the cell (protocol, env, hyperparameters, evaluation settings);
   a rerun with different values is refused rather than mixing two experiments in one curve;
 - ``learning_curve.csv`` -- ``timesteps, fsr_<group>..., eval_time_s`` (see :class:`FractionalSuccessCallback`);
-- ``sweep.csv`` -- the final FSR sweep, one row per episode, computed from ``model.zip``;
-- ``model.zip`` -- the final model (the one the sweep and the result describe; ``CausalDyna.load`` etc.);
+- ``sweep.csv`` -- the final FSR sweep, one row per episode, computed from the final model, which is
+  the latest checkpoint's ``model.zip`` (``result.json``'s ``model`` names it);
 - ``result.json`` -- status (``running``, ``finished``, ``interrupted``, ``failed``), counters, wall time,
   summaries, versions, machine and the command of every session;
 - ``checkpoint/state.json`` + ``checkpoint/step_<n>/`` -- ``model.zip`` (``model.save``: policy,
@@ -582,18 +582,6 @@ def run_cell(spec: CellSpec, verbose: int = 1) -> dict[str, Any]:
         lock.release()
 
 
-def _publish(source: Path, target: Path) -> None:
-    """Make ``target`` a copy of ``source`` atomically (a hard link where the file system allows)."""
-    tmp = target.with_name(f".{target.name}.tmp")
-    tmp.unlink(missing_ok=True)
-    try:
-        os.link(source, tmp)
-    except OSError:
-        shutil.copy2(source, tmp)
-        fsync_path(tmp)
-    os.replace(tmp, target)
-
-
 def _train_and_record(spec: CellSpec, result: dict[str, Any], verbose: int) -> dict[str, Any]:
     import gymnasium as gym
     from stable_baselines3.common.env_util import make_vec_env
@@ -695,7 +683,6 @@ def _train_and_record(spec: CellSpec, result: dict[str, Any], verbose: int) -> d
                 print(f"[{spec.name}] interrupted ({stop.reason}): checkpoint at step {at}", flush=True)
             return result
         write_csv(spec.cell_dir / "learning_curve.csv", curve.curve_frame())
-        _publish(checkpoint.latest.directory / "model.zip", spec.cell_dir / "model.zip")
 
         sweep = sweep_fractional_success(model, eval_env, n_episodes=spec.sweep_episodes, seed=EVAL_SEED)
         write_csv(spec.cell_dir / "sweep.csv", sweep)
@@ -714,8 +701,7 @@ def _train_and_record(spec: CellSpec, result: dict[str, Any], verbose: int) -> d
             command=spec.command,
             hyperparams=config.entry,
             overrides=config.overrides,
-            model="model.zip",
-            checkpoint=checkpoint.latest.directory.name,
+            model=str((checkpoint.latest.directory / "model.zip").relative_to(spec.cell_dir)),
         )
         write_json(spec.cell_dir / "result.json", result)
         if verbose:

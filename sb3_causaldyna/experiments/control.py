@@ -2,7 +2,7 @@
 
 - :class:`FolderLock` -- an exclusive ``flock`` on a file (``<out>/.lock`` for the whole experiment,
   ``<cell>/.lock`` for one cell), released by the kernel when its process dies, so a killed run never
-  leaves a stale lock behind. The holder's pid, host, start time and command are written into the file
+  leaves a stale lock behind (the file is removed on a normal release). The holder's pid, host, start time and command are written into the file
   for the message another run gets. ``flock`` works across machines on NFS (Linux emulates it with
   POSIX locks there); a shared file system without lock support gives an ``OSError`` at the start.
 - Stop requests: the first SIGINT or SIGTERM asks the running cells to checkpoint at the end of the
@@ -71,18 +71,26 @@ class FolderLock:
 
             warnings.warn(f"no file locking on this platform: nothing stops a second run from writing {self.what}", stacklevel=2)
             return self
-        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            holder = _read_holder(fd)
+        while True:
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                holder = _read_holder(fd)
+                os.close(fd)
+                raise FolderBusy(
+                    f"{self.what} is in use by another run ({holder}); wait for it to end or stop it, then rerun"
+                ) from None
+            except OSError:
+                os.close(fd)
+                raise
+            # the holder before us may have removed the file between our open and our flock: lock the file that is there now
+            try:
+                if os.fstat(fd).st_ino == os.stat(self.path).st_ino:
+                    break
+            except FileNotFoundError:
+                pass
             os.close(fd)
-            raise FolderBusy(
-                f"{self.what} is in use by another run ({holder}); wait for it to end or stop it, then rerun"
-            ) from None
-        except OSError:
-            os.close(fd)
-            raise
         info = {
             "pid": os.getpid(),
             "host": platform.node(),
@@ -95,8 +103,10 @@ class FolderLock:
         return self
 
     def release(self) -> None:
-        """Release the lock (the file stays: removing it could race with a run that just opened it)."""
+        """Remove the lock file and release the lock (a run killed before this leaves the file, unlocked: harmless)."""
         if self._fd is not None:
+            with contextlib.suppress(FileNotFoundError):
+                self.path.unlink()  # while still holding it: a waiting run then retries on a new file
             os.close(self._fd)  # closing the descriptor releases the flock
             self._fd = None
 

@@ -344,16 +344,17 @@ class ExperimentPlan:
         :raises RunnerError: if the folder changed since :func:`prepare_experiment` in a way that refuses this run.
         """
         created = not self.out.exists()
-        self.out.mkdir(parents=True, exist_ok=True)
         lock = FolderLock(self.out / ".lock", f"experiment folder {self.out}", self.command)
         try:
+            self.out.mkdir(parents=True, exist_ok=True)
             lock.acquire()
-        except FolderBusy:
+        except (FolderBusy, OSError) as exc:
             if created:
                 with contextlib.suppress(OSError):
-                    (self.out / ".lock").unlink()
                     self.out.rmdir()
-            raise
+            if isinstance(exc, FolderBusy):
+                raise
+            raise RunnerError(f"--out {self.out}: cannot create or lock it ({type(exc).__name__}: {exc})") from exc
         try:
             self.check_folder()  # again, under the lock: the folder may have changed since the plan was made
             record = read_json(self.out / "experiment.json") or {}
