@@ -10,7 +10,7 @@ import time
 import pandas as pd
 import pytest
 import ray
-from runner_helpers import EVAL, EVAL_ARGS, TINY, TINY_ARGS, checkpoint_counts, read
+from runner_helpers import EVAL, EVAL_ARGS, TINY, TINY_ARGS, checkpoint_counts, cli, curve_rows, read, wait_for
 
 from sb3_causaldyna.experiments import run_experiment
 from sb3_causaldyna.experiments.runner import main
@@ -63,3 +63,20 @@ def test_killed_ray_worker_resumes_its_cell_from_the_checkpoint(tmp_path, ray_in
     assert result["sessions"][0]["pid"] != result["sessions"][1]["pid"]
     assert pd.read_csv(cell / "learning_curve.csv")["timesteps"].tolist() == list(range(0, 900, 100))
     assert checkpoint_counts(cell) == (800, 800, 700)
+
+
+def test_sigterm_to_a_runner_on_a_cluster_checkpoints_its_cells(tmp_path, ray_instance):
+    """A runner in its own process, connected with --address: SIGTERM reaches its cells through the stop file."""
+    out = tmp_path / "exp"
+    address = ray.get_runtime_context().gcs_address
+    args = ["ood", "--env", "PuckMass-v0", "--algos", "sac", "--seed", "0", "-n", "20000", "-f", str(out), *EVAL_ARGS[:-2]]
+    proc = cli([*args, "--backend", "ray", "--address", address, "--no-report", *TINY_ARGS])
+    cell = out / "sac" / "seed_0"
+    wait_for(lambda: (cell / "learning_curve.csv").is_file() and len(curve_rows(cell)) >= 2, proc, timeout=180)
+    proc.send_signal(signal.SIGTERM)  # ray.init() installs a SIGTERM handler of its own: the runner's must win
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 143, err
+    result = read(cell / "result.json")
+    assert result["status"] == "interrupted" and result["interrupted_by"] == "stop file"
+    assert checkpoint_counts(cell)[:2] == (result["resumes_from"],) * 2
+    assert not (out / ".stop-requested").exists()

@@ -135,9 +135,9 @@ class _StopState:
     def __init__(self) -> None:
         self.reason: str | None = None
         self.signals = 0
-        self.stop_file: Path | None = None
         self._next_poll = 0.0
         self.on_first: Callable[[str], None] | None = None
+        self.installed = False
 
 
 _STATE = _StopState()
@@ -212,12 +212,23 @@ def handle_stop_signals(on_first: Callable[[str], None] | None = None) -> Iterat
         yield False
         return
     _STATE.on_first = on_first
+    _STATE.installed = True
     try:
         yield True
     finally:
         for num, handler in previous.items():
             signal.signal(num, handler)
         _STATE.on_first = None
+        _STATE.installed = False
+
+
+def reinstall_stop_signals() -> None:
+    """Put the handlers of :func:`handle_stop_signals` back in place after a library replaced them
+    (``ray.init()`` installs its own SIGTERM handler, which would end the runner without a checkpoint)."""
+    if _STATE.installed:
+        with contextlib.suppress(ValueError):  # not the main thread
+            for num in SIGNAL_NAMES:
+                signal.signal(num, _handle)
 
 
 def ignore_sigint_and_die_with_parent() -> None:

@@ -54,6 +54,7 @@ from sb3_causaldyna.experiments.control import (
     clear_stop_file,
     handle_stop_signals,
     ignore_sigint_and_die_with_parent,
+    reinstall_stop_signals,
     request_stop_file,
     reset_stop_request,
     stop_requested,
@@ -228,6 +229,7 @@ def _run_ray(specs: Sequence[CellSpec], options: RayOptions, verbose: int) -> li
             ray.init(address=options.address, log_to_driver=bool(verbose))
         else:
             ray.init(num_cpus=options.num_cpus, log_to_driver=bool(verbose))
+        reinstall_stop_signals()  # ray.init() replaced the SIGTERM handler with one that ends the runner at once
     task = ray.remote(num_cpus=options.cpus_per_cell, num_gpus=options.gpus_per_cell, max_retries=options.max_retries)(_ray_cell)
     refs = [task.remote(spec, verbose) for spec in specs]
     index = {ref: i for i, ref in enumerate(refs)}
