@@ -211,6 +211,14 @@ class Checkpoint:
                 raise CheckpointError(f"{path}: its SHA-256 differs from the one written (corrupt)")
 
 
+def _read_info(directory: Path) -> dict[str, Any] | None:
+    """A checkpoint folder's ``checkpoint.json``; ``None`` if it has none (the earlier format) or it is unreadable."""
+    try:
+        return read_json(directory / CHECKPOINT_INFO)
+    except (OSError, ValueError):
+        return None
+
+
 def _sha256(path: Path) -> str:
     digest = hashlib.sha256()
     with open(path, "rb") as f:
@@ -259,7 +267,7 @@ class CheckpointStore:
             for entry in entries:
                 directory = self.directory / entry["directory"]
                 if (directory / "model.zip").is_file():
-                    info = read_json(directory / CHECKPOINT_INFO) if (directory / CHECKPOINT_INFO).is_file() else None
+                    info = _read_info(directory)
                     found.append(Checkpoint(directory, info or {k: v for k, v in entry.items() if k != "previous"}))
         listed = {c.directory.name for c in found}
         others = []
@@ -267,10 +275,7 @@ class CheckpointStore:
             match = _STEP_DIR.fullmatch(directory.name)
             if match is None or directory.name in listed or not (directory / "model.zip").is_file():
                 continue
-            info = None
-            with contextlib.suppress(OSError, ValueError):
-                info = read_json(directory / CHECKPOINT_INFO)
-            others.append(Checkpoint(directory, info or {"num_timesteps": int(match[1])}))
+            others.append(Checkpoint(directory, _read_info(directory) or {"num_timesteps": int(match[1])}))
         others.sort(key=lambda c: (c.num_timesteps, c.directory.stat().st_mtime), reverse=True)
         return found + others
 
@@ -465,14 +470,6 @@ class CellCheckpointCallback(BaseCallback):
         self.last_saved = self.latest.num_timesteps
         self.last_save_time = time.monotonic()
         return self.latest
-
-
-def read_checkpoint_state(directory: Path) -> dict[str, Any] | None:
-    """The ``state.json`` of a checkpoint folder, or ``None`` when it names no complete checkpoint."""
-    state = CheckpointStore(directory).read_state()
-    if state is None or not (Path(directory) / state["directory"] / "model.zip").is_file():
-        return None
-    return state
 
 
 def identity_conflict(spec: CellSpec) -> str | None:
