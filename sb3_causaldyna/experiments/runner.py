@@ -760,10 +760,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _fail(message: str, exc: BaseException | None = None, prog: str = PROG) -> int:
     """Print a one-line error (``CAUSALDYNA_TRACEBACK=1``: the traceback instead) and return exit status 2."""
-    from sb3_causaldyna.zoo.cli import TRACEBACK_ENV_VAR
+    if exc is not None:
+        from sb3_causaldyna.zoo.cli import TRACEBACK_ENV_VAR  # the train CLI's switch, one name for both
 
-    if exc is not None and os.environ.get(TRACEBACK_ENV_VAR) == "1":
-        raise exc
+        if os.environ.get(TRACEBACK_ENV_VAR) == "1":
+            raise exc
     print(f"{prog}: error: {' '.join(message.split())}", file=sys.stderr)
     return 2
 
