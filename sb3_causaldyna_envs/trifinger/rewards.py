@@ -163,9 +163,12 @@ def picking_terms(
 ) -> np.ndarray:
     """The 8 CausalWorld picking terms, ``[batch, 8]``.
 
-    1. decrease of ``|z_block - z_goal|``; 2. ``-|z_block - z_goal|``;
-    3. decrease of the block's horizontal distance to the arena centre; 4. minus that distance;
-    5. decrease of the fingertips-to-block distance (Frobenius); 6. minus that distance;
+    1. decrease of ``|z_block - z_goal|``;
+    2. ``-|z_block - z_goal|``;
+    3. decrease of the block's horizontal distance to the arena centre;
+    4. minus that distance;
+    5. decrease of the fingertips-to-block distance (Frobenius);
+    6. minus that distance;
     7. minus the sum of the two smallest per-tip means of ``|tip - block|`` after zeroing the
        components smaller than the block size (the fingers "outside the bounding box");
     8. minus the norm of the joint-velocity change.
