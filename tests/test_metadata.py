@@ -1,0 +1,54 @@
+"""One version source, typed packages, and citation / changelog metadata that agree with it."""
+
+from __future__ import annotations
+
+import importlib.metadata
+import re
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+import sb3_causaldyna
+import sb3_causaldyna_envs
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover - Python 3.10
+    tomllib = pytest.importorskip("tomli")
+
+ROOT = Path(__file__).resolve().parents[1]
+VERSION_FILE = Path(sb3_causaldyna.__file__).parent / "version.txt"
+
+
+def pyproject() -> dict:
+    return tomllib.loads((ROOT / "pyproject.toml").read_text())
+
+
+def test_version_has_one_source() -> None:
+    version = VERSION_FILE.read_text().strip()
+    assert re.fullmatch(r"\d+\.\d+\.\d+([.-]?(a|b|rc|dev|post)\d*)?", version), version
+    assert sb3_causaldyna.__version__ == version
+    project = pyproject()
+    # pyproject.toml states no version of its own: setuptools reads the same file
+    assert "version" not in project["project"] and "version" in project["project"]["dynamic"]
+    assert project["tool"]["setuptools"]["dynamic"]["version"] == {"file": "sb3_causaldyna/version.txt"}
+    installed = importlib.metadata.version("sb3-causaldyna")
+    assert installed == version, f"installed metadata says {installed}, version.txt {version}: reinstall (pip install -e .)"
+
+
+@pytest.mark.parametrize("package", [sb3_causaldyna, sb3_causaldyna_envs])
+def test_packages_are_marked_typed_and_ship_the_marker(package) -> None:
+    assert (Path(package.__file__).parent / "py.typed").is_file()
+    assert "py.typed" in pyproject()["tool"]["setuptools"]["package-data"][package.__name__]
+
+
+def test_citation_and_changelog_name_the_current_version() -> None:
+    citation = yaml.safe_load((ROOT / "CITATION.cff").read_text())
+    assert str(citation["version"]) == sb3_causaldyna.__version__
+    assert citation["preferred-citation"]["title"].startswith("CausalDyna: Improving Generalization")
+    assert "uy602F8cTrh" in citation["preferred-citation"]["url"]
+    changelog = (ROOT / "CHANGELOG.md").read_text()
+    assert "## [Unreleased]" in changelog
+    assert re.search(rf"^## \[{re.escape(sb3_causaldyna.__version__)}\] - \d{{4}}-\d{{2}}-\d{{2}}$", changelog, re.M)
