@@ -38,7 +38,7 @@ from sb3_causaldyna import CausalDyna
 from sb3_causaldyna.buffers import real_transitions
 from sb3_causaldyna.dynamics.model import DynamicsModel
 from sb3_causaldyna.dynamics.trainer import FitResult
-from sb3_causaldyna.experiments.records import machine_description, software_versions, write_json
+from sb3_causaldyna.experiments.records import machine_description, read_json, software_versions, write_json
 
 
 def elite_mse(model: DynamicsModel, obs: th.Tensor, actions: th.Tensor, next_obs: th.Tensor, rewards: th.Tensor) -> float:
@@ -113,7 +113,7 @@ class CapComparison(CausalDyna):
             copies[own] = (fit, copy.deepcopy(self.dynamics_model))
             names = ["capped", "uncapped"] if first else list(WARM_VARIANTS)
             record = {
-                "refit": self.n_model_fits,
+                "refit": self.n_model_fits,  # 0-based: the first fit is 0
                 "timesteps": self.num_timesteps,
                 "n_data": int(obs.shape[0]),
                 "first_fit": first,
@@ -155,7 +155,7 @@ def render(result: dict[str, Any]) -> str:
                 else f"{f['holdout_mse']:.4f} / {f.get('fresh_mse', float('nan')):.4f} / {f['epochs']} / {f['seconds']}"
             )
         lines.append(
-            f"| {r['refit']}{' (first)' if r['first_fit'] else ''} | {r['timesteps']} | {r['n_data']} | "
+            f"| {r['refit'] + 1}{' (first)' if r['first_fit'] else ''} | {r['timesteps']} | {r['n_data']} | "
             + " | ".join(cells)
             + " |"
         )
@@ -202,7 +202,12 @@ def main() -> None:
     )
     parser.add_argument("--label", default="model_fit_caps")
     parser.add_argument("--out", default="results")
+    parser.add_argument("--render", default=None, metavar="JSON", help="only rewrite the .md beside a result file")
     args = parser.parse_args()
+    if args.render:
+        path = Path(args.render)
+        path.with_suffix(".md").write_text(render(read_json(path)))
+        return
     th.set_num_threads(1)
     start = time.perf_counter()
     extra = {} if args.learning_starts is None else {"learning_starts": args.learning_starts}
