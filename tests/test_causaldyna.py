@@ -152,6 +152,12 @@ def test_counterfactual_mass_is_written_as_the_env_observes_it(normalize):
     factual = buf.observations[:n][~buf.counterfactual[:n], index]
     real = th.as_tensor(model.replay_buffer.observations[: model.replay_buffer.pos, 0, index])
     assert th.isin(factual, real).all()
+    # the TriFinger clock, declared in observed units, is carried forward exactly, never past the episode's end
+    ((name, (step, end)),) = reference.unwrapped.observation_layout.clocks
+    t = reference.unwrapped.observation_layout.index(name)
+    now, nxt = buf.observations[:n, t], buf.next_observations[:n, t]
+    assert th.equal(nxt, now + th.tensor(step, dtype=th.float32))
+    assert bool((now > end + abs(step) / 2).all())
 
 
 @pytest.mark.parametrize("real_ratio", [0.2, 0.5, 1.0])

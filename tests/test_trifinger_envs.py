@@ -82,6 +82,19 @@ def test_layout_and_initial_state():
     assert make("PushingMass-v0", skip_frame=3).episode_steps == 833
 
 
+@pytest.mark.parametrize("normalize,skip", [(True, 10), (False, 3)])
+def test_the_clock_is_declared_in_observed_units(normalize, skip):
+    env = make("PushingMass-v0", normalize_observations=normalize, skip_frame=skip, episode_seconds=0.6)
+    ((name, (step, end)),) = env.observation_layout.clocks
+    i = env.observation_layout.index(name)
+    obs, _ = env.reset(seed=0)
+    for t in range(env.episode_steps):
+        nxt, _, _, truncated, _ = env.step(env.action_space.sample())
+        assert nxt[i] == pytest.approx(obs[i] + step, abs=1e-6)
+        assert truncated == bool(abs(nxt[i] - end) < abs(step) / 2)
+        obs = nxt
+
+
 def test_constant_fields_stay_constant_and_time_runs_out():
     env = make("PickingMass-v0", skip_frame=3, episode_seconds=0.12)
     obs, _ = env.reset(seed=1)

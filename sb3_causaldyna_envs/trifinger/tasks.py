@@ -15,6 +15,7 @@ CausalWorld's ``normalize_observations=True``; ``normalize_observations=False`` 
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 from collections.abc import Mapping, Sequence
 from typing import Any, ClassVar
 
@@ -214,7 +215,12 @@ class TriFingerTaskEnv(PropertyEnv):
             raise ValueError(f"normalize_observations={normalize_observations!r}: must be True or False")
         self.normalize_observations = bool(normalize_observations)
         bounds = {"time_left": (0.0, self.episode_seconds), **OBSERVATION_BOUNDS} if self.normalize_observations else None
-        self.observation_layout = type(self).observation_layout.with_bounds(bounds)
+        layout = type(self).observation_layout.with_bounds(bounds)
+        # The clock: time left falls by dt every step and the episode is truncated when it reaches 0,
+        # in observed units (a model carries it forward exactly and ends its branches there).
+        i = layout.index("time_left")
+        clock = (-self.dt * float(layout.scale[i]), float(layout.offset[i]))
+        self.observation_layout = replace(layout, clocks=(("time_left", clock),))
 
         self.action_space = spaces.Box(-1.0, 1.0, (9,), np.float32)
         self.observation_space = spaces.Box(-np.inf, np.inf, (self.observation_layout.size,), np.float32)
