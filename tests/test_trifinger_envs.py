@@ -88,7 +88,7 @@ def test_the_clock_is_declared_in_observed_units(normalize, skip):
     ((name, (step, end)),) = env.observation_layout.clocks
     i = env.observation_layout.index(name)
     obs, _ = env.reset(seed=0)
-    for t in range(env.episode_steps):
+    for _ in range(env.episode_steps):
         nxt, _, _, truncated, _ = env.step(env.action_space.sample())
         assert nxt[i] == pytest.approx(obs[i] + step, abs=1e-6)
         assert truncated == bool(abs(nxt[i] - end) < abs(step) / 2)

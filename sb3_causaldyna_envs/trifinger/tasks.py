@@ -15,8 +15,8 @@ CausalWorld's ``normalize_observations=True``; ``normalize_observations=False`` 
 from __future__ import annotations
 
 import math
-from dataclasses import replace
 from collections.abc import Mapping, Sequence
+from dataclasses import replace
 from typing import Any, ClassVar
 
 import numpy as np
