@@ -137,6 +137,20 @@ def test_first_fit_runs_to_convergence_then_warm_refits_keep_their_caps(tmp_path
     )
 
 
+def test_warm_refits_train_every_member_by_default():
+    """MBPO's rule is the default: every warm refit changes every member's weights, so the model
+    follows the policy's data (the pre-fit-baseline rule, ``model_prefit_baseline=True``, froze the
+    model at its first fit on PushingMass-v0; tests/test_dynamics.py checks both rules)."""
+    model = learned(tiny(seed=0), 301)
+    assert model.model_prefit_baseline is False
+    ens = model.dynamics_model.ensemble
+    before = [p.detach().clone() for p in ens.parameters()]
+    learned(model, 100, reset=False)
+    for old, new in zip(before, ens.parameters(), strict=True):
+        per_member = (old != new.detach()).flatten(1).any(1)
+        assert bool(per_member.all()), "every member trained at the warm refit"
+
+
 # ---------------------------------------------------------------------------------------- resumed runs
 def test_resumed_run_continues_the_model_random_stream(tmp_path):
     # First fit = warm refit settings, so that the loaded model's first fit draws as many numbers

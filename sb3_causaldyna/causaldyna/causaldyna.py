@@ -117,10 +117,12 @@ class CausalDyna(SAC):
     :param model_first_fit_patience: patience of the first fit.
     :param model_max_seconds: optional wall-clock cap per fit, first fit included (makes runs
         non-reproducible).
-    :param model_prefit_baseline: early stopping measures each member's improvement against its
-        holdout error before the fit (default): a member whose epochs never improve it by 1% keeps its
-        previous weights. ``False``: MBPO's official rule, the first epoch always counts as an
-        improvement, so every member keeps at least one epoch of training on the new data.
+    :param model_prefit_baseline: ``False`` (default): MBPO's official rule, the first epoch of a
+        fit always counts as an improvement, so every member keeps at least one epoch of training on
+        the new data and the model follows the policy's changing state distribution. ``True``: early
+        stopping measures each member's improvement against its holdout error before the fit, so a
+        member whose epochs never improve it by 1% keeps its previous weights (on ``PushingMass-v0``
+        this froze the model at its first fit: ``results/model_refit_rules.md``).
     :param model_retain_refits: the model buffer keeps the rollouts of this many refits (FIFO);
         1 (default): it is emptied at every refit, as the CausalDyna paper does; MBPO keeps one epoch
         of 1000 env steps, ``1000 // model_train_freq`` refits.
@@ -173,7 +175,7 @@ class CausalDyna(SAC):
         model_first_fit_max_epochs: int = 300,
         model_first_fit_patience: int = 5,
         model_max_seconds: float | None = None,
-        model_prefit_baseline: bool = True,
+        model_prefit_baseline: bool = False,
         model_retain_refits: int = 1,
         fast_update: bool = True,
         precision: str = "float32",

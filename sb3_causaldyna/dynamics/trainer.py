@@ -45,7 +45,7 @@ def fit_ensemble(
     min_improvement: float = 0.01,
     max_seconds: float | None = None,
     compute_dtype: th.dtype | None = None,
-    prefit_baseline: bool = True,
+    prefit_baseline: bool = False,
 ) -> FitResult:
     """Fit ``model`` on ``(inputs, targets)`` (raw ``[N, dim]`` tensors on the model's device).
 
@@ -57,11 +57,11 @@ def fit_ensemble(
     throughout the fit; ``None`` or a holdout no larger: all of it); a member that improved by more than
     ``min_improvement`` (relative) is snapshotted. Training stops after ``patience`` epochs in
     which no member improved, or at ``max_epochs`` / ``max_seconds``; then every member is restored
-    to its best snapshot and the ``n_elites`` best become the elites. With ``prefit_baseline`` (the
-    default) the first epoch must already beat the model's holdout error before the fit, so a member
-    that never improves by ``min_improvement`` keeps its previous weights; without it (MBPO's
-    official code, whose snapshots start at 1e10) every member's first epoch counts as an improvement,
-    so each member keeps at least one epoch of training. ``compute_dtype`` (e.g.
+    to its best snapshot and the ``n_elites`` best become the elites. Without ``prefit_baseline``
+    (the default, MBPO's official code, whose snapshots start at 1e10) every member's first epoch
+    counts as an improvement, so each member keeps at least one epoch of training; with it the first
+    epoch must already beat the model's holdout error before the fit, so a member that never improves
+    by ``min_improvement`` keeps its previous weights. ``compute_dtype`` (e.g.
     ``torch.bfloat16``) runs the forward passes under ``torch.autocast`` (reduced precision).
     """
     start = time.perf_counter()
