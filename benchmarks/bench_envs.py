@@ -4,7 +4,7 @@ Usage::
 
     python benchmarks/bench_envs.py --steps 20000 --skip-frames 10 3
 
-Writes ``results/env_speed.json`` and ``results/env_speed.md`` with the command, the machine, the
+Writes ``results/benchmarks/env_speed.json`` and ``.md`` with the command, the commit, the machine, the
 versions and the date. The time counts ``step()`` and the ``reset()`` at every truncation; env
 construction is timed separately. Actions are drawn uniformly in ``[-1, 1]`` before the timed loop.
 """
@@ -27,6 +27,7 @@ import numpy as np
 import pybullet
 
 import sb3_causaldyna_envs  # noqa: F401  (registers the ids)
+from sb3_causaldyna.experiments.records import source_commit
 
 DEFAULT_IDS = ["PushingMass-v0", "PickingMass-v0", "PushingFriction-v0"]
 
@@ -88,7 +89,7 @@ def main() -> None:
     parser.add_argument("--ids", nargs="+", default=DEFAULT_IDS, help="Gymnasium ids")
     parser.add_argument("--skip-frames", nargs="+", type=int, default=[10, 3], help="skip_frame values")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--out", type=Path, default=Path("results"), help="folder for env_speed.json/.md")
+    parser.add_argument("--out", type=Path, default=Path("results/benchmarks"), help="folder for env_speed.json/.md")
     args = parser.parse_args()
 
     load_before = os.getloadavg()
@@ -104,6 +105,7 @@ def main() -> None:
     result = {
         "command": "python " + " ".join(shlex.quote(a) for a in sys.argv),
         "date": datetime.datetime.now().astimezone().isoformat(timespec="seconds"),
+        "commit": source_commit(),
         "machine": machine(),
         "load_average_1_5_15_before": [round(x, 2) for x in load_before],
         "load_average_1_5_15_after": [round(x, 2) for x in os.getloadavg()],
@@ -140,6 +142,7 @@ def _markdown(result: dict) -> str:
         "",
         f"- command: `{result['command']}`",
         f"- date: {result['date']}",
+        f"- commit: {result.get('commit')}" + (f" ({result['commit_note']})" if result.get("commit_note") else ""),
         f"- machine: {m.get('cpu')}, {m.get('logical_cpus')} logical CPUs (threads per core: {m.get('threads_per_core')})",
         f"- load average (1/5/15 min) before: {result['load_average_1_5_15_before']}, after: {result['load_average_1_5_15_after']}",
         f"- versions: python {v['python']}, pybullet {v['pybullet']}, numpy {v['numpy']}, gymnasium {v['gymnasium']}",

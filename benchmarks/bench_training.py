@@ -1,11 +1,10 @@
-"""Training throughput of SB3 SAC, MBPO and CausalDyna side by side (issue 3 / issue 4).
+"""Training speed of SB3 SAC, MBPO and CausalDyna side by side, at the paper's settings.
 
-Usage::
+Usage (the current table, ``results/benchmarks/training_speed.md``; ``--append`` adds a run to it)::
 
-    # short run
-    python benchmarks/bench_training.py --steps 3000 --learning-starts 1000 --label before
-    # issue 4's goal: 20k random-policy transitions pre-filled, then 20 refit intervals timed
-    python benchmarks/bench_training.py --learning-starts 20000 --steps 25250 --label after
+    python benchmarks/bench_training.py --learning-starts 20000 --steps 25252 --algos sac,causaldyna --parallel --label float32 --append
+    python benchmarks/bench_training.py --learning-starts 20000 --steps 25252 --algos sac,causaldyna --parallel \
+        --model-kwargs 'precision="bfloat16"' --label bfloat16 --append
 
 Paper settings for all three: batch 256, 5 gradient steps per env step, actor/critic 2 x 256,
 lr 1e-4, buffer 100k; MBPO/CausalDyna refit every 250 env steps, K = 10, 7 members 3 x 200.
@@ -14,7 +13,7 @@ which are SB3's random-action warm-up (that is the pre-fill of the real buffer).
 runs in its own fresh process (``OMP_NUM_THREADS=1``, ``torch.set_num_threads(1)``), one after
 the other, or with ``--parallel`` all at the same time, one core each (at most one process per
 core), so that each runs under the same load. The timed window starts right after the first ``train()`` call
-(for MBPO/CausalDyna that call holds the cold first model fit on the pre-filled buffer, reported
+(for MBPO/CausalDyna that call holds the first model fit on the pre-filled buffer, reported
 separately as ``first_train_s``) and ends with ``learn()``; it therefore holds
 ``(steps - learning_starts - 1) / model_train_freq`` refits.
 
@@ -22,18 +21,11 @@ Reported per algorithm: env steps/s over the timed window and its split: env ste
 (``env.step``/``reset``, timed by a wrapper), SAC updates, model fit, rollouts (CausalDyna's
 ``timings``) and the rest (action selection, replay buffer writes, callbacks, logging).
 
-Writes ``results/bench_training_<label>.json`` and ``.md`` (command, machine, load average before
-and after every process, versions, date).
-
-Two seeds in parallel on this 2-core machine: one thread each, e.g.::
-
-    OMP_NUM_THREADS=1 python benchmarks/bench_training.py --algos causaldyna --seed 0 --label s0 &
-    OMP_NUM_THREADS=1 python benchmarks/bench_training.py --algos causaldyna --seed 1 --label s1 &
-    wait
-
-(the worker calls ``torch.set_num_threads(1)`` itself; never give torch 2 threads while anything
-else runs: on 2 shared cores that is many times slower). Ratios are only comparable within one
-invocation (same load); do not compare numbers of parallel runs with those of a quiet machine.
+Writes ``--out`` + ``.json`` and ``.md`` (default ``results/benchmarks/training_speed``): every run's
+command, commit, machine, load average before and after every process, versions and date, and one
+table over the runs. Without ``--append`` the file holds this run only. Ratios are only comparable
+within one run (same load): never give torch 2 threads while anything else runs, and do not compare
+numbers of parallel runs with those of a quiet machine.
 """
 
 from __future__ import annotations
@@ -50,8 +42,11 @@ import tempfile
 import time
 from pathlib import Path
 
+from sb3_causaldyna.experiments.records import source_commit
+
 ROOT = Path(__file__).resolve().parent.parent
 ALGOS = ("sac", "mbpo", "causaldyna")
+DEFAULT_OUT = ROOT / "results" / "benchmarks" / "training_speed"
 
 
 def loadavg() -> list[float]:
@@ -71,17 +66,6 @@ def machine() -> dict:
     except (OSError, subprocess.CalledProcessError):
         pass
     return info
-
-
-def git_commit() -> str | None:
-    """The commit measured, with ``-dirty`` when tracked files differ from it (``None`` outside git)."""
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    try:
-        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True, text=True, check=True)
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root, capture_output=True, text=True)
-    except (OSError, subprocess.CalledProcessError):
-        return None
-    return head.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "")
 
 
 # ---------------------------------------------------------------------------------- worker
@@ -220,13 +204,58 @@ def worker(args: argparse.Namespace) -> dict:
 
 
 # ---------------------------------------------------------------------------------- driver
-def render_md(res: dict) -> str:
+def _pair(res: dict) -> tuple[dict | None, dict | None]:
+    """The SB3 SAC run and the CausalDyna (else MBPO) run of one invocation."""
+    runs = {r["algo"]: r for r in res["runs"]}
+    return runs.get("sac"), runs.get("causaldyna") or runs.get("mbpo")
+
+
+def render_md(invocations: list[dict]) -> str:
+    """The table over all runs of the file, then every run's details."""
     lines = [
-        f"# Training throughput: {res['label']}",
+        "# Training speed: SB3 SAC and CausalDyna at the paper's settings",
+        "",
+        "Reproduce a row (add `--model-kwargs 'precision=\"bfloat16\"'` for the bfloat16 one):",
+        "",
+        "```bash",
+        "python benchmarks/bench_training.py --learning-starts 20000 --steps 25252 --algos sac,causaldyna --parallel --label <label> --append",
+        "```",
+        "",
+        "Batch 256, 5 SAC updates per env step, refit every 250 steps, K = 10, 7 members of 3 x 200, N_f = 25,600; "
+        "20k random-policy transitions pre-filled, then the timed env steps (21 refits); SB3 SAC and CausalDyna in "
+        "two processes at the same time, one core each, so that both see the same load. Compare ratios within a row: "
+        "the machine's load moves every absolute number between rows.",
+        "",
+        "| run (`--label`) | commit | date | SB3 SAC env steps/s | CausalDyna env steps/s | vs SB3 SAC | "
+        "CausalDyna SAC updates (s) | model fit (s) | rollouts (s) | model share of wall time |",
+        "|---|---|---|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for res in invocations:
+        sac, cd = _pair(res)
+        if cd is None:
+            continue
+        ratio = f"{cd['env_steps_per_s'] / sac['env_steps_per_s']:.3f}" if sac else "-"
+        sac_speed = f"{sac['env_steps_per_s']:.2f}" if sac else "-"
+        kwargs = " ".join(res["args"].get("model_kwargs") or [])
+        label = f"`{res['label']}`" + (f" (`{kwargs}`)" if kwargs else "")
+        s = cd["split_s"]
+        lines.append(
+            f"| {label} | `{res.get('commit')}` | {res['date'][:10]} | {sac_speed} | {cd['env_steps_per_s']:.2f} | {ratio} | "
+            f"{s['sac_update_s']:.1f} | {s['model_fit_s']:.1f} | {s['rollout_s']:.1f} | {100 * cd['model_share']:.1f}% |"
+        )
+    for res in invocations:
+        lines += ["", *render_run(res)]
+    return "\n".join(lines) + "\n"
+
+
+def render_run(res: dict) -> list[str]:
+    """One run's details: command, commit, machine, and the time split of every algorithm."""
+    lines = [
+        f"## {res['label']}",
         "",
         f"- command: `{res['command']}`",
         f"- date: {res['date']}",
-        f"- commit: {res.get('commit')}",
+        f"- commit: {res.get('commit')}" + (f" ({res['commit_note']})" if res.get("commit_note") else ""),
         f"- machine: {res['machine']['cpu']}, {res['machine']['logical_cpus']} logical CPUs; 1 torch thread per process, OMP_NUM_THREADS=1",
         f"- env: {res['args']['env']}, {res['args']['steps']} env steps per algorithm, learning_starts {res['args']['learning_starts']} "
         "(random-policy pre-fill); timed window: after the first train() call to the end of learn()",
@@ -265,7 +294,7 @@ def render_md(res: dict) -> str:
             )
         if "first_fit" in r:
             lines.append(f"  - first (cold) fit: {json.dumps({k: round(v, 5) for k, v in r['first_fit'].items()})}")
-    return "\n".join(lines) + "\n"
+    return lines
 
 
 def main() -> None:
@@ -281,12 +310,18 @@ def main() -> None:
     )
     ap.add_argument("--model-kwargs", nargs="*", help="extra MBPO/CausalDyna kwargs as key=json, e.g. model_max_epochs=5")
     ap.add_argument("--parallel", action="store_true", help="run the algorithms at the same time, one core each")
+    ap.add_argument(
+        "--out",
+        default=str(DEFAULT_OUT.relative_to(ROOT)),
+        help="path of the .json and .md, without suffix (default: %(default)s)",
+    )
+    ap.add_argument("--append", action="store_true", help="add this run to the runs already in --out (default: replace them)")
     ap.add_argument("--worker", choices=ALGOS, help=argparse.SUPPRESS)
-    ap.add_argument("--out", help=argparse.SUPPRESS)
+    ap.add_argument("--worker-out", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.worker:
         result = worker(args)
-        Path(args.out).write_text(json.dumps(result))
+        Path(args.worker_out).write_text(json.dumps(result))
         return
 
     command = "python benchmarks/bench_training.py " + " ".join(shlex.quote(a) for a in sys.argv[1:])
@@ -294,7 +329,7 @@ def main() -> None:
         "label": args.label,
         "command": command,
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-        "commit": git_commit(),
+        "commit": source_commit(),
         "machine": machine(),
         "args": vars(args),
         "runs": [],
@@ -311,7 +346,7 @@ def main() -> None:
         for algo in group:
             with tempfile.NamedTemporaryFile(suffix=".json", delete=False) as tmp:
                 out_path = tmp.name
-            cmd = [sys.executable, __file__, *sys.argv[1:], "--worker", algo, "--out", out_path]
+            cmd = [sys.executable, __file__, *sys.argv[1:], "--worker", algo, "--worker-out", out_path]
             before = loadavg()
             print(f"[bench] {algo}: load {before}", flush=True)
             procs.append((algo, out_path, before, subprocess.Popen(cmd, env=env, cwd=ROOT)))
@@ -327,11 +362,14 @@ def main() -> None:
                 flush=True,
             )
             res["runs"].append(run)
-    results = ROOT / "results"
-    results.mkdir(exist_ok=True)
-    (results / f"bench_training_{args.label}.json").write_text(json.dumps(res, indent=1))
-    (results / f"bench_training_{args.label}.md").write_text(render_md(res))
-    print(render_md(res))
+    out = ROOT / args.out
+    out.parent.mkdir(parents=True, exist_ok=True)
+    path = out.with_suffix(".json")
+    invocations = json.loads(path.read_text())["invocations"] if args.append and path.is_file() else []
+    invocations.append(res)
+    path.write_text(json.dumps({"invocations": invocations}, indent=1) + "\n")
+    out.with_suffix(".md").write_text(render_md(invocations))
+    print("\n".join(render_run(res)))
 
 
 if __name__ == "__main__":

@@ -13,7 +13,10 @@ after each epoch), so its time is also measured alone (``ProbabilisticEnsemble.m
 with the new code through ``holdout_ratio = 5000 / N`` and the whole holdout evaluated, which is what
 the old code did for N > 25,000::
 
-    OMP_NUM_THREADS=1 python benchmarks/holdout_refit_time.py --sizes 25000 50000 100000 --label holdout_refit_time
+    OMP_NUM_THREADS=1 python benchmarks/holdout_refit_time.py --repeats 5
+
+writes ``results/benchmarks/holdout_refit_time.json`` and ``.md`` (``--out``, ``--label``) with the command,
+the commit, the machine and its load.
 """
 
 from __future__ import annotations
@@ -31,7 +34,7 @@ import numpy as np
 import torch as th
 
 from sb3_causaldyna.dynamics.model import DynamicsModel
-from sb3_causaldyna.experiments.records import machine_description, software_versions, write_json
+from sb3_causaldyna.experiments.records import machine_description, software_versions, source_commit, write_json
 
 OBS_DIM, ACT_DIM, N_CONSTANT = 53, 9, 12
 
@@ -47,13 +50,43 @@ def synthetic(n: int, rng: np.random.Generator) -> list[th.Tensor]:
     return [th.as_tensor(a) for a in (obs, act, nxt, rew)]
 
 
+def render(result: dict) -> str:
+    """The Markdown table of a result."""
+    rows, evaluation = result["rows"], result["holdout_evaluation_ms_min"]
+    load_before, load_after = result["loadavg_before_after"]
+    commit = f"commit {result.get('commit')}" + (f" ({result['commit_note']})" if result.get("commit_note") else "")
+    lines = [
+        f"# Warm refit time, holdout before/after (`{result['command']}`)",
+        "",
+        f"{commit}. Seed {result['seed']}, {len(rows[0]['all_s'])} repeats (interleaved), one torch thread; wall time "
+        f"{result['wall_s']} s; {result['machine']['cpu_model']}, {result['machine']['cpu_count']} cores; load average "
+        f"(1, 5, 15 min) {tuple(load_before)} before, {tuple(load_after)} after: the machine was shared, so the minimum is "
+        "the figure to read.",
+        "",
+        "| N | variant | train | holdout | evaluated | epochs | refit s (min) | refit s (median) |",
+        "|---:|---|---:|---:|---:|---:|---:|---:|",
+    ]
+    lines += [
+        f"| {r['n']} | {r['variant']} | {r['n_train']} | {r['n_holdout']} | {r['n_holdout_eval']} | {r['epochs']} | "
+        f"{r['min_s']:.2f} | {r['median_s']:.2f} |"
+        for r in rows
+    ]
+    lines += [
+        "",
+        "One holdout evaluation (7 members, min): "
+        + ", ".join(f"{k} samples {v} ms" for k, v in evaluation.items())
+        + "; a warm refit makes 7.",
+    ]
+    return "\n".join(lines) + "\n"
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--sizes", nargs="+", type=int, default=[25_000, 50_000, 100_000])
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--label", default="holdout_refit_time")
-    parser.add_argument("--out", default="results")
+    parser.add_argument("--out", default="results/benchmarks")
     args = parser.parse_args()
     th.set_num_threads(1)
     rng = np.random.default_rng(args.seed)
@@ -109,7 +142,8 @@ def main() -> None:
         evaluation[size] = round(min(times) * 1000, 1)
     print("holdout evaluation ms (min):", evaluation, flush=True)
     result = {
-        "command": " ".join([sys.executable, *sys.argv]),
+        "command": " ".join(["python", *sys.argv]),
+        "commit": source_commit(),
         "seed": args.seed,
         "wall_s": round(time.perf_counter() - start_all, 1),
         "loadavg_before_after": [list(load_before), list(os.getloadavg())],
@@ -122,29 +156,8 @@ def main() -> None:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     write_json(out / f"{args.label}.json", result)
-    lines = [
-        f"# Warm refit time, holdout before/after (`{result['command']}`)",
-        "",
-        f"Seed {args.seed}, {args.repeats} repeats (interleaved), one torch thread; wall time {result['wall_s']} s; "
-        f"{result['machine']['cpu_model']}, {result['machine']['cpu_count']} cores; load average (1, 5, 15 min) "
-        f"{load_before} before, {os.getloadavg()} after: the machine was shared, so the minimum is the figure to read.",
-        "",
-        "| N | variant | train | holdout | evaluated | epochs | refit s (min) | refit s (median) |",
-        "|---:|---|---:|---:|---:|---:|---:|---:|",
-    ]
-    lines += [
-        f"| {r['n']} | {r['variant']} | {r['n_train']} | {r['n_holdout']} | {r['n_holdout_eval']} | {r['epochs']} | "
-        f"{r['min_s']:.2f} | {r['median_s']:.2f} |"
-        for r in rows
-    ]
-    lines += [
-        "",
-        "One holdout evaluation (7 members, min): "
-        + ", ".join(f"{k} samples {v} ms" for k, v in evaluation.items())
-        + "; a warm refit makes 7.",
-    ]
-    (out / f"{args.label}.md").write_text("\n".join(lines) + "\n")
-    print("\n".join(lines))
+    (out / f"{args.label}.md").write_text(render(result))
+    print(render(result))
 
 
 if __name__ == "__main__":

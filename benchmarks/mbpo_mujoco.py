@@ -17,7 +17,7 @@ rollouts per refit and 10-20 SAC updates per env step): prefer a GPU (``--device
 
     python benchmarks/mbpo_mujoco.py run --env InvertedPendulum-v5 --algos mbpo sac --seeds 0 1 2 --timesteps 15000
     python benchmarks/mbpo_mujoco.py run --env Hopper-v5 --algos mbpo sac --seeds 0 --timesteps 30000 --device cuda
-    python benchmarks/mbpo_mujoco.py report --out results/mbpo-mujoco/InvertedPendulum-v5
+    python benchmarks/mbpo_mujoco.py report --out results/experiments/mbpo-mujoco/InvertedPendulum-v5
 """
 
 from __future__ import annotations
@@ -36,8 +36,10 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.monitor import Monitor
 
-from sb3_causaldyna.experiments.config import HYPERPARAMS_DIR, load_config, parse_overrides, split_overrides
-from sb3_causaldyna.experiments.records import machine_description, software_versions, write_csv, write_json
+from sb3_causaldyna.common.hyperparams import HYPERPARAMS_DIR, parse_overrides
+from sb3_causaldyna.experiments.cell import build_model
+from sb3_causaldyna.experiments.config import load_config, split_overrides
+from sb3_causaldyna.experiments.records import machine_description, software_versions, source_commit, write_csv, write_json
 
 MUJOCO_HYPERPARAMS = HYPERPARAMS_DIR / "mujoco"
 CURVE_FIELDS = ["timesteps", "mean_return", "std_return", "episodes", "wall_s"]
@@ -88,13 +90,14 @@ def run_one(args: argparse.Namespace, algo: str, seed: int, overrides: dict[str,
     env = Monitor(gym.make(args.env, **config.env_kwargs))
     eval_env = Monitor(gym.make(args.env, **config.env_kwargs))
     eval_env.reset(seed=10_000 + seed)
-    model = config.algorithm_class(config.policy, env, seed=seed, device=args.device, verbose=0, **config.model_kwargs())
+    model = build_model(config, env, seed, args.device)
     curve = ReturnCurve(eval_env, args.eval_freq, args.eval_episodes, out / "curve.csv")
     start = time.perf_counter()
     model.learn(timesteps, callback=curve, progress_bar=args.progress)
     wall = time.perf_counter() - start
     record = {
         "command": shlex.join([sys.executable, *sys.argv]),
+        "commit": source_commit(),
         "env": args.env,
         "algo": algo,
         "seed": seed,
@@ -183,14 +186,14 @@ def main(argv: list[str] | None = None) -> None:
     run.add_argument("--device", default="auto")
     run.add_argument("--num-threads", type=int, default=1)
     run.add_argument("--progress", action="store_true")
-    run.add_argument("--out", default=None, help="default: results/mbpo-mujoco/<env>")
+    run.add_argument("--out", default=None, help="default: results/experiments/mbpo-mujoco/<env>")
     rep = sub.add_parser("report", help="plot and summarise the runs under --out")
     rep.add_argument("--out", required=True)
     args = parser.parse_args(argv)
     if args.command == "report":
         print(report(Path(args.out)))
         return
-    args.out = args.out or f"results/mbpo-mujoco/{args.env}"
+    args.out = args.out or f"results/experiments/mbpo-mujoco/{args.env}"
     overrides = split_overrides(parse_overrides(args.hyperparams), args.algos)
     for algo in args.algos:
         for seed in args.seeds:

@@ -13,7 +13,7 @@ itself always goes on with its own fit, so the comparison does not change it.
 For each compared fit it records the holdout MSE (normalised target units, elites' mean, the same
 holdout samples for every fit of a refit), epochs and seconds, and the model's MSE on the next
 ``model_train_freq`` real transitions (data no fit has seen). Writes
-``results/<label>.json`` and ``.md`` with the command, seed, wall time and machine::
+``results/benchmarks/<label>.json`` and ``.md`` with the command, commit, seed, wall time and machine::
 
     OMP_NUM_THREADS=1 nice -n 10 python benchmarks/model_fit_caps.py --steps 20000 --every 4 --seed 0 --gradient-steps 1
 
@@ -38,7 +38,7 @@ from sb3_causaldyna import CausalDyna
 from sb3_causaldyna.buffers import real_transitions
 from sb3_causaldyna.dynamics.model import DynamicsModel
 from sb3_causaldyna.dynamics.trainer import FitResult
-from sb3_causaldyna.experiments.records import machine_description, read_json, software_versions, write_json
+from sb3_causaldyna.experiments.records import machine_description, read_json, software_versions, source_commit, write_json
 
 
 def elite_mse(model: DynamicsModel, obs: th.Tensor, actions: th.Tensor, next_obs: th.Tensor, rewards: th.Tensor) -> float:
@@ -129,7 +129,9 @@ def render(result: dict[str, Any]) -> str:
     lines = [
         f"# Model fits along a {result['env']} run: warm-refit caps vs to convergence",
         "",
-        f"`{result['command']}`; seed {result['seed']}; {result['steps']} env steps; {result['gradient_steps']} SAC updates per "
+        f"`{result['command']}`; commit {result.get('commit')}"
+        + (f" ({result['commit_note']})" if result.get("commit_note") else "")
+        + f"; seed {result['seed']}; {result['steps']} env steps; {result['gradient_steps']} SAC updates per "
         f"env step, {result['n_rollouts']} rollouts per refit; wall time {result['wall_s']} s; "
         f"{result['machine']['cpu_model']}, {result['machine']['cpu_count']} cores; torch {result['versions']['torch']}.",
         "",
@@ -201,7 +203,7 @@ def main() -> None:
         help="SAC updates per env step (default: the paper's 5); the model settings do not change",
     )
     parser.add_argument("--label", default="model_fit_caps")
-    parser.add_argument("--out", default="results")
+    parser.add_argument("--out", default="results/benchmarks")
     parser.add_argument("--render", default=None, metavar="JSON", help="only rewrite the .md beside a result file")
     args = parser.parse_args()
     if args.render:
@@ -222,6 +224,7 @@ def main() -> None:
     settings = {k: getattr(model, k) for k in keys}
     result = {
         "command": " ".join(["python", *sys.argv]),
+        "commit": source_commit(),
         "seed": args.seed,
         "env": args.env,
         "steps": args.steps,

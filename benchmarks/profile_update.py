@@ -1,37 +1,50 @@
-"""Per-gradient-step cost of SB3's ``SAC.train`` vs the fused update (``sb3_causaldyna.sac_update``).
+"""Cost of one SAC update: SB3's ``SAC.train`` against the fused update CausalDyna runs (``fast_update=True``).
 
-Usage::
+Usage (the current table, ``results/benchmarks/sac_update.md``)::
 
-    python benchmarks/profile_update.py --reps 5 --steps 100 [--profile]
+    python benchmarks/profile_update.py --reps 5 --steps 50 --fill 3000
 
 One process, 1 torch thread. SAC at the paper's settings (2 x 256, batch 256, ent_coef auto) on
-PushingMass-v0's spaces, replay buffer filled with 20k random-policy transitions. Variants are
-interleaved rep by rep so the ratios are measured under the same machine load. ``--profile``
-prints a torch.profiler op table for each variant.
+PushingMass-v0's spaces, the replay buffer filled with ``--fill`` random-policy transitions. The two
+variants start from the same weights and are interleaved rep by rep, so that their ratio is measured
+under the same machine load:
 
-Two variants are experiments the package does not use (kept so that the negative results can be
-rerun): ``compiled`` (the four loss computations of the fused update through ``torch.compile``,
-inductor, ``fallback_random`` so that it draws the same noise) and ``fused_bf16`` (the fused update
-under CPU autocast to bfloat16, reduced precision).
+- ``sb3``: ``SAC.train``;
+- ``fused``: :func:`~sb3_causaldyna.sac_update.fused_sac_train` on fused Adam optimisers, as
+  CausalDyna configures them.
+
+``--profile`` also prints a torch.profiler op table per variant. Writes ``--out`` + ``.json`` and
+``.md`` (default ``results/benchmarks/sac_update``) with the command, commit, machine and load.
 """
 
 from __future__ import annotations
 
 import argparse
 import copy
+import datetime
 import json
+import shlex
+import sys
 import time
+from collections.abc import Callable
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 import torch as th
 from stable_baselines3 import SAC
+from stable_baselines3.common.logger import configure
 
-import sb3_causaldyna_envs  # noqa: F401
+import sb3_causaldyna_envs  # noqa: F401  (registers the task ids)
+from sb3_causaldyna.experiments.records import machine_description, software_versions, source_commit
 from sb3_causaldyna.sac_update import fused_sac_train, set_optimizer_impl
+
+ROOT = Path(__file__).resolve().parent.parent
+VARIANTS = ("sb3", "fused")
 
 
 def make_model(env_id: str, fill: int, seed: int = 0) -> SAC:
+    """SAC at the paper's settings with ``fill`` random-policy transitions in its buffer."""
     env = gym.make(env_id)
     model = SAC(
         "MlpPolicy",
@@ -50,68 +63,50 @@ def make_model(env_id: str, fill: int, seed: int = 0) -> SAC:
         nxt, r, term, trunc, info = env.step(a)
         model.replay_buffer.add(obs[None], nxt[None], a[None], np.array([r]), np.array([term]), [info])
         obs = env.reset()[0] if term or trunc else nxt
-    from stable_baselines3.common.logger import configure
-
     model.set_logger(configure(None, [""]))
     return model
 
 
-def compiled_trainer(m: SAC):
-    """The fused update's losses compiled with torch.compile (an experiment: see the module docstring)."""
-    import torch._inductor.config as inductor_config
-    from torch.nn import functional as F
+def trainer(base: SAC, variant: str) -> Callable[[int], None]:
+    """``n -> None``: ``n`` updates of a copy of ``base`` by ``variant``."""
+    model = copy.deepcopy(base)
+    model.set_logger(base.logger)
+    if variant == "sb3":
+        return lambda n: SAC.train(model, n, 256)
+    set_optimizer_impl([model.actor.optimizer, model.critic.optimizer, model.ent_coef_optimizer], "fused")
+    return lambda n: fused_sac_train(model, n, 256)
 
-    from sb3_causaldyna.sac_update import sample_batches
 
-    inductor_config.fallback_random = True
-    actor, critic, critic_target = m.actor, m.critic, m.critic_target
+def loadavg() -> list[float]:
+    try:
+        with open("/proc/loadavg") as f:
+            return [float(x) for x in f.read().split()[:3]]
+    except OSError:
+        return []
 
-    def policy(obs):
-        actions, log_prob = actor.action_log_prob(obs)
-        return actions, log_prob.reshape(-1, 1)
 
-    def target(next_obs, rewards, dones, ent_coef):
-        next_actions, next_log_prob = actor.action_log_prob(next_obs)
-        q, _ = th.min(th.cat(critic_target(next_obs, next_actions), 1), 1, keepdim=True)
-        return rewards + (1 - dones) * m.gamma * (q - ent_coef * next_log_prob.reshape(-1, 1))
-
-    def critic_loss(obs, actions, target_q):
-        return 0.5 * sum(F.mse_loss(q, target_q) for q in critic(obs, actions))
-
-    def actor_loss(obs, actions_pi, log_prob, ent_coef):
-        q, _ = th.min(th.cat(critic(obs, actions_pi), 1), 1, keepdim=True)
-        return (ent_coef * log_prob - q).mean()
-
-    policy, target, critic_loss, actor_loss = (th.compile(f, dynamic=False) for f in (policy, target, critic_loss, actor_loss))
-    critic_params, target_params = list(critic.parameters()), list(critic_target.parameters())
-
-    def train(n):
-        for data in sample_batches(m.replay_buffer, n, 256):
-            actions_pi, log_prob = policy(data.observations)
-            ent_coef = th.exp(m.log_ent_coef.detach())
-            ent_loss = -(m.log_ent_coef * (log_prob + m.target_entropy).detach()).mean()
-            m.ent_coef_optimizer.zero_grad()
-            ent_loss.backward()
-            m.ent_coef_optimizer.step()
-            with th.no_grad():
-                target_q = target(data.next_observations, data.rewards, data.dones, ent_coef)
-            loss = critic_loss(data.observations, data.actions, target_q)
-            critic.optimizer.zero_grad()
-            loss.backward()
-            critic.optimizer.step()
-            for p in critic_params:
-                p.requires_grad_(False)
-            loss = actor_loss(data.observations, actions_pi, log_prob, ent_coef)
-            actor.optimizer.zero_grad()
-            loss.backward()
-            for p in critic_params:
-                p.requires_grad_(True)
-            actor.optimizer.step()
-            with th.no_grad():
-                th._foreach_mul_(target_params, 1 - m.tau)
-                th._foreach_add_(target_params, critic_params, alpha=m.tau)
-
-    return train
+def render_md(result: dict) -> str:
+    rows = result["results"]
+    lines = [
+        "# One SAC update: SB3's `SAC.train` vs the fused update (`fast_update=True`)",
+        "",
+        f"- command: `{result['command']}`",
+        f"- date: {result['date']}",
+        f"- commit: {result['commit']}" + (f" ({result['commit_note']})" if result.get("commit_note") else ""),
+        f"- machine: {result['machine']}; 1 torch thread",
+        f"- load average (1/5/15 min) at the end: {result['loadavg']}",
+        "- SAC at the paper's settings (2 x 256, batch 256, ent_coef auto) on PushingMass-v0's spaces; "
+        "variants interleaved rep by rep",
+        "",
+        "| variant | ms per update (median) | min | each rep | vs SB3 |",
+        "|---|---:|---:|---|---:|",
+    ]
+    for name, row in rows.items():
+        lines.append(
+            f"| {name} | {row['ms_per_step_median']:.2f} | {row['ms_per_step_min']:.2f} | {row['ms_per_step_all']} | "
+            f"{row.get('speedup_vs_sb3', float('nan')):.2f}x |"
+        )
+    return "\n".join(lines) + "\n"
 
 
 def main() -> None:
@@ -121,49 +116,20 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=100, help="gradient steps per timed rep")
     ap.add_argument("--reps", type=int, default=5)
     ap.add_argument("--profile", action="store_true")
-    ap.add_argument(
-        "--variants",
-        default="sb3,fused_nofreeze,fused,fused_foreach,fused_fused",
-        help="comma-separated; also: compiled, fused_bf16 (experiments, see above)",
-    )
+    ap.add_argument("--out", default="results/benchmarks/sac_update", help="path of the .json and .md, without suffix")
     args = ap.parse_args()
     th.set_num_threads(1)
     base = make_model(args.env, args.fill)
-
-    def runner(name):
-        m = copy.deepcopy(base)
-        m.set_logger(base.logger)
-        if name == "sb3":
-            return m, lambda n: SAC.train(m, n, 256)
-        if name == "fused_nofreeze":
-            return m, lambda n: fused_sac_train(m, n, 256, freeze_critic=False)
-        opts = [m.actor.optimizer, m.critic.optimizer, m.ent_coef_optimizer]
-        impl = {"fused": "default", "fused_foreach": "foreach"}.get(name, "fused")
-        set_optimizer_impl(opts, impl)
-        if name == "compiled":
-            return m, compiled_trainer(m)
-        if name == "fused_bf16":
-
-            def bf16_train(n):
-                with th.autocast("cpu", dtype=th.bfloat16):
-                    fused_sac_train(m, n, 256)
-
-            return m, bf16_train
-        return m, lambda n: fused_sac_train(m, n, 256)
-
-    variants = args.variants.split(",")
-    runs = {v: runner(v) for v in variants}
-    for _, fn in runs.values():
+    runs = {v: trainer(base, v) for v in VARIANTS}
+    for fn in runs.values():
         fn(20)  # warm-up
-    times = {v: [] for v in variants}
+    times: dict[str, list[float]] = {v: [] for v in VARIANTS}
     for _ in range(args.reps):
-        for v in variants:
+        for v, fn in runs.items():
             t = time.perf_counter()
-            runs[v][1](args.steps)
+            fn(args.steps)
             times[v].append((time.perf_counter() - t) / args.steps * 1e3)
-    with open("/proc/loadavg") as f:
-        load = f.read().split()[:3]
-    out = {
+    results = {
         v: {
             "ms_per_step_median": float(np.median(t)),
             "ms_per_step_min": float(np.min(t)),
@@ -171,17 +137,30 @@ def main() -> None:
         }
         for v, t in times.items()
     }
-    ref = out["sb3"]["ms_per_step_median"] if "sb3" in out else None
-    for v in variants:
-        if ref:
-            out[v]["speedup_vs_sb3"] = round(ref / out[v]["ms_per_step_median"], 3)
-    print(json.dumps({"loadavg": load, "results": out}, indent=1))
+    for row in results.values():
+        row["speedup_vs_sb3"] = round(results["sb3"]["ms_per_step_median"] / row["ms_per_step_median"], 3)
+    machine = machine_description()
+    result = {
+        "command": "python benchmarks/profile_update.py " + " ".join(shlex.quote(a) for a in sys.argv[1:]),
+        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "commit": source_commit(),
+        "machine": f"{machine.get('cpu_model')}, {machine.get('cpu_count')} cores",
+        "versions": software_versions(),
+        "loadavg": loadavg(),
+        "args": vars(args),
+        "results": results,
+    }
+    out = ROOT / args.out
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.with_suffix(".json").write_text(json.dumps(result, indent=1) + "\n")
+    out.with_suffix(".md").write_text(render_md(result))
+    print(render_md(result))
     if args.profile:
         from torch.profiler import ProfilerActivity, profile
 
-        for v in variants:
+        for v, fn in runs.items():
             with profile(activities=[ProfilerActivity.CPU]) as prof:
-                runs[v][1](args.steps)
+                fn(args.steps)
             print(f"=== {v} ({args.steps} steps)")
             print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=18))
 

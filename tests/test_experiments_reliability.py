@@ -18,9 +18,9 @@ from runner_helpers import EVAL, EVAL_ARGS, TINY, TINY_ARGS, checkpoint_counts, 
 
 import sb3_causaldyna_envs  # noqa: F401
 from sb3_causaldyna import CausalDyna
+from sb3_causaldyna.common.hyperparams import EVAL_SEED
 from sb3_causaldyna.evaluation.fractional_success import sweep_fractional_success
 from sb3_causaldyna.experiments import prepare_experiment, run_experiment
-from sb3_causaldyna.experiments.cell import EVAL_SEED
 from sb3_causaldyna.experiments.runner import build_parser, main
 
 FIXTURE = Path(__file__).parent / "fixtures" / "old_runner_experiment"

@@ -1,13 +1,15 @@
 """The paper's experiments: configuration, resumable cells, parallel runner and report.
 
-- :mod:`~sb3_causaldyna.experiments.config` -- rl-zoo3 YAML hyperparameters and the algorithm name table;
+- :mod:`~sb3_causaldyna.experiments.config` -- the rl-zoo3 YAML entries resolved for a cell (the rules, shared with
+  ``causaldyna-train``, are :mod:`sb3_causaldyna.common.hyperparams`);
 - :mod:`~sb3_causaldyna.experiments.cell` -- one (method, seed) cell: checkpoints, resume, records;
 - :mod:`~sb3_causaldyna.experiments.runner` -- ``causaldyna-experiment`` (``python -m sb3_causaldyna.experiments``): validation, local and Ray backends;
 - :mod:`~sb3_causaldyna.experiments.control` -- folder locks, stop requests (SIGINT / SIGTERM / stop file);
 - :mod:`~sb3_causaldyna.experiments.report` -- plots and ``report.md``; :mod:`~sb3_causaldyna.experiments.paper` -- the paper's numbers.
 """
 
-from sb3_causaldyna.experiments.config import ALGORITHMS, AlgoConfig, get_algorithm_class, load_config, parse_overrides
+from sb3_causaldyna.common.hyperparams import ALGORITHMS, get_algorithm_class, parse_overrides
+from sb3_causaldyna.experiments.config import AlgoConfig, load_config
 from sb3_causaldyna.experiments.report import build_report
 from sb3_causaldyna.experiments.runner import main, prepare_experiment, resolve_env_id, run_experiment
 

@@ -53,6 +53,7 @@ from typing import Any
 import pandas as pd
 from stable_baselines3.common.callbacks import BaseCallback
 
+from sb3_causaldyna.common.hyperparams import EVAL_SEED
 from sb3_causaldyna.evaluation.callbacks import FractionalSuccessCallback
 from sb3_causaldyna.evaluation.fractional_success import sweep_fractional_success
 from sb3_causaldyna.evaluation.metrics import auc_ratio, summarize_sweep
@@ -73,10 +74,6 @@ from sb3_causaldyna.experiments.records import (
     write_csv,
     write_json,
 )
-
-#: Seed of the evaluation episodes, the same for every method and training seed: all cells are
-#: evaluated on the same start states, goals and property draws.
-EVAL_SEED = 10_000
 
 THREAD_ENV_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "NUMEXPR_NUM_THREADS")
 
@@ -505,7 +502,8 @@ def build_model(config: AlgoConfig, env: Any, seed: int, device: str) -> Any:
 
         if not torch.cuda.is_available():
             raise ValueError(f"device={device!r}: CUDA is not available on {platform.node()}")
-    return config.algorithm_class(config.policy, env, seed=seed, device=device, verbose=0, **config.model_kwargs())
+    kwargs = config.model_kwargs()
+    return config.algorithm_class(kwargs.pop("policy"), env, seed=seed, device=device, verbose=0, **kwargs)
 
 
 def run_cell(spec: CellSpec, verbose: int = 1) -> dict[str, Any]:

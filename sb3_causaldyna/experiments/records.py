@@ -57,6 +57,19 @@ def machine_description() -> dict[str, Any]:
     }
 
 
+def source_commit() -> str | None:
+    """The git commit of the package's source tree (``-dirty`` when tracked files differ from it), so that
+    a measurement names the code it measured; ``None`` outside a git checkout (an installed package)."""
+    root = Path(__file__).resolve().parents[2]
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True, text=True, check=True)
+        status = ["git", "status", "--porcelain", "--untracked-files=no"]
+        dirty = subprocess.run(status, cwd=root, capture_output=True, text=True, check=True)
+    except (OSError, subprocess.CalledProcessError):
+        return None
+    return head.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "")
+
+
 def available_cores() -> int:
     """Cores this process may run on (the affinity mask where the OS has one)."""
     try:

@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from sb3_causaldyna.common.hyperparams import GROUP_LABELS
 from sb3_causaldyna.evaluation.metrics import (
     MIN_SEEDS_FOR_COMPARISON,
     SeedComparison,
@@ -52,13 +53,8 @@ PROTOCOL_VIEWS: dict[str, dict[str, Any]] = {
         "learning": "fsr_all",
     },
 }
-CURVE_TITLES = {
-    "fsr_train": "training distribution",
-    "fsr_test": "unseen range (counterfactual space)",
-    "fsr_all": "all values, equally weighted",
-    "fsr_head": "head value",
-    "fsr_tail": "tail values",
-}
+#: Titles of the learning-curve columns ``fsr_<group>``: the group names both front-ends print.
+CURVE_TITLES = {f"fsr_{group}": label for group, label in GROUP_LABELS.items()}
 #: The paper's metric names for the measures that it reports.
 PAPER_METRICS = {"unseen_above": "unseen", "tail": "tail", "head_tail_gap": "head_tail_gap"}
 

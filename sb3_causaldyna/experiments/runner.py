@@ -2,17 +2,19 @@
 
 ::
 
-    causaldyna-experiment ood --env PuckMass-v0 --algos causaldyna mbpo sac --seeds 0 1 2 --timesteps 30000 --out results/puck-ood
-    causaldyna-experiment unbalanced --env PuckMass-v0 --out results/puck-unbalanced
+    causaldyna-experiment ood --env PuckMass-v0 --algos causaldyna mbpo sac --seeds 0 1 2 --timesteps 30000 --out results/experiments/puck-ood
+    causaldyna-experiment unbalanced --env PuckMass-v0 --out results/experiments/puck-unbalanced
     causaldyna-experiment ood --env PushingMass-v0 --seeds 0 1 2 3 4 --out /shared/pushing-ood --backend ray --address auto
-    causaldyna-experiment report --out results/puck-ood
+    causaldyna-experiment report --out results/experiments/puck-ood
+    causaldyna-experiment model-error --out results/experiments/puck-ood --episodes 3
+    causaldyna-experiment compare --arm float32=DIR_A --arm bfloat16=DIR_B --out comparison.md
 
 Env ids: the protocol picks the setting. With ``unbalanced``, a base id (``PuckMass-v0``) becomes
 its ``...Unbalanced-v0`` variant; an id that already names a setting is taken as given and must
 match the protocol (the env's preset is checked), so ``ood --env PuckMassUnbalanced-v0`` is refused.
 
 Every cell (method x seed) gets the same budget, evaluation and checkpoint settings; hyperparameters
-come from ``sb3_causaldyna/hyperparams/<algo>.yml`` (see :mod:`sb3_causaldyna.experiments.config`),
+come from ``sb3_causaldyna/hyperparams/<algo>.yml`` (see :mod:`sb3_causaldyna.common.hyperparams`),
 with ``--hyperparams key=value`` (or rl-zoo3's ``-params key:value``) applied to every method that has
 the key. Everything is checked before anything is written: the arguments, the env, every method's
 hyperparameters (each model is built once), the folder and every existing cell. Cells run in parallel
@@ -35,7 +37,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, NoReturn
 
+from sb3_causaldyna.common.hyperparams import ALGORITHMS, parse_overrides
 from sb3_causaldyna.evaluation.protocols import check_protocol, infer_protocol, training_support, varied_property
+from sb3_causaldyna.experiments.analysis import MODEL_ERROR_FILE, MODEL_ERROR_SEED, compare_arms, model_error_by_property
 from sb3_causaldyna.experiments.cell import (
     DEFAULT_CHECKPOINT_INTERVAL_S,
     THREAD_ENV_VARS,
@@ -45,7 +49,7 @@ from sb3_causaldyna.experiments.cell import (
     limit_threads,
     run_cell,
 )
-from sb3_causaldyna.experiments.config import ALGORITHMS, AlgoConfig, load_config, parse_overrides, split_overrides
+from sb3_causaldyna.experiments.config import AlgoConfig, load_config, split_overrides
 from sb3_causaldyna.experiments.control import (
     STOP_FILE,
     FolderBusy,
@@ -596,7 +600,7 @@ def run_experiment(
     :param protocol: ``"ood"`` or ``"unbalanced"``.
     :param env_id: the env id (resolved by :func:`resolve_env_id`).
     :param out: the experiment folder: new, empty, or one this runner wrote.
-    :param algos: method names of :data:`~sb3_causaldyna.experiments.config.ALGORITHMS`.
+    :param algos: method names of :data:`~sb3_causaldyna.common.hyperparams.ALGORITHMS`.
     :param seeds: training seeds.
     :param timesteps: the budget of every cell (default: the YAML's ``n_timesteps``, which must then agree between methods).
     :param hyperparams: overrides, applied to every method that has the key.
@@ -755,6 +759,21 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("-q", "--quiet", action="store_true")
     p = sub.add_parser("report", help="(re)build the report of an experiment folder")
     p.add_argument("--out", "-f", "--log-folder", required=True)
+    p = sub.add_parser(
+        "model-error",
+        help="one-step error of the cells' world models on real transitions, per property value "
+        "(writes <out>/model_error_by_property.csv and .md; needs the cells' checkpoints)",
+    )
+    p.add_argument("--out", "-f", "--log-folder", required=True, help="experiment folder")
+    p.add_argument("--episodes", type=_int, default=3, help="real episodes per property value and cell (default 3)")
+    p.add_argument("--seed", type=_int, default=MODEL_ERROR_SEED, help=f"seed of the first episode (default {MODEL_ERROR_SEED})")
+    p = sub.add_parser(
+        "compare",
+        help="two experiment folders of one method that differ in one setting, seed by seed (paired differences)",
+    )
+    p.add_argument("--arm", action="append", required=True, metavar="NAME=FOLDER", help="an arm (twice: the reference first)")
+    p.add_argument("--out", required=True, help="Markdown file to write (a .json is written beside it)")
+    p.add_argument("--title", default="Comparison", help="heading of the table")
     return parser
 
 
@@ -767,6 +786,25 @@ def _fail(message: str, exc: BaseException | None = None, prog: str = PROG) -> i
             raise exc
     print(f"{prog}: error: {' '.join(message.split())}", file=sys.stderr)
     return 2
+
+
+def _analysis(args: argparse.Namespace) -> int:
+    """``model-error`` and ``compare``: print what they wrote (:mod:`sb3_causaldyna.experiments.analysis`)."""
+    if args.protocol == "model-error":
+        model_error_by_property(args.out, episodes=args.episodes, seed=args.seed)
+        print(Path(args.out, f"{MODEL_ERROR_FILE}.md").read_text(), end="")
+        return 0
+    arms = {}
+    for item in args.arm:
+        name, sep, folder = item.partition("=")
+        if not (sep and name and folder):
+            raise UsageError(f"--arm {item!r}: expected NAME=FOLDER (see {PROG} compare --help)")
+        if name in arms:
+            raise UsageError(f"--arm {item!r}: the name {name!r} is given twice")
+        arms[name] = folder
+    compare_arms(arms, args.out, args.title)
+    print(Path(args.out).read_text(), end="")
+    return 0
 
 
 def _summary(results: Sequence[dict[str, Any]], command: str) -> int:
@@ -804,6 +842,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.protocol == "report":
             print(build_report(args.out))
             return 0
+        if args.protocol in ("model-error", "compare"):
+            return _analysis(args)
         plan = prepare_experiment(
             args.protocol,
             args.env,

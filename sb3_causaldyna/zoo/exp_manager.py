@@ -4,8 +4,9 @@
 (flags, log layout, callbacks, Optuna study, report) to rl-zoo3:
 
 - the default ``--conf-file`` is the package's ``hyperparams/<algo>.yml`` when it has one;
-- hyperparameter entries are checked before anything is built (unknown keys, keys rl-zoo3 sets
-  itself, settings the model-based algorithms cannot honour), and errors raised while setting up
+- hyperparameter entries are checked before anything is built, by the rules the experiment runner
+  shares (:mod:`sb3_causaldyna.common.hyperparams`: unknown keys, keys rl-zoo3 sets itself, settings
+  the model-based algorithms cannot honour), and errors raised while setting up
   (bad values, a missing entry, ...) become a :class:`ConfigurationError` with a one-line message;
 - ``--optimize`` persists by default in an Optuna journal file in the log folder, with a study name
   derived from algo, env, budget and a digest of the other settings trials must share, so the same
@@ -21,13 +22,14 @@
 - the evaluation env of ``--optimize`` draws the properties from the test distribution and scores
   episodes by their fractional success (:class:`~sb3_causaldyna.zoo.wrappers.CounterfactualFSRWrapper`);
 - after training, the final model is evaluated with :mod:`sb3_causaldyna.evaluation` and the mean
-  fractional success is printed and written to ``final_fractional_success.json``.
+  fractional success is printed and written to ``final_fractional_success.json``, on the episodes of the
+  experiment runner's evaluations (the same seed,
+  :data:`~sb3_causaldyna.common.hyperparams.EVAL_SEED`), so that the numbers are comparable.
 """
 
 from __future__ import annotations
 
 import contextlib
-import difflib
 import json
 import os
 import shutil
@@ -47,37 +49,12 @@ from stable_baselines3.common import logger as sb3_logger
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.vec_env import VecEnv
 
+from sb3_causaldyna.common.hyperparams import EVAL_SEED, GROUP_LABELS, ZOO, check_entry, hyperparams_file
 from sb3_causaldyna.evaluation import evaluate_plan, infer_protocol, learning_curve_plan, make_eval_env
-from sb3_causaldyna.experiments.config import HYPERPARAMS_DIR, NOT_APPLICABLE, RUNNER_KWARGS, constructor_parameters
 from sb3_causaldyna.zoo import tuning
 from sb3_causaldyna.zoo.callbacks import FractionalSuccessEvalCallback
-from sb3_causaldyna.zoo.registry import ZOO_ALGOS
 from sb3_causaldyna.zoo.wrappers import CounterfactualFSRWrapper
 from sb3_causaldyna_envs import PropertyEnv
-
-#: Keys of an rl-zoo3 entry that rl-zoo3 consumes itself (everything else goes to the constructor).
-ZOO_ENTRY_KEYS = frozenset(
-    {
-        "n_timesteps",
-        "n_envs",
-        "normalize",
-        "frame_stack",
-        "env_wrapper",
-        "vec_env_wrapper",
-        "callback",
-        "env_kwargs",
-        "monitor_kwargs",
-        "noise_type",
-        "noise_std",
-    }
-)
-
-#: Entry keys the model-based algorithms cannot honour, with the reason.
-MODEL_BASED_REJECTED: dict[str, str] = {
-    "normalize": "the dynamics model, the env reward of model transitions and the counterfactual property values "
-    "work in the env's own observation units",
-    "frame_stack": "it changes the observation layout that the property interventions and the model rely on",
-}
 
 #: What goes wrong while reading, checking and building a configuration (reported in one line).
 SETUP_ERRORS: tuple[type[BaseException], ...] = (
@@ -92,23 +69,10 @@ SETUP_ERRORS: tuple[type[BaseException], ...] = (
     yaml.YAMLError,
 )
 
-#: Seed of the final evaluation: fixed, so that every model (method, training seed) meets the same
-#: episodes and property draws (common random numbers, as the evaluation callback does).
-FINAL_EVAL_SEED = 0
-
 FINAL_EVAL_FILE = "final_fractional_success.json"
 
 #: ``info`` keys of an episode's last step that the training env's ``Monitor`` writes to ``monitor.csv``.
 MONITOR_INFO_KEYWORDS = ("is_success", "episode_fractional_success")
-
-#: How the groups of :func:`~sb3_causaldyna.evaluation.learning_curve_plan` are printed.
-GROUP_NAMES = {
-    "train": "training distribution",
-    "test": "test distribution",
-    "head": "head value",
-    "tail": "tail values",
-    "all": "all values, equally weighted",
-}
 
 
 class ConfigurationError(ValueError):
@@ -117,7 +81,7 @@ class ConfigurationError(ValueError):
 
 def default_conf_file(algo: str) -> str | None:
     """The package's hyperparameter file for ``algo`` (``None`` when it has none: rl-zoo3's default then)."""
-    path = HYPERPARAMS_DIR / f"{algo}.yml"
+    path = hyperparams_file(algo)
     return str(path) if path.is_file() else None
 
 
@@ -158,27 +122,19 @@ class _OptunaInStorage:
 def check_hyperparameters(algo: str, hyperparams: Mapping[str, Any], where: str) -> None:
     """Check the keys of an rl-zoo3 entry (after ``-params`` and ``--trial-id`` were merged in).
 
+    The rules are :func:`~sb3_causaldyna.common.hyperparams.check_entry`'s for ``causaldyna-train``,
+    the same as the experiment runner's except for what only the runner refuses (wrappers, callbacks, ...).
+
     :param algo: the rl-zoo3 algorithm name (``ALGOS[algo]`` is the class).
     :param hyperparams: the entry.
     :param where: where the entry comes from, for the message.
     :raises ConfigurationError: for a key that is neither an rl-zoo3 key nor a constructor parameter,
         a key rl-zoo3 sets itself, or a setting the algorithm cannot honour.
     """
-    parameters = constructor_parameters(ALGOS[algo]) - NOT_APPLICABLE.get(algo, frozenset())
-    allowed = (parameters - RUNNER_KWARGS) | ZOO_ENTRY_KEYS
-    for key, value in hyperparams.items():
-        if key in RUNNER_KWARGS:
-            raise ConfigurationError(f"{where}: key {key!r} is set by rl-zoo3 itself (use its command-line flag instead)")
-        if key in NOT_APPLICABLE.get(algo, ()):
-            raise ConfigurationError(f"{where}: key {key!r} does not apply to {algo}")
-        if key not in allowed:
-            close = difflib.get_close_matches(key, sorted(allowed), n=1)
-            hint = f"; did you mean {close[0]!r}?" if close else ""
-            raise ConfigurationError(
-                f"{where}: unknown key {key!r}: neither an rl-zoo3 key nor a parameter of {ALGOS[algo].__name__}{hint}"
-            )
-        if algo in ZOO_ALGOS and key in MODEL_BASED_REJECTED and value not in (None, False):
-            raise ConfigurationError(f"{where}: {key}={value!r} is not supported by {algo}: {MODEL_BASED_REJECTED[key]}")
+    try:
+        check_entry(algo, hyperparams, where, ZOO, algorithm_class=ALGOS[algo])
+    except ValueError as exc:
+        raise ConfigurationError(str(exc)) from exc
 
 
 def one_line_message(exc: BaseException) -> str:
@@ -477,14 +433,14 @@ class CausalDynaExperimentManager(ExperimentManager):
                 print(f"Final fractional success: skipped ({self.env_name.gym_id} is not a property env)")
                 return None
             protocol = infer_protocol(env)
-            plan = learning_curve_plan(env, protocol, self.final_eval_episodes, seed=FINAL_EVAL_SEED)
-            fsr = evaluate_plan(model, env, plan, deterministic=self.deterministic_eval, seed=FINAL_EVAL_SEED)
+            plan = learning_curve_plan(env, protocol, self.final_eval_episodes, seed=EVAL_SEED)
+            fsr = evaluate_plan(model, env, plan, deterministic=self.deterministic_eval, seed=EVAL_SEED)
         finally:
             env.close()
         for group, value in fsr.items():
             n_episodes = sum(n for n, weight in zip(plan.episodes, plan.groups[group], strict=True) if weight > 0)
-            print(f"Final mean fractional success ({n_episodes} episodes, {GROUP_NAMES.get(group, group)}): {value:.2f}")
-        result = {"protocol": protocol, "n_episodes": plan.n_episodes, "seed": FINAL_EVAL_SEED, "fractional_success": fsr}
+            print(f"Final mean fractional success ({n_episodes} episodes, {GROUP_LABELS.get(group, group)}): {value:.2f}")
+        result = {"protocol": protocol, "n_episodes": plan.n_episodes, "seed": EVAL_SEED, "fractional_success": fsr}
         with open(os.path.join(self.save_path, FINAL_EVAL_FILE), "w") as f:
             json.dump(result, f, indent=2)
         return fsr

@@ -16,11 +16,11 @@ import optuna
 import rl_zoo3
 from rl_zoo3 import hyperparams_opt
 
-from sb3_causaldyna.causaldyna import CausalDyna
-from sb3_causaldyna.mbpo import MBPO
+from sb3_causaldyna.common.hyperparams import ALGORITHMS, get_algorithm_class
 
-#: rl-zoo3 name -> algorithm class, for the algorithms of this package (``sac`` is rl-zoo3's own).
-ZOO_ALGOS: dict[str, type] = {"causaldyna": CausalDyna, "mbpo": MBPO}
+#: rl-zoo3 name -> algorithm class, for the algorithms this package adds: the model-based ones of
+#: :data:`~sb3_causaldyna.common.hyperparams.ALGORITHMS` (``sac`` is rl-zoo3's own).
+ZOO_ALGOS: dict[str, type] = {name: get_algorithm_class(name) for name, algorithm in ALGORITHMS.items() if algorithm.model_based}
 
 #: Ranges searched by ``--optimize``. The ratio spans MBPO (0) to "every rollout counterfactual" (1);
 #: K from one-step rollouts to twice the paper's 10 (longer rollouts compound model error).
