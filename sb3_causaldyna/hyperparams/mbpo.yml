@@ -40,7 +40,7 @@ PushingMass-v0: &paper
   model_batch_size: 256              # [B]
   model_train_freq: 250              # [B] "we train the model once for every 250 real environment steps"
   holdout_ratio: 0.2                 # [B] random 80% / 20% train / holdout split of D_r
-  model_patience: 2                  # [ours] "until converge is evaluated on the holdout set" [B]: stop after 2 epochs without a 1% holdout improvement of any member (MBPO's rule with patience 2; warm refits every 250 steps, see results/profile_training.md)
+  model_patience: 2                  # [ours] "until converge is evaluated on the holdout set" [B]: stop after 2 epochs without a 1% holdout improvement of any member (MBPO's rule with patience 2; warm refits every 250 steps, see results/benchmarks/model_fit_caps.md)
   model_max_epochs: 6                # [ours] bounds the time of one refit (the constructor's default)
   model_epoch_size: 4000             # [ours] samples per member per epoch (the constructor's default)
   # n_rollouts: not set [ours]: the constructor's default generates enough rollouts for each model transition to be drawn about once per refit
