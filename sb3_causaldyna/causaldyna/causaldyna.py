@@ -122,7 +122,7 @@ class CausalDyna(SAC):
         the new data and the model follows the policy's changing state distribution. ``True``: early
         stopping measures each member's improvement against its holdout error before the fit, so a
         member whose epochs never improve it by 1% keeps its previous weights (on ``PushingMass-v0``
-        this froze the model at its first fit: ``results/model_refit_rules.md``).
+        this froze the model at its first fit: ``results/benchmarks/model_refit_rules.md``).
     :param model_retain_refits: the model buffer keeps the rollouts of this many refits (FIFO);
         1 (default): it is emptied at every refit, as the CausalDyna paper does; MBPO keeps one epoch
         of 1000 env steps, ``1000 // model_train_freq`` refits.
