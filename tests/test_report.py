@@ -311,3 +311,20 @@ def test_sweep_plot_labels_units_and_sample_sd_band():
     finally:
         plt.close(fig)
     assert plots_module.property_axis_label("mass") == "object mass (kg)"
+
+
+def test_report_shows_the_curves_of_unfinished_cells_so_far(tmp_path):
+    """Long runs grow for days: their evaluations so far are in the report (table and progress.png),
+    and they enter no comparison."""
+    out = write_folder(tmp_path / "exp", "ood", "PuckMass-v0", (0.015, 0.045), ood_cells(3, [0.9, 0.8, 0.7], [0.1, 0.2, 0.3]))
+    running = out / "sac" / "seed_0"
+    running.mkdir(parents=True)
+    pd.DataFrame(
+        {"timesteps": [0, 1000], "fsr_train": [0.0, 0.25], "fsr_test": [0.0, 0.125], "return_train": [-3.0, 1.5]}
+    ).to_csv(running / "learning_curve.csv", index=False)
+    (running / "result.json").write_text(json.dumps({"status": "running", "num_timesteps": 1000, "total_timesteps": 5000}))
+    report = build_report(out).read_text()
+    progress = section(report, "Progress of unfinished cells")
+    assert "| 1,000 | 0.250 | 0.125 | 1.500 |" in progress
+    assert "![progress](progress.png)" in report and (out / "progress.png").is_file()
+    assert "| sac |" not in section(report, "Results: mean ± sample SD over seeds (ddof=1)")

@@ -306,6 +306,43 @@ def _figures(
     return figures
 
 
+def progress_section(out_dir: Path, unfinished: list[dict[str, Any]], env_id: str) -> tuple[list[str], list[str]]:
+    """Learning curves of the cells still running (long runs grow over days): a table of their
+    evaluations and a figure ``progress.png``. Not part of the comparison: only finished cells are.
+
+    :return: the markdown lines and the figure paths.
+    """
+    from sb3_causaldyna.evaluation.plots import plot_learning_curves
+
+    # AUCRatio (in the legend) needs at least one evaluation after step 0
+    growing = [c for c in unfinished if c["curve"] is not None and len(c["curve"]) and c["curve"]["timesteps"].max() > 0]
+    if not growing:
+        return [], []
+    lines = ["## Progress of unfinished cells", ""]
+    lines.append("Their evaluations so far (not compared: a comparison needs finished cells with equal budgets).")
+    lines.append("")
+    for c in growing:
+        curve = c["curve"]
+        columns = [k for k in curve.columns if k == "timesteps" or k.startswith(("fsr_", "return_", "reward_"))]
+        lines += [f"{c['algo']}/seed_{c['seed']}:", "", "| " + " | ".join(columns) + " |"]
+        lines.append("|" + "---:|" * len(columns))
+        lines += [
+            "| " + " | ".join(f"{int(row[k]):,}" if k == "timesteps" else f"{float(row[k]):.3f}" for k in columns) + " |"
+            for _, row in curve.iterrows()
+        ]
+        lines.append("")
+    curves = pd.concat([c["curve"].assign(method=c["algo"], seed=c["seed"]) for c in growing], ignore_index=True)
+    panels = [k for k in ("fsr_train", "fsr_test", "return_train") if k in curves.columns]
+    figure = plot_learning_curves(
+        curves,
+        out_dir / "progress.png",
+        panels,
+        titles={**CURVE_TITLES, "return_train": "episode return (training distribution)"},
+        suptitle=f"{env_id}: unfinished cells so far",
+    )
+    return lines, [figure]
+
+
 def build_report(out_dir: str | Path) -> Path:
     """Write the plots and ``report.md`` of an experiment folder; return the path of ``report.md``.
 
@@ -484,8 +521,11 @@ def build_report(out_dir: str | Path) -> Path:
     else:
         lines += ["No finished cell yet.", ""]
 
-    lines += ["## Figures", ""] + [f"![{Path(f).stem}]({Path(f).name})" for f in figures] + [""]
     unfinished = [c for c in cells if c["result"].get("status") != "finished"]
+    progress_lines, progress_figures = progress_section(out_dir, unfinished, env_id)
+    figures += progress_figures
+    lines += ["## Figures", ""] + [f"![{Path(f).stem}]({Path(f).name})" for f in figures] + [""]
+    lines += progress_lines
     if unfinished:
         lines += ["## Unfinished cells", ""]
         lines += [
