@@ -332,12 +332,13 @@ def progress_section(out_dir: Path, unfinished: list[dict[str, Any]], env_id: st
         ]
         lines.append("")
     curves = pd.concat([c["curve"].assign(method=c["algo"], seed=c["seed"]) for c in growing], ignore_index=True)
-    panels = [k for k in ("fsr_train", "fsr_test", "return_train") if k in curves.columns]
+    # FSR panels only (the plot's axis is FSR); returns and reward terms are in the table
+    panels = [k for k in curves.columns if k.startswith("fsr_")]
     figure = plot_learning_curves(
         curves,
         out_dir / "progress.png",
         panels,
-        titles={**CURVE_TITLES, "return_train": "episode return (training distribution)"},
+        titles=CURVE_TITLES,
         suptitle=f"{env_id}: unfinished cells so far",
     )
     return lines, [figure]
