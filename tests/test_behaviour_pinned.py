@@ -1,0 +1,50 @@
+"""No change of behaviour: short seeded runs give, bit for bit, the parameters, buffers, statistics
+and random states recorded with the code they were pinned on (``tests/make_pinned_fixture.py``,
+commit in the fixture), and the models that code saved load into the right class, with the same
+parameters and actions, and train on exactly as they did then.
+
+The comparison is exact, so it holds only on the platform that wrote the fixture (same torch and
+numpy, same CPU kernels); elsewhere the tests skip and say why.
+"""
+
+from __future__ import annotations
+
+import json
+
+import pinned_behaviour as pinned
+import pytest
+import torch as th
+
+th.set_num_threads(1)
+
+FIXTURE = json.loads(pinned.FIXTURE.read_text())
+
+
+@pytest.fixture(autouse=True)
+def same_platform():
+    here, there = pinned.platform_key(), FIXTURE["platform"]
+    if here != there:
+        pytest.skip(f"the fixture was pinned on {there}, this is {here}: exact float results differ across platforms")
+
+
+def differences(expected: dict, got: dict, prefix: str = "") -> list[str]:
+    out = []
+    for key in sorted(set(expected) | set(got)):
+        a, b = expected.get(key, "<missing>"), got.get(key, "<missing>")
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += differences(a, b, f"{prefix}{key}.")
+        elif a != b:
+            out.append(f"{prefix}{key}: pinned {a!r}, now {b!r}")
+    return out
+
+
+@pytest.mark.parametrize("name", sorted(pinned.RUNS))
+def test_seeded_run_is_bit_identical_to_the_pinned_one(name):
+    diff = differences(FIXTURE["runs"][name], pinned.run(name))
+    assert not diff, f"{len(diff)} differences, e.g.:\n" + "\n".join(diff[:20])
+
+
+@pytest.mark.parametrize("kind", sorted(pinned.SAVED_MODELS))
+def test_models_saved_by_the_pinned_code_load_and_train_on_identically(kind):
+    diff = differences(FIXTURE["saved_models"][kind], pinned.loaded_fingerprint(kind))
+    assert not diff, f"{len(diff)} differences, e.g.:\n" + "\n".join(diff[:20])
