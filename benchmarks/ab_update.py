@@ -9,7 +9,7 @@ PushingMass-v0's spaces with 3,000 random-policy transitions (``profile_update.m
 ``sb3_causaldyna/sac_update.py`` of ``--base`` is loaded from git next to the current one; two
 copies of the same model run ``--steps`` updates each, interleaved rep by rep, so both see the same
 machine load. Then ``critic.optimizer.step()`` is timed against
-:class:`~sb3_causaldyna.sac_update.AdamKernelStep` on the same fused Adam. Prints JSON.
+:class:`~sb3_causaldyna.common.fused_sac.adam.AdamKernelStep` on the same fused Adam. Prints JSON.
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ import torch as th
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from profile_update import make_model  # noqa: E402
 
-from sb3_causaldyna import sac_update  # noqa: E402
+from sb3_causaldyna.common import fused_sac as sac_update  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 import torch as th
 
-from sb3_causaldyna.dynamics.model import DynamicsModel
+from sb3_causaldyna.common.dynamics.model import DynamicsModel
 from sb3_causaldyna.experiments.records import machine_description, software_versions, write_json
 
 OBS_DIM, ACT_DIM, N_CONSTANT = 53, 9, 12

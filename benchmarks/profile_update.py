@@ -1,4 +1,4 @@
-"""Per-gradient-step cost of SB3's ``SAC.train`` vs the fused update (``sb3_causaldyna.sac_update``).
+"""Per-gradient-step cost of SB3's ``SAC.train`` vs the fused update (``sb3_causaldyna.common.fused_sac.update``).
 
 Usage::
 
@@ -28,7 +28,7 @@ import torch as th
 from stable_baselines3 import SAC
 
 import sb3_causaldyna_envs  # noqa: F401
-from sb3_causaldyna.sac_update import fused_sac_train, set_optimizer_impl
+from sb3_causaldyna.common.fused_sac import fused_sac_train, set_optimizer_impl
 
 
 def make_model(env_id: str, fill: int, seed: int = 0) -> SAC:
@@ -61,7 +61,7 @@ def compiled_trainer(m: SAC):
     import torch._inductor.config as inductor_config
     from torch.nn import functional as F
 
-    from sb3_causaldyna.sac_update import sample_batches
+    from sb3_causaldyna.common.fused_sac import sample_batches
 
     inductor_config.fallback_random = True
     actor, critic, critic_target = m.actor, m.critic, m.critic_target
@@ -123,7 +123,7 @@ def main() -> None:
     ap.add_argument("--profile", action="store_true")
     ap.add_argument(
         "--variants",
-        default="sb3,fused_nofreeze,fused,fused_foreach,fused_fused",
+        default="sb3,fused,fused_foreach,fused_fused",
         help="comma-separated; also: compiled, fused_bf16 (experiments, see above)",
     )
     args = ap.parse_args()
@@ -135,8 +135,6 @@ def main() -> None:
         m.set_logger(base.logger)
         if name == "sb3":
             return m, lambda n: SAC.train(m, n, 256)
-        if name == "fused_nofreeze":
-            return m, lambda n: fused_sac_train(m, n, 256, freeze_critic=False)
         opts = [m.actor.optimizer, m.critic.optimizer, m.ent_coef_optimizer]
         impl = {"fused": "default", "fused_foreach": "foreach"}.get(name, "fused")
         set_optimizer_impl(opts, impl)

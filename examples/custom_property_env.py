@@ -59,13 +59,14 @@ class SlidingBlockEnv(PropertyEnv):
     )
     # Every property in the observation with its value when no preset or argument sets it.
     default_properties: ClassVar[dict[str, float]] = {"friction": 0.75}
-    # A preset is a training distribution, the counterfactual space M (CausalDyna's default
-    # counterfactual_space="env" reads it as env.unwrapped.counterfactual_space) and the sweep grid
-    # (env.unwrapped.evaluation_values, read by sweep_fractional_success).
+    # A preset is a training distribution, a test distribution (env.unwrapped.test_distributions:
+    # what evaluations on the test distribution draw from, and CausalDyna's default M through
+    # counterfactual_space="env") and the sweep grid (env.unwrapped.evaluation_values, read by
+    # sweep_fractional_success).
     presets: ClassVar[dict[str, PropertyPreset]] = {
         "ood": PropertyPreset(
             train={"friction": Uniform(0.5, 1.0)},
-            counterfactual={"friction": Uniform(1.0, 2.0)},
+            test={"friction": Uniform(1.0, 2.0)},
             evaluation_values={"friction": (0.5, 0.75, 1.0, 1.25, 1.5, 2.0)},
         )
     }
@@ -154,9 +155,9 @@ def main(argv: Sequence[str] | None = None) -> dict[str, float]:
     layout = env.observation_layout
     print("layout:", {name: (sl.start, sl.stop) for name, sl in layout.slices.items()})
     print("constant entries:", np.flatnonzero(layout.constant_mask).tolist(), "properties:", layout.property_indices)
-    print("M (counterfactual_space):", env.counterfactual_space)
+    print("test distributions (CausalDyna's default M):", env.test_distributions)
 
-    # CausalDyna reads the layout, M and compute_transition_reward from env.unwrapped.
+    # CausalDyna reads the layout, the test distributions (its default M) and compute_transition_reward from env.unwrapped.
     model = CausalDyna(
         "MlpPolicy",
         env,

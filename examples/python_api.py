@@ -1,7 +1,7 @@
 """Train CausalDyna on PuckMass-v0 with the Python API, then sweep its fractional success over the mass.
 
 PuckMass-v0 trains on masses U[0.5, 1.5]; CausalDyna imagines rollouts at the env's unseen masses
-U[1.5, 4.0] (its ``counterfactual_space``). The learning curve (FractionalSuccessCallback) and the
+U[1.5, 4.0] (its ``test_distributions``, CausalDyna's default ``M``). The learning curve (FractionalSuccessCallback) and the
 final sweep report the fractional success rate (FSR) on the seen and the unseen masses, as the
 paper's Fig. 3 and 4 do::
 

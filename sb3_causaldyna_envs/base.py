@@ -5,8 +5,9 @@ properties. It exposes, on ``env.unwrapped``:
 
 - ``observation_layout``: an :class:`~sb3_causaldyna_envs.layout.ObservationLayout`;
 - ``property_distributions``: the training distribution of each property (name -> distribution);
-- ``counterfactual_space``: the property space ``M`` of the active preset (the out-of-distribution
-  test range, or the tail values), name -> distribution;
+- ``test_distributions``: the test distribution of each varied property (name -> distribution): the
+  out-of-distribution test range, or the tail values, of the active preset. Evaluations on the test
+  distribution read it, and CausalDyna's counterfactual space ``M`` defaults to it;
 - ``evaluation_values``: the grid of values an evaluation sweep uses, name -> tuple;
 - ``compute_transition_reward(obs, action, next_obs)``: the task reward, vectorised over a batch
   (not named ``compute_reward``: SB3 reads that name on ``env.unwrapped`` as the goal-env API
@@ -55,16 +56,13 @@ class PropertyPreset:
     """A named experimental setting of the properties.
 
     :param train: training distribution per property (properties not named keep the env default).
-    :param counterfactual: the counterfactual space ``M`` per property (what CausalDyna imagines and
-        what the test distribution draws from).
+    :param test: test distribution per varied property (the unseen range, or the tail values).
     :param evaluation_values: values an evaluation sweep visits, per property.
-    :param description: one line for humans.
     """
 
     train: Mapping[str, PropertyDistribution]
-    counterfactual: Mapping[str, PropertyDistribution]
+    test: Mapping[str, PropertyDistribution]
     evaluation_values: Mapping[str, tuple[float, ...]] = field(default_factory=dict)
-    description: str = ""
 
 
 class PropertyEnv(gym.Env):
@@ -75,7 +73,7 @@ class PropertyEnv(gym.Env):
     :meth:`_reset_simulation` and :meth:`step`.
 
     :param preset: name of a preset in ``presets`` (``None`` keeps every property at its default).
-    :param counterfactual_space: overrides the preset's ``M`` (name -> distribution-like).
+    :param test_distributions: overrides the preset's test distributions (name -> distribution-like).
     :param properties: per-property training distributions (number, distribution or dict form),
         overriding the preset, e.g. ``mass=Uniform(0.01, 0.05)``.
     """
@@ -86,18 +84,19 @@ class PropertyEnv(gym.Env):
     default_preset: ClassVar[str | None] = None
 
     def __init__(
-        self, preset: str | None = None, counterfactual_space: Mapping[str, DistributionLike] | None = None, **properties: Any
+        self, preset: str | None = None, test_distributions: Mapping[str, DistributionLike] | None = None, **properties: Any
     ):
         super().__init__()
-        if counterfactual_space is not None and not isinstance(counterfactual_space, Mapping):
+        if "counterfactual_space" in properties:
             raise ValueError(
-                f"counterfactual_space={counterfactual_space!r}: the env takes a mapping property name -> distribution "
+                f"counterfactual_space={properties['counterfactual_space']!r} is not an env argument: the env's test "
+                "distributions are test_distributions=..., and CausalDyna's counterfactual space M is "
+                "CausalDyna(counterfactual_space=...), which defaults to them"
+            )
+        if test_distributions is not None and not isinstance(test_distributions, Mapping):
+            raise ValueError(
+                f"test_distributions={test_distributions!r}: expected a mapping property name -> distribution "
                 "(e.g. {'mass': {'low': 0.045, 'high': 0.1}}) or None"
-                + (
-                    "; 'env' is CausalDyna's value meaning 'what the env declares', not a gym.make argument"
-                    if counterfactual_space == "env"
-                    else ""
-                )
             )
         preset = self.default_preset if preset == "default" else preset
         if preset is not None and preset not in self.presets:
@@ -109,12 +108,12 @@ class PropertyEnv(gym.Env):
         dists.update(chosen.train)
         dists.update({name: as_distribution(v, name) for name, v in properties.items()})
         self.property_distributions: dict[str, PropertyDistribution] = dists
-        if counterfactual_space is None:
-            self.counterfactual_space: dict[str, PropertyDistribution] = dict(chosen.counterfactual)
+        if test_distributions is None:
+            self.test_distributions: dict[str, PropertyDistribution] = dict(chosen.test)
         else:
-            self._check_property_names(counterfactual_space, "counterfactual_space")
-            self.counterfactual_space = {
-                n: as_distribution(v, n, f"counterfactual_space[{n!r}]") for n, v in counterfactual_space.items()
+            self._check_property_names(test_distributions, "test_distributions")
+            self.test_distributions = {
+                n: as_distribution(v, n, f"test_distributions[{n!r}]") for n, v in test_distributions.items()
             }
         self.evaluation_values: dict[str, tuple[float, ...]] = dict(chosen.evaluation_values)
         self.properties: dict[str, float] = {n: float(d.support[0]) for n, d in dists.items()}

@@ -230,13 +230,3 @@ class ObservationLayout:
         i = self.index(name)
         observed = np.asarray(observed, dtype=np.float64)
         return (observed - self.offset[i]) / self.scale[i] if self.bounds else observed
-
-    def to_dict(self) -> dict:
-        """A JSON-friendly description: ``{"fields": {name: [start, stop]}, "constant": [...], "properties": [...],
-        "clocks": {name: [step, end]}}``."""
-        return {
-            "fields": {n: [sl.start, sl.stop] for n, sl in self.slices.items()},
-            "constant": sorted(self.constant),
-            "properties": list(self.properties),
-            "clocks": {n: list(spec) for n, spec in self.clocks},
-        }

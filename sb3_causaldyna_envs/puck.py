@@ -3,7 +3,7 @@
 It exists so that the algorithms can be tested and compared in seconds: everything that makes the
 TriFinger tasks interesting for CausalDyna (an observed, per-episode mass that scales how an
 action moves the object; a goal; fractional success as box overlap; a dense reward computable from
-observations) is here, in pure numpy, at about 100k steps/s.
+observations) is here, in pure numpy, with no physics engine.
 
 Dynamics (``dt = 0.1`` s): ``v' = v + dt * (F / m - drag * v)``, ``p' = clip(p + dt * v', -1, 1)``,
 with the force ``F = max_force * action``. A heavier puck accelerates and brakes more slowly, so a
@@ -19,25 +19,15 @@ from gymnasium import spaces
 
 from sb3_causaldyna_envs.base import PropertyEnv, PropertyPreset, episode_end_info
 from sb3_causaldyna_envs.layout import ObservationLayout
+from sb3_causaldyna_envs.overlap import box_overlap_fraction
 from sb3_causaldyna_envs.properties import Choice, Uniform
-
-
-def box_overlap_fraction(center_a: np.ndarray, half_a: float, center_b: np.ndarray, half_b: float) -> np.ndarray:
-    """Volume of the overlap of two axis-aligned boxes over the volume of box ``b``.
-
-    Works on ``[..., dims]`` arrays of centres; sizes are half-widths.
-    """
-    lo = np.maximum(center_a - half_a, center_b - half_b)
-    hi = np.minimum(center_a + half_a, center_b + half_b)
-    overlap = np.clip(hi - lo, 0.0, None)
-    return np.prod(overlap, axis=-1) / (2.0 * half_b) ** center_b.shape[-1]
 
 
 class PuckMassEnv(PropertyEnv):
     """Push a square puck of observed mass onto a square goal in a 2 x 2 arena.
 
-    :param preset: ``"ood"`` (train mass U[0.5, 1.5], ``M`` = U[1.5, 4.0]), ``"unbalanced"``
-        (masses 0.25 / 1.0 / 3.0 at 5% / 90% / 5%, ``M`` = the tail values) or ``None``.
+    :param preset: ``"ood"`` (train mass U[0.5, 1.5], test U[1.5, 4.0]), ``"unbalanced"``
+        (masses 0.25 / 1.0 / 3.0 at 5% / 90% / 5%, test on the tail values) or ``None``.
     :param episode_steps: steps per episode (truncation only).
     :param render_mode: ``"rgb_array"`` or ``None``.
     :param properties: overrides of the training distribution, e.g. ``mass=Uniform(1, 2)``.
@@ -63,15 +53,13 @@ class PuckMassEnv(PropertyEnv):
     presets: ClassVar[dict[str, PropertyPreset]] = {
         "ood": PropertyPreset(
             train={"mass": Uniform(0.5, 1.5)},
-            counterfactual={"mass": Uniform(1.5, 4.0)},
+            test={"mass": Uniform(1.5, 4.0)},
             evaluation_values={"mass": (0.5, 0.75, 1.0, 1.25, 1.5, 2.0, 2.5, 3.0, 3.5, 4.0)},
-            description="train on mass U[0.5, 1.5]; test up to 4.0",
         ),
         "unbalanced": PropertyPreset(
             train={"mass": Choice((0.25, 1.0, 3.0), (0.05, 0.9, 0.05))},
-            counterfactual={"mass": Choice((0.25, 3.0))},
+            test={"mass": Choice((0.25, 3.0))},
             evaluation_values={"mass": (0.25, 1.0, 3.0)},
-            description="mass 0.25 / 1.0 / 3.0 at 5% / 90% / 5%",
         ),
     }
     default_preset = "ood"

@@ -4,10 +4,8 @@ import numpy as np
 import pytest
 import torch as th
 
-from sb3_causaldyna.dynamics.ensemble import EnsembleLinear, ProbabilisticEnsemble
-from sb3_causaldyna.dynamics.model import DynamicsModel
-
-th.set_num_threads(1)
+from sb3_causaldyna.common.dynamics.ensemble import EnsembleLinear, ProbabilisticEnsemble
+from sb3_causaldyna.common.dynamics.model import DynamicsModel
 
 
 def known_system(n: int, rng: np.random.Generator):
@@ -79,7 +77,7 @@ def test_model_fits_known_dynamics_and_copies_constants(learn_reward):
     assert th.isfinite(before).all()
 
     test_obs, test_act, test_nxt, _ = known_system(500, np.random.default_rng(1))
-    pred, reward, valid = model.sample(test_obs, test_act)
+    pred, reward, valid = model.predictor().step(test_obs, test_act)
     assert valid.all()
     assert th.equal(pred[:, 3], test_obs[:, 3]), "the constant entry must be copied exactly"
     err = ((pred[:, :3] - test_nxt[:, :3]) ** 2).mean(0)
@@ -142,7 +140,7 @@ def test_invalid_predictions_are_flagged():
     far = obs[:10].clone()
     far[:, 0] = 1e6  # far outside the data: the prediction leaves the plausible range
     far[:5, 1] = float("nan")
-    _, _, valid = model.sample(far, act[:10])
+    _, _, valid = model.predictor().step(far, act[:10])
     assert not valid.any()
 
 
@@ -194,7 +192,7 @@ def test_clocks_are_carried_forward_and_not_predicted():
     )
     assert model.dynamic_idx.tolist() == [0, 1] and model.ensemble.output_dim == 2
     model.fit(obs, act, nxt, rew, th.optim.Adam(model.parameters(), lr=1e-3), rng, max_epochs=2)
-    pred, _, valid = model.sample(obs[:50], act[:50])
+    pred, _, valid = model.predictor().step(obs[:50], act[:50])
     assert th.equal(pred[:, 2], obs[:50, 2] + th.tensor(-0.25)) and th.equal(pred[:, 3], obs[:50, 3])
     with pytest.raises(ValueError, match="a clock cannot also be a constant entry"):
         DynamicsModel(4, 2, np.array([False, False, False, True]), False, clock_steps={3: 1.0})

@@ -38,7 +38,7 @@ class StepSuccessEnv(gym.Env):
         self.observation_space = spaces.Box(-np.inf, np.inf, (2,), np.float32)
         self.action_space = spaces.Box(-1, 1, (1,), np.float32)
         self.property_distributions = {"mass": Uniform(1.0, 3.0)}
-        self.counterfactual_space = {"mass": Uniform(3.0, 6.0)}
+        self.test_distributions = {"mass": Uniform(3.0, 6.0)}
         self.evaluation_values = {"mass": (1.0, 2.0, 4.0, 6.0)}
         self.properties = {"mass": 1.0}
 

@@ -1,4 +1,4 @@
-"""The fused SAC update (sb3_causaldyna.sac_update) against SB3's SAC.train: from identical weights,
+"""The fused SAC update (sb3_causaldyna.common.fused_sac.update) against SB3's SAC.train: from identical weights,
 batches and noise, 100 updates give the same parameters within float tolerance."""
 
 import copy
@@ -12,7 +12,7 @@ from stable_baselines3.common.logger import configure
 from stable_baselines3.common.type_aliases import ReplayBufferSamples
 
 from sb3_causaldyna import CausalDyna
-from sb3_causaldyna.sac_update import fast_path_supported, fused_sac_train, sample_batches, set_optimizer_impl
+from sb3_causaldyna.common.fused_sac import fast_path_supported, fused_sac_train, sample_batches, set_optimizer_impl
 
 th.set_num_threads(1)
 
@@ -135,9 +135,9 @@ def test_sample_batches_shapes_and_mixed_split():
 
 def test_causaldyna_uses_fast_path_and_routes_sde_to_sb3(monkeypatch):
     calls = {"fused": 0, "sb3": 0}
-    import sb3_causaldyna.causaldyna.causaldyna as cd
+    import sb3_causaldyna.mbpo.mbpo as mbpo_module
 
-    real_fused, real_sb3 = cd.fused_sac_train, SAC.train
+    real_fused, real_sb3 = mbpo_module.fused_sac_train, SAC.train
 
     def count_fused(*a, **k):
         calls["fused"] += 1
@@ -147,7 +147,7 @@ def test_causaldyna_uses_fast_path_and_routes_sde_to_sb3(monkeypatch):
         calls["sb3"] += 1
         return real_sb3(*a, **k)
 
-    monkeypatch.setattr(cd, "fused_sac_train", count_fused)
+    monkeypatch.setattr(mbpo_module, "fused_sac_train", count_fused)
     monkeypatch.setattr(SAC, "train", count_sb3)
     kw = dict(
         learning_starts=150,
@@ -174,7 +174,7 @@ def test_causaldyna_uses_fast_path_and_routes_sde_to_sb3(monkeypatch):
 
 
 def test_actor_sample_is_bit_identical_to_sb3_and_falls_back_for_sde():
-    from sb3_causaldyna.squashed_gaussian import actor_sample, direct_sampling_supported
+    from sb3_causaldyna.common.squashed_gaussian import actor_sample, direct_sampling_supported
 
     model = _model("auto")
     obs = th.randn(BATCH, OBS_DIM)
@@ -216,7 +216,7 @@ def _adam_steps(net, step, zero_grad, n=5, g=None):
 
 @pytest.mark.parametrize("kwargs", [{}, {"weight_decay": 0.1}])
 def test_adam_kernel_step_equals_optimizer_step(kwargs):
-    from sb3_causaldyna.sac_update import AdamKernelStep
+    from sb3_causaldyna.common.fused_sac import AdamKernelStep
 
     (ref, ref_opt), (net, opt) = _adam_pair(**kwargs)
     _adam_steps(ref, ref_opt.step, ref_opt.zero_grad, 6)
@@ -232,7 +232,7 @@ def test_adam_kernel_step_equals_optimizer_step(kwargs):
 
 
 def test_adam_kernel_step_falls_back_to_the_optimizer():
-    from sb3_causaldyna.sac_update import AdamKernelStep
+    from sb3_causaldyna.common.fused_sac import AdamKernelStep
 
     fresh = _adam_pair()[0][1]
     net, amsgrad = _adam_pair(amsgrad=True)[0]
@@ -253,7 +253,7 @@ def test_adam_kernel_step_falls_back_to_the_optimizer():
 
 def test_actor_sample_without_grad_never_changes_its_input():
     """In-place ReLUs under no_grad act only on fresh Linear outputs, never on the observations."""
-    from sb3_causaldyna.squashed_gaussian import _mlp, actor_sample
+    from sb3_causaldyna.common.squashed_gaussian import _mlp, actor_sample
 
     stack = th.nn.Sequential(th.nn.ReLU(), th.nn.Flatten(), th.nn.ReLU(), th.nn.Linear(OBS_DIM, 8), th.nn.ReLU())
     x = th.randn(BATCH, OBS_DIM)

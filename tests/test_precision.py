@@ -4,8 +4,8 @@ import torch as th
 from stable_baselines3 import SAC
 from torch import nn
 
-from sb3_causaldyna.dynamics.ensemble import ProbabilisticEnsemble
-from sb3_causaldyna.precision import autocast, float32_forward, float32_layers, sac_output_layers
+from sb3_causaldyna.common.dynamics.ensemble import ProbabilisticEnsemble
+from sb3_causaldyna.common.precision import autocast, float32_forward, float32_layers, sac_output_layers
 
 th.set_num_threads(1)
 

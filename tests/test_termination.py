@@ -7,29 +7,15 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
+from conftest import TINY as BASE
+from conftest import learned
 from gymnasium import spaces
-from stable_baselines3.common.logger import configure
 
 from sb3_causaldyna import MBPO, CausalDyna
-from sb3_causaldyna.termination import MUJOCO_TASKS, mujoco_termination_fn
+from sb3_causaldyna.common.termination import MUJOCO_TASKS, mujoco_termination_fn
 
-th.set_num_threads(1)
-
-TINY = dict(
-    learning_starts=300,
-    gradient_steps=1,
-    batch_size=64,
-    ensemble_size=3,
-    n_elites=2,
-    model_net_arch=(32, 32),
-    model_train_freq=100,
-    rollout_length=8,
-    n_rollouts=300,
-    model_max_epochs=3,
-    model_epoch_size=512,
-    model_first_fit_max_epochs=10,
-    policy_kwargs=dict(net_arch=[32, 32]),
-)
+#: Longer branches, so that they leave the track.
+TINY = {**BASE, "rollout_length": 8, "n_rollouts": 300, "model_first_fit_max_epochs": 10}
 
 
 class LeavesTheTrackEnv(gym.Env):
@@ -66,16 +52,10 @@ def torch_rule(obs, action, next_obs):
     return next_obs[:, 0].abs() > 1.0
 
 
-def learned(model, steps=500):
-    model.set_logger(configure(None, []))
-    model.learn(steps)
-    return model
-
-
-def check_terminal_transitions(model):
+def check_terminal_transitions(model, branches):
     buf = model.model_buffer
     n = buf.size()
-    done, nxt, branch = buf.dones[:n, 0], buf.next_observations[:n], buf.rollout_index[:n]
+    done, nxt, branch = buf.dones[:n, 0], buf.next_observations[:n], branches.latest()
     expected = nxt[:, 0].abs() > 1.0
     assert int(expected.sum()) > 20, "the rollouts must leave the track for the test to mean anything"
     assert th.equal(done.bool(), expected), "done = 1 exactly on the terminal transitions"
@@ -86,14 +66,16 @@ def check_terminal_transitions(model):
     assert model.model_stats["terminated_share"] == pytest.approx(float(done.mean()))
 
 
-def test_env_declared_termination_marks_done_and_ends_branches():
-    model = learned(MBPO("MlpPolicy", DeclaresTermination(), seed=0, **TINY))
-    check_terminal_transitions(model)
+def test_env_declared_termination_marks_done_and_ends_branches(record_branches):
+    model = MBPO("MlpPolicy", DeclaresTermination(), seed=0, **TINY)
+    branches = record_branches(model)
+    check_terminal_transitions(learned(model, 500), branches)
 
 
-def test_termination_fn_callable_on_torch_tensors():
-    model = learned(MBPO("MlpPolicy", LeavesTheTrackEnv(), seed=1, termination_fn=torch_rule, **TINY))
-    check_terminal_transitions(model)
+def test_termination_fn_callable_on_torch_tensors(record_branches):
+    model = MBPO("MlpPolicy", LeavesTheTrackEnv(), seed=1, termination_fn=torch_rule, **TINY)
+    branches = record_branches(model)
+    check_terminal_transitions(learned(model, 500), branches)
 
 
 def test_bad_termination_fn_is_rejected():

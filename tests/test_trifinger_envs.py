@@ -238,7 +238,7 @@ def test_choice_preset_frequencies():
     for value, prob in zip((0.002, 0.01, 0.05), (0.05, 0.9, 0.05), strict=True):
         freq = np.mean(np.isclose(masses, value))
         assert abs(freq - prob) < 4 * math.sqrt(prob * (1 - prob) / n), (value, freq)
-    assert env.counterfactual_space["mass"].values == (0.002, 0.05)
+    assert env.test_distributions["mass"].values == (0.002, 0.05)
     assert env.evaluation_values["mass"] == (0.002, 0.01, 0.05)
 
     friction = make("PushingFrictionUnbalanced-v0")
@@ -253,11 +253,11 @@ def test_ood_presets():
     env.reset(seed=0)
     masses = np.array([env.reset()[0][S["mass"]][0] for _ in range(500)])
     assert masses.min() >= 0.015 - 1e-7 and masses.max() <= 0.045 + 1e-7 and abs(masses.mean() - 0.03) < 0.002
-    assert env.counterfactual_space["mass"].support == (0.045, 0.1)
+    assert env.test_distributions["mass"].support == (0.045, 0.1)
     np.testing.assert_allclose(env.evaluation_values["mass"], np.arange(1, 11) * 0.01)
     fr = make("PushingFriction-v0")
     assert fr.property_distributions["friction"].support == (0.3, 0.6)
-    assert fr.counterfactual_space["friction"].support == (0.6, 0.8)
+    assert fr.test_distributions["friction"].support == (0.6, 0.8)
     np.testing.assert_allclose(fr.evaluation_values["friction"], np.arange(0.3, 0.8001, 0.05))
 
 
@@ -410,7 +410,7 @@ def test_fractional_success_pinned():
     assert fs((0, 0, 0.0325), goal_yaw=math.pi / 4) == pytest.approx(0.5)
     assert fs((0, 0, 0.0325), object_yaw=math.pi / 4, goal_yaw=math.pi / 4) == pytest.approx(1.0)
     unrotated, size = np.array([0, 0, 0, 1.0]), np.full(3, 0.065)
-    half_off = rewards.box_overlap_fraction(np.array([0.0325, 0, 0]), unrotated, size, np.zeros(3), unrotated, size)
+    half_off = rewards.cuboid_overlap_fraction(np.array([0.0325, 0, 0]), unrotated, size, np.zeros(3), unrotated, size)
     assert half_off == pytest.approx(0.5)
     # And from the env: info holds the same value as the vectorised function.
     env = make("PushingMass-v0")
@@ -438,8 +438,9 @@ def test_aabb_matches_pybullet():
         ({"mass": {"low": 0.0, "high": 0.05}}, r"mass=.*0\.0.*> 0"),
         ({"colour": 1.0}, r"unknown property 'colour'.*allowed are \['friction', 'mass'\]"),
         ({"preset": "nope"}, r"preset='nope' is unknown; allowed are \['ood', 'unbalanced'\]"),
-        ({"counterfactual_space": {"mass": -1.0}}, r"counterfactual_space\['mass'\]=.*-1\.0.*> 0"),
-        ({"counterfactual_space": {"size": 1.0}}, r"counterfactual_space: unknown property 'size'"),
+        ({"test_distributions": {"mass": -1.0}}, r"test_distributions\['mass'\]=.*-1\.0.*> 0"),
+        ({"test_distributions": {"size": 1.0}}, r"test_distributions: unknown property 'size'"),
+        ({"test_distributions": "env"}, r"test_distributions='env': expected a mapping property name -> distribution"),
         ({"skip_frame": 0}, r"skip_frame=0: must be an integer >= 1"),
         ({"episode_seconds": 0.0}, r"episode_seconds=0\.0: must be"),
         ({"dense_reward_weights": (1.0, 2.0)}, r"dense_reward_weights=\(1\.0, 2\.0\): .* needs 3"),
@@ -488,8 +489,14 @@ def test_bad_actions_raise_instead_of_poisoning_the_episode(env_id):
 def test_bad_values_name_their_parameter():
     with pytest.raises(ValueError, match=r"^mass=nan: must be a finite number"):
         gym.make("PushingMass-v0", mass=float("nan"))
-    with pytest.raises(ValueError, match=r"counterfactual_space='env': .* mapping .*'env' is CausalDyna's value"):
-        gym.make("PushingMass-v0", counterfactual_space="env")
+    # the env's test distributions and CausalDyna's M have their own names: the old env argument says which is which
+    for env_id in ("PushingMass-v0", "PuckMass-v0"):
+        for value in ("env", {"mass": {"low": 0.05, "high": 0.1}}):
+            with pytest.raises(
+                ValueError,
+                match=r"counterfactual_space=.* is not an env argument: .*test_distributions=.*CausalDyna\(counterfactual_space=...\)",
+            ):
+                gym.make(env_id, counterfactual_space=value)
     env = gym.make("PickingMass-v0")
     with pytest.raises(ValueError, match=r"reset\(options=\[1\]\): options must be a dict"):
         env.reset(options=[1])

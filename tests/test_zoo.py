@@ -41,7 +41,7 @@ from sb3_causaldyna.zoo import (
 th.set_num_threads(1)
 
 ENV_ID = "PuckMass-v0"
-#: PuckMass-v0 trains on mass U[0.5, 1.5]; its test distribution (counterfactual_space) is U[1.5, 4.0].
+#: PuckMass-v0 trains on mass U[0.5, 1.5]; its test distribution (test_distributions) is U[1.5, 4.0].
 TEST_MASS_RANGE = (1.5, 4.0)
 TINY_MODEL = [
     "learning_starts:200",
@@ -161,7 +161,7 @@ def test_train_writes_zoo_layout_and_model_loads(trained, algo: str) -> None:
     if algo == "causaldyna":
         assert model.rollout_length == 2 and model.counterfactual_ratio == pytest.approx(0.2)  # -params / YAML
     if algo == "mbpo":
-        assert model.counterfactual_ratio == 0.0
+        assert type(model).__name__ == "MBPO" and not hasattr(model, "counterfactual_ratio"), "MBPO has no counterfactual rollouts"
     env = gym.make(ENV_ID)
     obs, _ = env.reset(seed=0)
     action, _ = model.predict(obs, deterministic=True)
@@ -410,7 +410,7 @@ class Controller:
 def test_tuning_eval_env_draws_test_distribution_and_scores_fsr(env_id: str, check: str) -> None:
     wrapped = CounterfactualFSRWrapper(gym.make(env_id))
     reference = gym.make(env_id)
-    test_distribution = reference.unwrapped.counterfactual_space
+    test_distribution = reference.unwrapped.test_distributions
     for seed in range(8):
         obs, _ = wrapped.reset(seed=seed)
         rewards, done = [], False
@@ -503,7 +503,7 @@ def test_optimize_default_storage_objective_on_test_distribution_and_resume(tmp_
     study = optuna.load_study(study_name=journal.stem, storage=storage)
     trials = study.get_trials()
     assert [t.number for t in trials] == [0, 1, 2]
-    assert "counterfactual_space" in study.user_attrs["objective"]
+    assert "test_distributions" in study.user_attrs["objective"]
     for trial in trials:
         assert trial.state == optuna.trial.TrialState.COMPLETE
         assert set(trial.params) == {"counterfactual_ratio", "rollout_length"}
@@ -512,7 +512,7 @@ def test_optimize_default_storage_objective_on_test_distribution_and_resume(tmp_
         assert sorted(trial.intermediate_values) == [1, 2]
         episodes = trial.user_attrs["test_episodes"]
         assert len(episodes) == 2 * 3
-        # every evaluation episode's property came from counterfactual_space, outside the training range
+        # every evaluation episode's property came from the test distribution, outside the training range
         assert all(TEST_MASS_RANGE[0] <= e["mass"] <= TEST_MASS_RANGE[1] for e in episodes)
         # the objective is the mean FSR of the last evaluation (not the return, which is negative here)
         assert trial.value == pytest.approx(np.mean([e["fsr"] for e in episodes[-3:]]))

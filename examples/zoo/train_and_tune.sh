@@ -23,7 +23,7 @@ causaldyna-enjoy --algo causaldyna --env PuckMass-v0 -f "$logs" --exp-id 0 --no-
 
 # 3. Tuning: each trial trains with the YAML's settings plus a sampled counterfactual_ratio (0 to 1)
 #    and rollout_length (1 to 20); its score is the mean fractional success on the env's test
-#    distribution (masses from counterfactual_space), which is also what the median pruner compares.
+#    distribution (masses from test_distributions), which is also what the median pruner compares.
 #    The study lives in an Optuna journal file under $logs/causaldyna/optuna/: rerunning resumes it.
 causaldyna-train --algo causaldyna --env PuckMass-v0 -conf "$conf" -n "$steps" --seed 0 --num-threads 1 \
   -f "$logs" --optimize --n-trials "$trials" --n-evaluations 2 --eval-episodes 5 --sampler tpe --pruner median

@@ -8,6 +8,16 @@
 """
 
 from sb3_causaldyna.evaluation.callbacks import FractionalSuccessCallback, make_eval_env
+from sb3_causaldyna.evaluation.experimental_protocols import (
+    PROTOCOLS,
+    EvaluationPlan,
+    head_and_tail,
+    infer_protocol,
+    learning_curve_plan,
+    sweep_value_groups,
+    training_support,
+    varied_property,
+)
 from sb3_causaldyna.evaluation.fractional_success import (
     LAST_N_STEPS,
     episode_fractional_success,
@@ -25,16 +35,6 @@ from sb3_causaldyna.evaluation.metrics import (
     seed_statistics,
     summarize_sweep,
     support_group_fsr,
-)
-from sb3_causaldyna.evaluation.protocols import (
-    PROTOCOLS,
-    EvaluationPlan,
-    head_and_tail,
-    infer_protocol,
-    learning_curve_plan,
-    sweep_value_groups,
-    training_support,
-    varied_property,
 )
 
 __all__ = [

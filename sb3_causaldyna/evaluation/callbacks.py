@@ -11,8 +11,8 @@ import gymnasium as gym
 import pandas as pd
 from stable_baselines3.common.callbacks import BaseCallback
 
+from sb3_causaldyna.evaluation.experimental_protocols import check_protocol, infer_protocol, learning_curve_plan
 from sb3_causaldyna.evaluation.fractional_success import LAST_N_STEPS, evaluate_plan_details
-from sb3_causaldyna.evaluation.protocols import check_protocol, infer_protocol, learning_curve_plan
 
 EnvSource = str | Callable[[], gym.Env] | gym.Env
 
@@ -39,9 +39,9 @@ class FractionalSuccessCallback(BaseCallback):
     """Evaluate the FSR every ``eval_freq`` env steps on the training and on the test distribution.
 
     What is evaluated is decided by the protocol (see
-    :func:`~sb3_causaldyna.evaluation.protocols.learning_curve_plan`):
+    :func:`~sb3_causaldyna.evaluation.experimental_protocols.learning_curve_plan`):
 
-    - ``"ood"``: ``fsr_train`` (training distribution) and ``fsr_test`` (``counterfactual_space``, the unseen range);
+    - ``"ood"``: ``fsr_train`` (training distribution) and ``fsr_test`` (``test_distributions``, the unseen range);
     - ``"unbalanced"``: ``fsr_train``, ``fsr_head``, ``fsr_tail`` and ``fsr_all`` (all values equally weighted).
 
     Each group is logged as ``eval/<group>`` (e.g. ``eval/fsr_train``), appended to :attr:`curve`
@@ -61,7 +61,7 @@ class FractionalSuccessCallback(BaseCallback):
     :param eval_freq: env steps between evaluations.
     :param n_episodes: episodes per value (finite distributions) or draws (continuous ones) per group.
     :param protocol: ``"ood"`` or ``"unbalanced"`` (default: read from the env's preset).
-    :param property_name: the varied property (default: the one in ``counterfactual_space``).
+    :param property_name: the varied property (default: the one in ``test_distributions``).
     :param env_kwargs: kwargs of ``gym.make`` when ``eval_env`` is an id.
     :param deterministic: deterministic actions.
     :param seed: seed of the evaluation episodes and of the draws from continuous distributions

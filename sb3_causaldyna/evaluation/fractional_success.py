@@ -15,7 +15,7 @@ import gymnasium as gym
 import numpy as np
 import pandas as pd
 
-from sb3_causaldyna.evaluation.protocols import EvaluationPlan, varied_property
+from sb3_causaldyna.evaluation.experimental_protocols import EvaluationPlan, varied_property
 from sb3_causaldyna_envs.base import FSR_LAST_STEPS
 
 #: Steps at the end of an episode over which the paper averages the fractional success.

@@ -10,7 +10,7 @@ import gymnasium as gym
 import numpy as np
 import pandas as pd
 
-from sb3_causaldyna.evaluation.protocols import support_position, sweep_value_groups
+from sb3_causaldyna.evaluation.experimental_protocols import support_position, sweep_value_groups
 
 AUC_METHODS = ("previous", "linear")
 

@@ -35,7 +35,6 @@ Checkpoints of the earlier format (``state.json`` + ``step_<n>/`` without ``chec
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import hashlib
 import json
 import os
@@ -707,15 +706,3 @@ def _train_and_record(spec: CellSpec, result: dict[str, Any], verbose: int) -> d
     finally:
         env.close()
         eval_env.close()
-
-
-def spec_to_dict(spec: CellSpec) -> dict[str, Any]:
-    """A JSON-friendly view of a spec (for the experiment record)."""
-    out = dataclasses.asdict(spec)
-    out["config"] = {
-        "algo": spec.config.algo,
-        "env_id": spec.config.env_id,
-        "entry": spec.config.entry,
-        "overrides": spec.config.overrides,
-    }
-    return out

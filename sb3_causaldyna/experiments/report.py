@@ -54,7 +54,7 @@ PROTOCOL_VIEWS: dict[str, dict[str, Any]] = {
 }
 CURVE_TITLES = {
     "fsr_train": "training distribution",
-    "fsr_test": "unseen range (counterfactual space)",
+    "fsr_test": "unseen range (test distribution)",
     "fsr_all": "all values, equally weighted",
     "fsr_head": "head value",
     "fsr_tail": "tail values",

@@ -35,7 +35,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, NoReturn
 
-from sb3_causaldyna.evaluation.protocols import check_protocol, infer_protocol, training_support, varied_property
+from sb3_causaldyna.evaluation.experimental_protocols import check_protocol, infer_protocol, training_support, varied_property
 from sb3_causaldyna.experiments.cell import (
     DEFAULT_CHECKPOINT_INTERVAL_S,
     THREAD_ENV_VARS,

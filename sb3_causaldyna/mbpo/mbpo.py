@@ -1,26 +1,721 @@
-"""MBPO (Janner et al.), as the paper's baseline: CausalDyna without counterfactual rollouts."""
+"""MBPO (Janner et al., 2019) on SB3's SAC: Dyna-style training on a mix of real transitions and
+short branched rollouts of a learned probabilistic ensemble. The model-based machinery of the
+package lives here; CausalDyna (:class:`~sb3_causaldyna.CausalDyna`) adds its counterfactual
+branches through one hook, :meth:`MBPO._branch_start_states`."""
 
 from __future__ import annotations
 
-from typing import Any
+import json
+import math
+import pathlib
+import time
+import warnings
+import zipfile
+from collections.abc import Mapping, Sequence
+from typing import Any, ClassVar, TypeVar
 
-from sb3_causaldyna.causaldyna.causaldyna import CausalDyna
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3 import SAC
+from stable_baselines3.common.save_util import open_path
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
+from torch import nn
+
+from sb3_causaldyna.common.batch_mix import MixedReplayView
+from sb3_causaldyna.common.checks import check_int
+from sb3_causaldyna.common.dynamics.model import DynamicsModel
+from sb3_causaldyna.common.dynamics.trainer import FitResult
+from sb3_causaldyna.common.fused_sac import fast_path_supported, fused_sac_train, set_optimizer_impl
+from sb3_causaldyna.common.model_buffer import ModelReplayBuffer
+from sb3_causaldyna.common.model_env import ModelEnv
+from sb3_causaldyna.common.observation_roles import ObservationRoles, resolve_observation_roles
+from sb3_causaldyna.common.precision import PRECISIONS, autocast, float32_layers, sac_output_layers
+from sb3_causaldyna.common.real_buffer import real_terminal_count, real_transitions
+from sb3_causaldyna.common.rollouts import RolloutStep, branched_rollouts
+from sb3_causaldyna.common.squashed_gaussian import actor_sample
+from sb3_causaldyna.common.termination import TerminationFn
+from sb3_causaldyna.common.transition_functions import REWARD_METHOD, TransitionFn, env_transition_fn, resolve_termination_fn
+
+#: Env steps per epoch of a rollout-length schedule (MBPO's epoch).
+ROLLOUT_SCHEDULE_EPOCH = 1000
+
+#: Attributes that files saved by version 0.1 (where MBPO was CausalDyna without counterfactual
+#: rollouts) hold for MBPO too; MBPO drops them when it loads such a file.
+_COUNTERFACTUAL_ATTRIBUTES = ("counterfactual_ratio", "counterfactual_space", "counterfactual_space_spec")
+
+SelfMBPO = TypeVar("SelfMBPO", bound="MBPO")
 
 
-class MBPO(CausalDyna):
-    """Model-based policy optimisation on SAC: the same ensemble, refits, branched rollouts and
-    real/model batch mix as :class:`~sb3_causaldyna.CausalDyna`, with ``counterfactual_ratio``
-    fixed at 0 (every rollout keeps the property values of its real start state).
+class MBPO(SAC):
+    """Model-based policy optimisation (Janner et al., 2019) on SAC, as the CausalDyna paper's baseline.
 
-    :param policy: policy or env id (see :class:`~sb3_causaldyna.CausalDyna`).
-    :param env: the environment.
-    :param kwargs: every :class:`~sb3_causaldyna.CausalDyna` parameter except
-        ``counterfactual_ratio`` and ``counterfactual_space``.
+    Every ``model_train_freq`` env steps the ensemble is refit on the real buffer (random 80/20
+    holdout split, early stopping), the model buffer is emptied (or, with ``model_retain_refits`` >
+    1, keeps the last refits' rollouts) and ``n_rollouts`` branches of ``rollout_length`` model steps
+    are run from real start states, the current policy acting. Each SAC update then draws
+    ``real_ratio`` of its batch from the real buffer and the rest from the model buffer.
+
+    The model is the paper's structural causal model: it predicts the change of the time-varying
+    entries only; the properties and the other entries constant within an episode are inputs,
+    copied through. Which entries those are is read from the env
+    (``env.unwrapped.observation_layout``, as the tasks of ``sb3_causaldyna_envs`` declare it) unless
+    given explicitly. The reward of model transitions comes from the env's
+    ``compute_transition_reward(obs, action, next_obs)`` when it has one, otherwise from a reward head
+    of the model. Clock entries (the layout's ``clocks``, or ``clock_indices``) are carried forward
+    exactly and end a branch where the real episode is truncated; a termination function
+    (``termination_fn``, the env's ``compute_termination``, or the built-in one of a Gymnasium MuJoCo
+    task) marks terminal model transitions.
+
+    :param policy: policy (``"MlpPolicy"``, a policy class), or an env id, in which case the policy
+        is ``"MlpPolicy"``: ``MBPO("PickingMass-v0")`` works.
+    :param env: the environment (env id, ``gym.Env`` or ``VecEnv``).
+    :param learning_rate: SAC learning rate (actor, critic, entropy), the paper's 1e-4.
+    :param buffer_size: size of the real replay buffer (the paper's 100k).
+    :param learning_starts: random-action steps before learning (and the first model fit).
+    :param gradient_steps: SAC updates per env step (the paper's 5).
+    :param rollout_length: ``K``, steps per model rollout (>= 1), or MBPO's linear schedule
+        ``[start_epoch, end_epoch, start_length, end_length]`` in epochs of 1000 env steps: ``K`` is
+        ``start_length`` up to ``start_epoch``, ``end_length`` from ``end_epoch`` on, linearly
+        interpolated (rounded down) in between, and set at every refit.
+    :param property_indices: property name -> observation index, for envs that declare no layout.
+    :param constant_indices: observation indices constant within an episode (copied through by the
+        model); default: the env layout's constant entries, else the property indices.
+    :param clock_indices: observation index -> ``(step, end)`` of the clock entries, for envs that
+        declare no layout (default: the layout's ``clocks``): the change per env step and the value
+        at which the episode is truncated (``None``: never), in observation units. The model
+        carries clocks forward exactly (``next = obs + step``), never predicts them, and ends a
+        branch after the transition that reaches ``end`` (stored with ``done = 0``: truncation is
+        not termination).
+    :param termination_fn: ``termination_fn(obs, action, next_obs) -> bool tensor [n]``, on torch
+        tensors on the model's device (action in the env's units): True for terminal transitions,
+        which model rollouts store with ``done = 1`` and end there. Default: the env's
+        ``compute_termination(obs, action, next_obs)`` (numpy, like ``compute_transition_reward``),
+        else the built-in function of a Gymnasium MuJoCo task (see
+        :mod:`sb3_causaldyna.common.termination`), else none (every model transition has ``done = 0``;
+        a warning if the real data holds terminal transitions).
+    :param model_train_freq: env steps between refits of the model (and regenerations of the
+        model buffer).
+    :param n_rollouts: ``N_f``, rollouts per refit; default: enough for each model transition to
+        be drawn about once before the next refit
+        (``gradient_steps * model_train_freq * batch_size * (1 - real_ratio) / rollout_length``).
+    :param real_ratio: share of real transitions in each SAC batch, in (0, 1].
+    :param ensemble_size: members of the bootstrap ensemble.
+    :param n_elites: members used in rollouts, the ones with the lowest holdout error (default: the
+        whole ensemble, as the paper draws one member of the ensemble per step).
+    :param model_net_arch: hidden widths of each member (the paper's 3 x 200).
+    :param model_activation_fn: activation of the model (Swish / SiLU, as the paper).
+    :param model_learning_rate: Adam learning rate of the model.
+    :param model_weight_decay: Adam weight decay of the model.
+    :param model_batch_size: minibatch size per member.
+    :param holdout_ratio: share of the real buffer held out for early stopping, in (0, 1); the
+        model trains on the rest.
+    :param model_holdout_eval_size: the holdout error is evaluated after every epoch on a random
+        subset of this many holdout samples (drawn once per fit); ``None``: the whole holdout.
+    :param model_max_epochs: cap on epochs per warm refit.
+    :param model_epoch_size: samples per member in one epoch (minibatches drawn with replacement
+        from its bootstrap resample); ``None``: one pass over the training split (MBPO's epoch).
+    :param model_patience: epochs without a >1% holdout improvement of any member before a warm
+        refit stops.
+    :param model_first_fit_max_epochs: cap on epochs of the first fit (and of the first fit after
+        ``load()``), which runs to convergence: until no member improves its holdout error by more
+        than 1% for ``model_first_fit_patience`` epochs.
+    :param model_first_fit_patience: patience of the first fit.
+    :param model_max_seconds: optional wall-clock cap per fit, first fit included (makes runs
+        non-reproducible).
+    :param model_prefit_baseline: early stopping measures each member's improvement against its
+        holdout error before the fit (default): a member whose epochs never improve it by 1% keeps its
+        previous weights. ``False``: MBPO's official rule, the first epoch always counts as an
+        improvement, so every member keeps at least one epoch of training on the new data.
+    :param model_retain_refits: the model buffer keeps the rollouts of this many refits (FIFO);
+        1 (default): it is emptied at every refit, as the CausalDyna paper does; MBPO keeps one epoch
+        of 1000 env steps, ``1000 // model_train_freq`` refits.
+    :param fast_update: run the SAC updates with :func:`~sb3_causaldyna.common.fused_sac.fused_sac_train`
+        (same result as SB3's ``SAC.train`` within float tolerance, checked by
+        ``tests/test_fast_update.py``: critic weight gradients skipped in the actor backward, batches
+        sampled at once, no per-step ``.item()``, fused Adam kernels); ``False``: SB3's ``SAC.train``.
+        gSDE and batch norm always use SB3's path.
+    :param precision: ``"float32"`` (default) or ``"bfloat16"``: run the hidden layers' matrix
+        products of the SAC update, the model fit and the rollouts in bfloat16 (``torch.autocast``);
+        output layers, parameters, optimiser states and buffers stay float32 (see
+        :mod:`sb3_causaldyna.common.precision`). Reduced precision, off by default: see
+        ``results/bf16_comparison/`` for its effect on learning.
+    :param kwargs: everything else :class:`~stable_baselines3.SAC` accepts.
     """
 
-    def __init__(self, policy: Any = "MlpPolicy", env: Any = None, _init_setup_model: bool = True, **kwargs: Any):
-        for name, neutral in (("counterfactual_ratio", 0.0), ("counterfactual_space", None)):
-            if name in kwargs and kwargs[name] != neutral:
-                raise ValueError(f"{name}={kwargs[name]!r}: MBPO has no counterfactual rollouts; use CausalDyna for that")
-        kwargs.update(counterfactual_ratio=0.0, counterfactual_space=None)
-        super().__init__(policy, env, _init_setup_model=_init_setup_model, **kwargs)
+    #: Rollouts run through their K steps this many at a time (activations stay in the CPU cache).
+    rollout_chunk_size: int = 4096
+    #: Whether the class has counterfactual rollouts (CausalDyna); decides which saved files it loads.
+    has_counterfactual_rollouts: ClassVar[bool] = False
+
+    def __init__(
+        self,
+        policy: str | type = "MlpPolicy",
+        env: GymEnv | str | None = None,
+        learning_rate: float | Schedule = 1e-4,
+        buffer_size: int = 100_000,
+        learning_starts: int = 5000,
+        gradient_steps: int = 5,
+        rollout_length: int | Sequence[int] = 10,
+        property_indices: Mapping[str, int] | None = None,
+        constant_indices: Sequence[int] | None = None,
+        clock_indices: Mapping[int, tuple[float, float | None]] | None = None,
+        termination_fn: TerminationFn | None = None,
+        model_train_freq: int = 250,
+        n_rollouts: int | None = None,
+        real_ratio: float = 0.2,
+        ensemble_size: int = 7,
+        n_elites: int | None = None,
+        model_net_arch: Sequence[int] = (200, 200, 200),
+        model_activation_fn: type[nn.Module] = nn.SiLU,
+        model_learning_rate: float = 3e-4,
+        model_weight_decay: float = 1e-5,
+        model_batch_size: int = 256,
+        holdout_ratio: float = 0.2,
+        model_holdout_eval_size: int | None = 5000,
+        model_max_epochs: int = 6,
+        model_epoch_size: int | None = 4000,
+        model_patience: int = 2,
+        model_first_fit_max_epochs: int = 300,
+        model_first_fit_patience: int = 5,
+        model_max_seconds: float | None = None,
+        model_prefit_baseline: bool = True,
+        model_retain_refits: int = 1,
+        fast_update: bool = True,
+        precision: str = "float32",
+        _init_setup_model: bool = True,
+        **kwargs: Any,
+    ):
+        # MBPO("PickingMass-v0") or MBPO(env): the first argument is the env.
+        is_env_id = isinstance(policy, str) and policy not in self.policy_aliases
+        if env is None and (is_env_id or not isinstance(policy, (str, type))):
+            policy, env = "MlpPolicy", policy
+        for name in ("counterfactual_ratio", "counterfactual_space"):
+            if name in kwargs:
+                raise ValueError(
+                    f"{name}={kwargs[name]!r}: {type(self).__name__} has no counterfactual rollouts; use CausalDyna for that"
+                )
+        rollout_length = _check_rollout_length(rollout_length)
+        check_int("model_train_freq", model_train_freq, 1)
+        check_int("ensemble_size", ensemble_size, 1)
+        check_int("model_batch_size", model_batch_size, 1)
+        check_int("model_max_epochs", model_max_epochs, 1)
+        if model_epoch_size is not None:
+            check_int("model_epoch_size", model_epoch_size, 1)
+        check_int("model_patience", model_patience, 1)
+        check_int("model_first_fit_max_epochs", model_first_fit_max_epochs, 1)
+        check_int("model_first_fit_patience", model_first_fit_patience, 1)
+        check_int("model_retain_refits", model_retain_refits, 1)
+        if model_holdout_eval_size is not None:
+            check_int("model_holdout_eval_size", model_holdout_eval_size, 1)
+        if not isinstance(model_prefit_baseline, bool):
+            raise ValueError(f"model_prefit_baseline={model_prefit_baseline!r} must be True or False")
+        if termination_fn is not None and not callable(termination_fn):
+            raise ValueError(
+                f"termination_fn={termination_fn!r} must be a callable (obs, action, next_obs) -> bool tensor, or None"
+            )
+        if clock_indices is not None and not isinstance(clock_indices, Mapping):
+            raise ValueError(f"clock_indices={clock_indices!r}: expected a mapping observation index -> (step, end)")
+        if n_rollouts is not None:
+            check_int("n_rollouts", n_rollouts, 1)
+        if not (isinstance(real_ratio, (int, float)) and 0.0 < real_ratio <= 1.0):
+            raise ValueError(f"real_ratio={real_ratio!r} must be in (0, 1]")
+        if not (isinstance(holdout_ratio, (int, float)) and 0.0 < holdout_ratio < 1.0):
+            raise ValueError(f"holdout_ratio={holdout_ratio!r} must be in (0, 1)")
+        if n_elites is None:
+            n_elites = ensemble_size
+        check_int("n_elites", n_elites, 1)
+        if n_elites > ensemble_size:
+            raise ValueError(f"n_elites={n_elites!r} must be <= ensemble_size={ensemble_size!r}")
+        if not (isinstance(model_learning_rate, (int, float)) and model_learning_rate > 0):
+            raise ValueError(f"model_learning_rate={model_learning_rate!r} must be > 0")
+        if model_max_seconds is not None and not model_max_seconds > 0:
+            raise ValueError(f"model_max_seconds={model_max_seconds!r} must be > 0 or None")
+        if precision not in PRECISIONS:
+            raise ValueError(f"precision={precision!r} must be one of {sorted(PRECISIONS)}")
+        if kwargs.get("optimize_memory_usage"):
+            raise ValueError("optimize_memory_usage=True is not supported: the model is fit on (obs, next_obs) pairs")
+
+        self.rollout_length = rollout_length
+        self.property_indices_spec = None if property_indices is None else dict(property_indices)
+        self.constant_indices_spec = None if constant_indices is None else [int(i) for i in constant_indices]
+        self.clock_indices_spec = None if clock_indices is None else dict(clock_indices)
+        self.termination_fn = termination_fn
+        self.model_train_freq = int(model_train_freq)
+        self.n_rollouts_spec = n_rollouts
+        self.real_ratio = float(real_ratio)
+        self.ensemble_size = int(ensemble_size)
+        self.n_elites = int(n_elites)
+        self.model_net_arch = [int(w) for w in model_net_arch]
+        self.model_activation_fn = model_activation_fn
+        self.model_learning_rate = float(model_learning_rate)
+        self.model_weight_decay = float(model_weight_decay)
+        self.model_batch_size = int(model_batch_size)
+        self.holdout_ratio = float(holdout_ratio)
+        self.model_holdout_eval_size = None if model_holdout_eval_size is None else int(model_holdout_eval_size)
+        self.model_max_epochs = int(model_max_epochs)
+        self.model_epoch_size = None if model_epoch_size is None else int(model_epoch_size)
+        self.model_patience = int(model_patience)
+        self.model_first_fit_max_epochs = int(model_first_fit_max_epochs)
+        self.model_first_fit_patience = int(model_first_fit_patience)
+        self.model_max_seconds = model_max_seconds
+        self.model_prefit_baseline = bool(model_prefit_baseline)
+        self.model_retain_refits = int(model_retain_refits)
+        self.fast_update = bool(fast_update)
+        self.precision = precision
+        # Resolved from the env in _setup_model (and restored from the zip on load).
+        self._metadata_resolved = False
+        self.constant_mask: np.ndarray | None = None
+        #: observation index -> (step, end) of the clock entries.
+        self.clocks: dict[int, tuple[float, float | None]] = {}
+        self.use_env_reward = False
+        self.n_rollouts = 0
+        self.current_rollout_length = rollout_length if isinstance(rollout_length, int) else rollout_length[2]
+        self._warned_no_termination = False
+        self._warned_learning_starts = False
+        self._last_model_fit = -1
+        self.n_model_fits = 0
+        self.model_stats: dict[str, float] = {}
+        self.timings = {"model_fit": 0.0, "rollout": 0.0, "policy_update": 0.0}
+
+        super().__init__(
+            policy,
+            env,
+            learning_rate=learning_rate,
+            buffer_size=buffer_size,
+            learning_starts=learning_starts,
+            gradient_steps=gradient_steps,
+            _init_setup_model=False,
+            **kwargs,
+        )
+        if _init_setup_model:
+            self._setup_model()
+
+    # ------------------------------------------------------------------------------ set-up
+    def _setup_model(self) -> None:
+        if not self.has_counterfactual_rollouts:
+            # What a file of version 0.1 holds for an MBPO there (CausalDyna without counterfactual
+            # rollouts); load() has refused the files whose rollouts were counterfactual.
+            for name in _COUNTERFACTUAL_ATTRIBUTES:
+                self.__dict__.pop(name, None)
+        super()._setup_model()
+        name = type(self).__name__
+        if not (isinstance(self.observation_space, spaces.Box) and len(self.observation_space.shape) == 1):
+            raise ValueError(f"observation_space={self.observation_space}: {name} needs a flat Box observation space")
+        if not isinstance(self.action_space, spaces.Box):
+            raise ValueError(f"action_space={self.action_space}: {name} needs a Box action space")
+        if not self._metadata_resolved:
+            self._resolve_env_metadata()
+        # Saved through JSON by SB3, which turns the integer keys into strings.
+        self.clocks = {int(i): (float(step), None if end is None else float(end)) for i, (step, end) in self.clocks.items()}
+        obs_dim, act_dim = self.observation_space.shape[0], self.action_space.shape[0]
+        self.dynamics_model = DynamicsModel(
+            obs_dim,
+            act_dim,
+            self.constant_mask,
+            learn_reward=not self.use_env_reward,
+            n_members=self.ensemble_size,
+            n_elites=self.n_elites,
+            net_arch=self.model_net_arch,
+            activation_fn=self.model_activation_fn,
+            clock_steps={i: step for i, (step, _) in self.clocks.items()},
+        ).to(self.device)
+        # The fused Adam kernel: the same update rule as the default one, much cheaper per step on
+        # the CPU for the ensemble's [members, in, out] tensors.
+        self.model_optimizer = th.optim.Adam(
+            self.dynamics_model.parameters(),
+            lr=self.model_learning_rate,
+            weight_decay=self.model_weight_decay,
+            fused=True if self.device.type in ("cpu", "cuda") else None,
+        )
+        self.model_buffer = ModelReplayBuffer(
+            self._model_buffer_capacity(), self.observation_space, self.action_space, self.device
+        )
+        # load() restores the generator saved with the model (SB3 sets the saved attributes before
+        # calling _setup_model): a resumed run continues the model's random stream.
+        if getattr(self, "_model_rng", None) is None:
+            self._model_rng = np.random.default_rng(self.seed)
+        # The first fit, and the first after load(), runs to convergence (model_first_fit_*).
+        self._first_fit_pending = True
+        # The model buffer is never saved: regenerate it at the next train() (also after load()).
+        self._model_buffer_stale = True
+        self._reward_fn: TransitionFn | None = None
+        self._termination: TerminationFn | None = None
+
+    def _env_attr(self, name: str) -> Any:
+        """An attribute of the (first) env, or ``None`` when it has none."""
+        if self.env is None:
+            return None
+        try:
+            return self.env.get_attr(name, indices=[0])[0]
+        except AttributeError:
+            return None
+
+    def _observation_roles(self, **counterfactual: Any) -> ObservationRoles:
+        """The roles of the observation entries (:func:`~sb3_causaldyna.common.observation_roles.resolve_observation_roles`)
+        for this env and these arguments; ``counterfactual`` (CausalDyna's) asks for ``M`` too."""
+        return resolve_observation_roles(
+            self.observation_space.shape[0],
+            self._env_attr("observation_layout"),
+            property_indices=self.property_indices_spec,
+            constant_indices=self.constant_indices_spec,
+            clock_indices=self.clock_indices_spec,
+            **counterfactual,
+        )
+
+    def _resolve_env_metadata(self) -> None:
+        self._set_observation_roles(self._observation_roles())
+
+    def _set_observation_roles(self, roles: ObservationRoles) -> None:
+        self.constant_mask = roles.constant_mask
+        self.clocks = roles.clocks
+        self.use_env_reward = self.env is not None and self._env_attr(REWARD_METHOD) is not None
+        k = self._rollout_length_at(0)
+        self.n_rollouts = self._default_n_rollouts(k) if self.n_rollouts_spec is None else int(self.n_rollouts_spec)
+        self._metadata_resolved = True
+
+    def _rollout_length_at(self, timesteps: int) -> int:
+        """``K`` after ``timesteps`` env steps (constant, or MBPO's linear schedule over epochs)."""
+        if isinstance(self.rollout_length, int):
+            return self.rollout_length
+        start_epoch, end_epoch, start_len, end_len = self.rollout_length
+        progress = (timesteps // ROLLOUT_SCHEDULE_EPOCH - start_epoch) / (end_epoch - start_epoch)
+        return int(start_len + min(max(progress, 0.0), 1.0) * (end_len - start_len))
+
+    def _default_n_rollouts(self, rollout_length: int) -> int:
+        n_envs = self.n_envs or 1
+        per_call = self.train_freq.frequency * (n_envs if self.train_freq.unit.value == "step" else 1)
+        updates = (self.gradient_steps if self.gradient_steps > 0 else per_call) * self.model_train_freq / max(per_call, 1)
+        needed = updates * self.batch_size * (1.0 - self.real_ratio) / rollout_length
+        return max(1, math.ceil(needed))
+
+    def _model_buffer_capacity(self) -> int:
+        return self.model_retain_refits * self.n_rollouts * self.current_rollout_length
+
+    # ------------------------------------------------------------------------------ training
+    def learn(
+        self: SelfMBPO,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        log_interval: int = 4,
+        tb_log_name: str | None = None,
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
+    ) -> SelfMBPO:
+        """SAC's ``learn``; the TensorBoard run is named after the class (``CausalDyna_1``,
+        ``MBPO_1``) unless ``tb_log_name`` is given."""
+        return super().learn(
+            total_timesteps=total_timesteps,
+            callback=callback,
+            log_interval=log_interval,
+            tb_log_name=type(self).__name__ if tb_log_name is None else tb_log_name,
+            reset_num_timesteps=reset_num_timesteps,
+            progress_bar=progress_bar,
+        )
+
+    def _setup_learn(self, total_timesteps: int, *args: Any, **kwargs: Any) -> tuple[int, Any]:
+        total_timesteps, callback = super()._setup_learn(total_timesteps, *args, **kwargs)
+        # SB3 trains only once num_timesteps > learning_starts: a learn() that ends before says nothing.
+        if total_timesteps <= self.learning_starts and not self._warned_learning_starts:
+            warnings.warn(
+                f"{type(self).__name__}.learn() ends at {total_timesteps} env steps, not past learning_starts="
+                f"{self.learning_starts}: these steps only collect random-action transitions, and neither the "
+                "model nor the policy is trained. Learn for more steps, or lower learning_starts.",
+                stacklevel=4,
+            )
+            self._warned_learning_starts = True
+        return total_timesteps, callback
+
+    def train(self, gradient_steps: int, batch_size: int = 64) -> None:
+        due = self._model_buffer_stale or self.num_timesteps - self._last_model_fit >= self.model_train_freq
+        # A fit needs at least one minibatch of real data (e.g. right after load() without its
+        # replay buffer); until then the batches are real data only.
+        if due and self.replay_buffer.size() * self.replay_buffer.n_envs >= self.model_batch_size:
+            self.refit_and_rollout()
+        mixed = MixedReplayView(self.replay_buffer, self.model_buffer, self.real_ratio, self.gamma)
+        start = time.perf_counter()
+        with self._autocast(), self._float32_outputs():
+            if self.fast_update and fast_path_supported(self)[0]:
+                set_optimizer_impl([self.actor.optimizer, self.critic.optimizer, self.ent_coef_optimizer], "fused")
+                batches = mixed.sample_batches(gradient_steps, batch_size, self._vec_normalize_env) if gradient_steps > 0 else []
+                fused_sac_train(self, gradient_steps, batch_size, batches=batches)
+            else:
+                # SB3's SAC.train samples from self.replay_buffer: the mixed view stands in for it.
+                real_buffer = self.replay_buffer
+                self.replay_buffer = mixed  # type: ignore[assignment]
+                try:
+                    super().train(gradient_steps, batch_size)
+                finally:
+                    self.replay_buffer = real_buffer
+        self.timings["policy_update"] += time.perf_counter() - start
+        for key, seconds in self.timings.items():
+            self.logger.record(f"time/{key}_s", seconds)
+
+    @property
+    def compute_dtype(self) -> th.dtype | None:
+        """The reduced-precision compute dtype of ``precision`` (``None`` for float32)."""
+        return PRECISIONS[getattr(self, "precision", "float32")]
+
+    def _autocast(self):
+        """``torch.autocast`` to :attr:`compute_dtype`, or nothing for float32."""
+        return autocast(self.device, self.compute_dtype)
+
+    def _float32_outputs(self):
+        """Keep the policy's output layers in float32 under :meth:`_autocast`."""
+        return float32_layers(sac_output_layers(self.policy) if self.compute_dtype is not None else [])
+
+    # ------------------------------------------------------------------------------ model fit
+    def model_fit_kwargs(self, first: bool) -> dict[str, Any]:
+        """Keyword arguments of :meth:`DynamicsModel.fit` for the first fit (to convergence) or a warm refit."""
+        return dict(
+            holdout_ratio=self.holdout_ratio,
+            holdout_eval_size=self.model_holdout_eval_size,
+            batch_size=self.model_batch_size,
+            epoch_size=self.model_epoch_size,
+            max_epochs=self.model_first_fit_max_epochs if first else self.model_max_epochs,
+            patience=self.model_first_fit_patience if first else self.model_patience,
+            max_seconds=self.model_max_seconds,
+            compute_dtype=self.compute_dtype,
+            prefit_baseline=getattr(self, "model_prefit_baseline", True),
+        )
+
+    def fit_model(self, obs: th.Tensor, actions: th.Tensor, next_obs: th.Tensor, rewards: th.Tensor) -> FitResult:
+        """Fit the ensemble on real transitions: to convergence the first time (and the first time
+        after ``load()``), with the warm-refit caps after that."""
+        first = self._first_fit_pending
+        fit = self.dynamics_model.fit(
+            obs, actions, next_obs, rewards, self.model_optimizer, self._model_rng, **self.model_fit_kwargs(first)
+        )
+        self._first_fit_pending = False
+        return fit
+
+    def refit_and_rollout(self) -> None:
+        """Refit the ensemble on the real buffer, then refill the model buffer with fresh rollouts."""
+        start = time.perf_counter()
+        dev = self.device
+        obs, actions, next_obs, rewards = (
+            th.as_tensor(a, device=dev, dtype=th.float32) for a in real_transitions(self.replay_buffer)
+        )
+        first = self._first_fit_pending
+        fit = self.fit_model(obs, actions, next_obs, rewards)
+        self.timings["model_fit"] += time.perf_counter() - start
+        self._last_model_fit = self.num_timesteps
+        self.n_model_fits += 1
+        start = time.perf_counter()
+        self._update_rollout_length()
+        rollout_stats = self.generate_rollouts(obs)
+        self.timings["rollout"] += time.perf_counter() - start
+        self._model_buffer_stale = False
+        self.model_stats = {
+            "train_loss": fit.train_loss,
+            "holdout_mse": fit.holdout_mse,
+            "epochs": fit.epochs,
+            "updates": fit.updates,
+            "fit_seconds": fit.seconds,
+            "first_fit": float(first),
+            "n_fits": self.n_model_fits,
+            "rollout_length": float(self.current_rollout_length),
+            **rollout_stats,
+        }
+        for key, value in self.model_stats.items():
+            self.logger.record(f"model/{key}", value)
+        self.logger.record("model/elites", " ".join(map(str, fit.elites)), exclude=("tensorboard", "csv", "json"))
+
+    def _update_rollout_length(self) -> None:
+        """Set ``K`` (and, by default, ``N_f``) for this refit; resize the model buffer to match."""
+        self.current_rollout_length = self._rollout_length_at(self.num_timesteps)
+        if self.n_rollouts_spec is None:
+            self.n_rollouts = self._default_n_rollouts(self.current_rollout_length)
+        self.model_buffer.resize(self._model_buffer_capacity())
+
+    # ------------------------------------------------------------------------------ rollouts
+    def _resolve_transition_fns(self) -> None:
+        """Resolve the reward and termination functions of model transitions (once per refit), as
+        torch callables; warn once if the real data has terminal transitions and none is known."""
+        self._reward_fn = env_transition_fn(self.env, REWARD_METHOD, th.float32) if self.use_env_reward else None
+        self._termination = resolve_termination_fn(self.termination_fn, self.env, self._env_attr)
+        if self._termination is None and not self._warned_no_termination:
+            n_terminal = real_terminal_count(self.replay_buffer)
+            if n_terminal:
+                warnings.warn(
+                    f"{type(self).__name__}: the real replay buffer holds {n_terminal} terminal transitions (done without "
+                    "a time-out), but no termination function is known for this env, so every model transition has "
+                    "done = 0. Give one: termination_fn=fn(obs, action, next_obs) -> bool tensor (torch, action in "
+                    "the env's units), or declare compute_termination(obs, action, next_obs) on the env (numpy, like "
+                    "compute_transition_reward).",
+                    stacklevel=2,
+                )
+                self._warned_no_termination = True
+
+    @th.no_grad()
+    def _rollout_actions(self, obs: th.Tensor) -> th.Tensor:
+        """Actions of the current (stochastic) policy, in the buffer's [-1, 1] scale."""
+        if self._vec_normalize_env is not None:
+            obs = th.as_tensor(self._vec_normalize_env.normalize_obs(obs.cpu().numpy()), device=self.device, dtype=th.float32)
+        with self._autocast(), self._float32_outputs():
+            return actor_sample(self.actor, obs, with_log_prob=False)[0].float()
+
+    def _start_indices(self, pool_size: int, n: int) -> th.Tensor:
+        """Indices of the ``n`` real start states of a refit's rollouts (drawn with replacement)."""
+        return th.as_tensor(self._model_rng.integers(0, pool_size, n), device=self.device)
+
+    def _branch_start_states(self, states: th.Tensor) -> tuple[th.Tensor, int]:
+        """The hook on the start states of a refit's branches: MBPO keeps the real states.
+
+        :param states: ``[n, obs_dim]`` real start states (a fresh tensor the hook may change).
+        :return: the start states, and how many of the first of them are counterfactual (MBPO: 0).
+        """
+        return states, 0
+
+    def _store_rollout_step(self, rollout: RolloutStep) -> None:
+        """Write one step of the rollouts into the model buffer."""
+        step = rollout.step
+        self.model_buffer.extend(
+            step.obs, step.next_obs, step.actions, step.rewards, step.terminated.float(), rollout.counterfactual
+        )
+
+    @th.no_grad()
+    def generate_rollouts(self, start_pool: th.Tensor) -> dict[str, float]:
+        """Fill the model buffer: ``n_rollouts`` branches of ``K`` model steps from start states
+        drawn from ``start_pool``, passed through :meth:`_branch_start_states` first.
+
+        A branch ends at its first non-finite or out-of-range prediction, which is not stored, and
+        after a stored transition that terminates (``done = 1``) or reaches a clock's end value
+        (truncation, ``done = 0``); see :func:`~sb3_causaldyna.common.rollouts.branched_rollouts`.
+
+        :return: the rollouts' statistics (logged under ``model/``).
+        """
+        self._resolve_transition_fns()
+        n, k = self.n_rollouts, self.current_rollout_length
+        start, n_cf = self._branch_start_states(start_pool[self._start_indices(start_pool.shape[0], n)])
+        stats = {"rollouts": float(n), "counterfactual_rollout_share": n_cf / n}
+        # The elites' disagreement on (a sample of) each kind of branch start.
+        probe = 1024
+        for name, states in (("counterfactual", start[:n_cf][:probe]), ("factual", start[n_cf:][:probe])):
+            stats[f"disagreement_{name}"] = self.dynamics_model.disagreement(states, self._rollout_actions(states))
+        if self.model_retain_refits == 1:
+            # The CausalDyna paper's model buffer: emptied at every refit.
+            self.model_buffer.reset()
+        model_env = ModelEnv(
+            self.dynamics_model.predictor(self.compute_dtype), self.action_space, self._reward_fn, self._termination, self.clocks
+        )
+        counts = branched_rollouts(
+            model_env, self._rollout_actions, start, k, self._store_rollout_step, n_cf, self.rollout_chunk_size
+        )
+        n_stored, planned = counts.transitions, float(n * k)
+        stats["transitions"] = float(n_stored)
+        # Planned transitions lost to invalid predictions (not those of branches that ended).
+        stats["invalid_share"] = 1.0 - (n_stored + counts.ended_early) / planned
+        stats["counterfactual_share"] = counts.counterfactual / n_stored if n_stored else 0.0
+        stats["terminated_share"] = counts.terminated / n_stored if n_stored else 0.0
+        stats["truncated_share"] = counts.truncated / n_stored if n_stored else 0.0
+        return stats
+
+    # ------------------------------------------------------------------------------ save / load
+    def _excluded_save_params(self) -> list[str]:
+        # _reward_fn / _termination may hold the env's bound methods: resolved again at every refit.
+        return [
+            *super()._excluded_save_params(),
+            "model_buffer",
+            "dynamics_model",
+            "model_optimizer",
+            "_reward_fn",
+            "_termination",
+        ]
+
+    def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
+        state_dicts, variables = super()._get_torch_save_params()
+        return [*state_dicts, "dynamics_model", "model_optimizer"], variables
+
+    @classmethod
+    def load(  # type: ignore[override]
+        cls: type[SelfMBPO],
+        path: str | pathlib.Path | Any,
+        env: GymEnv | None = None,
+        device: th.device | str = "auto",
+        custom_objects: dict[str, Any] | None = None,
+        print_system_info: bool = False,
+        force_reset: bool = True,
+        **kwargs: Any,
+    ) -> SelfMBPO:
+        """SB3's ``load``, refusing a file of the other algorithm: an MBPO file does not load as
+        CausalDyna, nor a CausalDyna file with counterfactual rollouts as MBPO. (Files of version 0.1,
+        where MBPO was CausalDyna without counterfactual rollouts, load into either.)"""
+        saved = _saved_counterfactual_settings(path)
+        if saved is not None:
+            cls._check_saved_algorithm(saved, path)
+        return super().load(
+            path,
+            env=env,
+            device=device,
+            custom_objects=custom_objects,
+            print_system_info=print_system_info,
+            force_reset=force_reset,
+            **kwargs,
+        )
+
+    @classmethod
+    def _check_saved_algorithm(cls, saved: dict[str, Any], path: Any) -> None:
+        """Refuse a file of the other algorithm.
+
+        :param saved: the file's ``counterfactual_ratio`` and ``counterfactual_space_spec`` (JSON as saved), where it has them.
+        :param path: the file, for the message.
+        """
+        if cls.has_counterfactual_rollouts and "counterfactual_ratio" not in saved:
+            raise ValueError(
+                f"{path}: this file holds an MBPO model (it has no counterfactual_ratio); {cls.__name__} cannot load "
+                "it: load it with MBPO.load()"
+            )
+        if not cls.has_counterfactual_rollouts and "counterfactual_ratio" in saved and not _no_counterfactuals(saved):
+            spec = saved.get("counterfactual_space_spec")
+            shown = "a mapping" if isinstance(spec, dict) else repr(spec)
+            raise ValueError(
+                f"{path}: this file holds a CausalDyna model (counterfactual_ratio={saved['counterfactual_ratio']!r}, "
+                f"counterfactual_space={shown}); {cls.__name__} has no counterfactual rollouts: load it with CausalDyna.load()"
+            )
+
+
+def _no_counterfactuals(saved: Mapping[str, Any]) -> bool:
+    """Whether saved counterfactual settings are MBPO's of version 0.1 (``counterfactual_ratio=0``, no ``M``)."""
+    return saved.get("counterfactual_ratio") == 0 and saved.get("counterfactual_space_spec") is None
+
+
+def _saved_counterfactual_settings(path: Any) -> dict[str, Any] | None:
+    """``counterfactual_ratio`` and ``counterfactual_space_spec`` as a saved model's ``data`` holds them
+    (nothing deserialised), or ``None`` when the file cannot be read that way (SB3's ``load`` then says why)."""
+    try:
+        file = open_path(path, "r", verbose=0, suffix="zip")
+    except (OSError, ValueError):
+        return None
+    try:
+        with zipfile.ZipFile(file) as archive:
+            data = json.loads(archive.read("data"))
+    except (KeyError, ValueError, zipfile.BadZipFile):
+        return None
+    finally:
+        if isinstance(path, (str, pathlib.Path)):
+            file.close()
+        else:
+            file.seek(0)
+    if not isinstance(data, dict) or "model_train_freq" not in data:
+        return None  # not a model of this package
+    return {k: data[k] for k in ("counterfactual_ratio", "counterfactual_space_spec") if k in data}
+
+
+def _check_rollout_length(value: Any) -> int | tuple[int, int, int, int]:
+    """``rollout_length``: an integer >= 1, or MBPO's ``[start_epoch, end_epoch, start_length, end_length]``."""
+    if isinstance(value, (int, np.integer)) and not isinstance(value, bool):
+        check_int("rollout_length", value, 1)
+        return int(value)
+    message = (
+        f"rollout_length={value!r} must be an integer >= 1 or a schedule [start_epoch, end_epoch, start_length, "
+        "end_length] of integers with 0 <= start_epoch < end_epoch and lengths >= 1"
+    )
+    if not isinstance(value, Sequence) or isinstance(value, str) or len(value) != 4:
+        raise ValueError(message)
+    if any(isinstance(v, bool) or not isinstance(v, (int, np.integer)) for v in value):
+        raise ValueError(message)
+    start_epoch, end_epoch, start_len, end_len = (int(v) for v in value)
+    if not (0 <= start_epoch < end_epoch and start_len >= 1 and end_len >= 1):
+        raise ValueError(message)
+    return start_epoch, end_epoch, start_len, end_len

@@ -37,7 +37,7 @@ DEFAULT_FINAL_EVAL_EPISODES = 10
 TRAIN_HELP = f"""\
 causaldyna-train: rl-zoo3's train (all its options below) with the algorithms causaldyna and mbpo.
   - default --conf-file: the package's hyperparams/<algo>.yml (causaldyna.yml, mbpo.yml, sac.yml)
-  - --optimize: objective = mean fractional success on the env's test distribution (counterfactual_space);
+  - --optimize: objective = mean fractional success on the env's test distribution (test_distributions);
     default --storage <log-folder>/<algo>/optuna/<study>.log and
     --study-name <algo>_<env>_<n_timesteps>-steps_<digest of the other settings trials share>,
     so rerunning the same command resumes the study; a study with other settings is refused

@@ -344,8 +344,8 @@ class CausalDynaExperimentManager(ExperimentManager):
     def _read_test_distribution(self) -> dict[str, Any] | None:
         env = make_eval_env(self.env_name.gym_id, self.eval_env_kwargs)
         try:
-            space = getattr(env.unwrapped, "counterfactual_space", None)
-            return dict(space) if space else None
+            test = getattr(env.unwrapped, "test_distributions", None)
+            return dict(test) if test else None
         finally:
             env.close()
 
@@ -432,9 +432,9 @@ class CausalDynaExperimentManager(ExperimentManager):
         except ValueError as exc:
             raise ConfigurationError(str(exc)) from exc
         if self._test_distribution:
-            objective = f"mean fractional success on the test distribution (counterfactual_space) {self._test_distribution}"
+            objective = f"mean fractional success on the test distribution (test_distributions) {self._test_distribution}"
         else:
-            objective = "mean episode return (the env declares no counterfactual_space)"
+            objective = "mean episode return (the env declares no test_distributions)"
         if "objective" not in study.user_attrs:
             study.set_user_attr("objective", objective)
         # a killed worker's trial is failed (and queued again) now, not when this worker's first trial ends,

@@ -19,7 +19,7 @@ class CounterfactualFSRWrapper(gym.Wrapper):
     What CausalDyna is for is performance on property values the training distribution rarely or
     never shows, so a study must rank hyperparameters there:
 
-    - at every ``reset()`` each property of ``env.unwrapped.counterfactual_space`` (the unseen range
+    - at every ``reset()`` each property of ``env.unwrapped.test_distributions`` (the unseen range
       of the out-of-distribution presets, the tail values of the unbalanced ones) is drawn from that
       distribution, with the env's own seeded generator (``reset(options={name: distribution})``);
       properties given explicitly in ``options`` win;
@@ -42,12 +42,12 @@ class CounterfactualFSRWrapper(gym.Wrapper):
 
     def __init__(self, env: gym.Env, last_n: int = LAST_N_STEPS, records: list[dict[str, float]] | None = None):
         super().__init__(env)
-        space = getattr(env.unwrapped, "counterfactual_space", None)
-        if not space:
+        test = getattr(env.unwrapped, "test_distributions", None)
+        if not test:
             raise ValueError(
-                f"{type(env.unwrapped).__name__} declares no counterfactual_space: there is no test distribution to evaluate on"
+                f"{type(env.unwrapped).__name__} declares no test_distributions: there is no test distribution to evaluate on"
             )
-        self.test_distribution = dict(space)
+        self.test_distribution = dict(test)
         self.last_n = int(last_n)
         self.records: list[dict[str, float]] = records if records is not None else []
         self._successes: list[float] = []

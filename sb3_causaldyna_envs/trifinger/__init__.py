@@ -6,7 +6,7 @@
 - :mod:`.tasks` -- :class:`TriFingerTaskEnv` and the three task classes.
 """
 
-from sb3_causaldyna_envs.trifinger.rewards import box_overlap_fraction, dense_reward, fractional_success
+from sb3_causaldyna_envs.trifinger.rewards import cuboid_overlap_fraction, dense_reward, fractional_success
 from sb3_causaldyna_envs.trifinger.tasks import PickingMassEnv, PushingFrictionEnv, PushingMassEnv, TriFingerTaskEnv
 
 __all__ = [
@@ -14,7 +14,7 @@ __all__ = [
     "PushingFrictionEnv",
     "PushingMassEnv",
     "TriFingerTaskEnv",
-    "box_overlap_fraction",
+    "cuboid_overlap_fraction",
     "dense_reward",
     "fractional_success",
 ]

@@ -15,6 +15,7 @@ from functools import lru_cache
 import numpy as np
 
 from sb3_causaldyna_envs.layout import ObservationLayout
+from sb3_causaldyna_envs.overlap import box_overlap_fraction
 
 #: CausalWorld pushing terms, with the weights of the paper's baselines (orientation term off).
 PUSHING_WEIGHTS: tuple[float, ...] = (750.0, 250.0, 0.0)
@@ -69,7 +70,7 @@ def aabb_half_extents(orientation: np.ndarray, size: np.ndarray) -> np.ndarray:
     return (np.abs(quaternion_matrix(orientation)) @ (np.asarray(size, dtype=np.float64)[..., None] / 2))[..., 0]
 
 
-def box_overlap_fraction(
+def cuboid_overlap_fraction(
     object_position: np.ndarray,
     object_orientation: np.ndarray,
     object_size: np.ndarray,
@@ -77,22 +78,15 @@ def box_overlap_fraction(
     goal_orientation: np.ndarray,
     goal_size: np.ndarray,
 ) -> np.ndarray:
-    """CausalWorld's fractional success: overlap volume of the two AABBs over the goal AABB volume.
+    """CausalWorld's fractional success of two rotated cuboids: the overlap of their axis-aligned bounding boxes over
+    the goal's box volume (:func:`~sb3_causaldyna_envs.overlap.box_overlap_fraction`).
 
     A rotated goal has a larger AABB than the cube itself, so an aligned block covers at most a
     part of it (a half for a 45 degree yaw); a block rotated like the goal scores 1.
     """
     orientations = np.stack(np.broadcast_arrays(object_orientation, goal_orientation))
     h_obj, h_goal = aabb_half_extents(orientations, np.stack(np.broadcast_arrays(object_size, goal_size)))
-    return _aabb_overlap(np.asarray(object_position), h_obj, np.asarray(goal_position), h_goal)
-
-
-def _aabb_overlap(center_a: np.ndarray, half_a: np.ndarray, center_b: np.ndarray, half_b: np.ndarray) -> np.ndarray:
-    """Overlap volume of two axis-aligned boxes over the volume of box ``b``."""
-    lo = np.maximum(center_a - half_a, center_b - half_b)
-    hi = np.minimum(center_a + half_a, center_b + half_b)
-    overlap = np.prod(np.maximum(hi - lo, 0.0), axis=-1)
-    return overlap / np.maximum(np.prod(2 * half_b, axis=-1), 1e-18)
+    return box_overlap_fraction(np.asarray(object_position), h_obj, np.asarray(goal_position), h_goal)
 
 
 @lru_cache(maxsize=16)
@@ -108,7 +102,7 @@ def fractional_success(obs: np.ndarray, layout: ObservationLayout) -> np.ndarray
     # Both boxes in one call (goal size = object size): on small batches numpy's per-call overhead dominates.
     orientations = np.stack([obs[:, s["object_orientation"]], obs[:, s["goal_orientation"]]])
     h_obj, h_goal = aabb_half_extents(orientations, obs[:, s["object_size"]])
-    return _aabb_overlap(obs[:, s["object_position"]], h_obj, obs[:, s["goal_position"]], h_goal)
+    return box_overlap_fraction(obs[:, s["object_position"]], h_obj, obs[:, s["goal_position"]], h_goal)
 
 
 def orientation_angle(q1: np.ndarray, q2: np.ndarray) -> np.ndarray:

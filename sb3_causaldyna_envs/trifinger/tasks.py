@@ -64,32 +64,29 @@ GOAL_DISTRIBUTIONS = ("fixed", "space_a", "space_b")
 #: An episode's last step is a success (``info["is_success"]``) above this fractional success, CausalWorld's rule.
 SUCCESS_THRESHOLD: float = 0.9
 
+# "ood": train on CausalWorld's space A, test on its space B; "unbalanced": the tail values are the test values.
 _MASS_PRESETS = {
     "ood": PropertyPreset(
         train={"mass": Uniform(0.015, 0.045)},
-        counterfactual={"mass": Uniform(0.045, 0.1)},
+        test={"mass": Uniform(0.045, 0.1)},
         evaluation_values={"mass": tuple(round(0.01 * k, 2) for k in range(1, 11))},
-        description="train on mass U[0.015, 0.045] (CausalWorld space A); test on U[0.045, 0.1] (space B)",
     ),
     "unbalanced": PropertyPreset(
         train={"mass": Choice((0.002, 0.01, 0.05), (0.05, 0.9, 0.05))},
-        counterfactual={"mass": Choice((0.002, 0.05))},
+        test={"mass": Choice((0.002, 0.05))},
         evaluation_values={"mass": (0.002, 0.01, 0.05)},
-        description="mass 0.002 / 0.01 / 0.05 kg at 5% / 90% / 5%",
     ),
 }
 _FRICTION_PRESETS = {
     "ood": PropertyPreset(
         train={"friction": Uniform(0.3, 0.6)},
-        counterfactual={"friction": Uniform(0.6, 0.8)},
+        test={"friction": Uniform(0.6, 0.8)},
         evaluation_values={"friction": tuple(round(0.3 + 0.05 * k, 2) for k in range(11))},
-        description="train on friction U[0.3, 0.6] (CausalWorld space A); test on U[0.6, 0.8] (space B)",
     ),
     "unbalanced": PropertyPreset(
         train={"friction": Choice((0.3, 0.55, 0.8), (0.05, 0.9, 0.05))},
-        counterfactual={"friction": Choice((0.3, 0.8))},
+        test={"friction": Choice((0.3, 0.8))},
         evaluation_values={"friction": (0.3, 0.55, 0.8)},
-        description="friction 0.3 / 0.55 / 0.8 at 5% / 90% / 5%",
     ),
 }
 
@@ -124,7 +121,7 @@ class TriFingerTaskEnv(PropertyEnv):
     the fractional-success term included; they add up to the episode's return).
 
     :param preset: ``"ood"``, ``"unbalanced"`` or ``None`` (every property at its default).
-    :param counterfactual_space: overrides the preset's counterfactual space ``M``.
+    :param test_distributions: overrides the preset's test distributions (CausalDyna's default ``M``).
     :param goal_distribution: ``"fixed"``, ``"space_a"`` or ``"space_b"`` (see above).
     :param normalize_observations: observe every entry normalised from :data:`OBSERVATION_BOUNDS`
         (default, as CausalWorld); ``False``: SI units. ``observation_layout`` maps both ways.
@@ -170,7 +167,7 @@ class TriFingerTaskEnv(PropertyEnv):
     def __init__(
         self,
         preset: str | None = "ood",
-        counterfactual_space: Mapping[str, DistributionLike] | None = None,
+        test_distributions: Mapping[str, DistributionLike] | None = None,
         *,
         goal_distribution: str = "fixed",
         normalize_observations: bool = True,
@@ -182,7 +179,7 @@ class TriFingerTaskEnv(PropertyEnv):
         render_mode: str | None = None,
         **properties: Any,
     ):
-        super().__init__(preset=preset, counterfactual_space=counterfactual_space, **properties)
+        super().__init__(preset=preset, test_distributions=test_distributions, **properties)
         if isinstance(skip_frame, bool) or not isinstance(skip_frame, (int, np.integer)) or skip_frame < 1:
             raise ValueError(f"skip_frame={skip_frame!r}: must be an integer >= 1 (physics steps of 4 ms per env step)")
         self.skip_frame = int(skip_frame)

@@ -14,7 +14,7 @@ import torch as th
 from torch import nn
 from torch.nn import functional as F
 
-from sb3_causaldyna.precision import float32_forward
+from sb3_causaldyna.common.precision import float32_forward
 
 
 def soft_bound_logvar(raw_logvar: th.Tensor, min_logvar: th.Tensor, max_logvar: th.Tensor) -> th.Tensor:
@@ -115,7 +115,7 @@ class ProbabilisticEnsemble(nn.Module):
     def forward(self, x: th.Tensor, members: th.Tensor | None = None) -> tuple[th.Tensor, th.Tensor]:
         """Mean and log-variance of the normalised target for normalised inputs ``x: [n, batch, in]``."""
         h = self._features(x, members)
-        # The output layer in float32 even under autocast (see sb3_causaldyna.precision).
+        # The output layer in float32 even under autocast (see sb3_causaldyna.common.precision).
         out = float32_forward(h, lambda v: self.head(v, members))
         mean, raw_logvar = out[..., : self.output_dim], out[..., self.output_dim :]
         max_lv = self.max_logvar if members is None else self.max_logvar[members]
@@ -152,8 +152,8 @@ class ProbabilisticEnsemble(nn.Module):
         """Per-member mean squared error of the mean prediction on one shared normalised set ``[N, dim]``.
 
         Chunks keep the ``[members, chunk, width]`` activations in the CPU cache, and only the mean
-        half of the output layer runs: 74 ms for a 5000-sample holdout x 7 members here, against
-        131 ms for the full forward in chunks of 1024 (and 125 ms in chunks of 8192 before that).
+        half of the output layer runs (the log-variance is not needed): together they make this
+        evaluation, run after every epoch of a fit, a fraction of a full forward pass.
         """
         total = th.zeros(self.n_members, device=x.device)
         # Only the mean half of the output layer: the log-variance is not needed here.

@@ -17,8 +17,8 @@ import torch as th
 from torch import nn
 from torch.nn import functional as F
 
-from sb3_causaldyna.dynamics.ensemble import ProbabilisticEnsemble, soft_bound_logvar
-from sb3_causaldyna.dynamics.trainer import FitResult, fit_ensemble
+from sb3_causaldyna.common.dynamics.ensemble import ProbabilisticEnsemble, soft_bound_logvar
+from sb3_causaldyna.common.dynamics.trainer import FitResult, fit_ensemble
 
 
 class DynamicsModel(nn.Module):
@@ -99,7 +99,7 @@ class DynamicsModel(nn.Module):
         rng: np.random.Generator,
         **kwargs,
     ) -> FitResult:
-        """Fit the ensemble on real transitions (see :func:`~sb3_causaldyna.dynamics.trainer.fit_ensemble`)."""
+        """Fit the ensemble on real transitions (see :func:`~sb3_causaldyna.common.dynamics.trainer.fit_ensemble`)."""
         dyn = next_obs[:, self.dynamic_idx]
         span = (dyn.max(0).values - dyn.min(0).values).clamp_min(1e-6)
         self.obs_low.copy_(dyn.min(0).values - self.out_of_range_margin * span)
@@ -110,20 +110,6 @@ class DynamicsModel(nn.Module):
     def predictor(self, compute_dtype: th.dtype | None = None) -> ElitePredictor:
         """The current elites prepared for many sampling steps (see :class:`ElitePredictor`)."""
         return ElitePredictor(self, compute_dtype)
-
-    @th.no_grad()
-    def sample(self, obs: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, th.Tensor | None, th.Tensor]:
-        """Sample one step for a batch: each sample is assigned one elite at random, and each elite
-        runs only on its own slice of the batch (one batched matmul per layer).
-
-        :return: ``(next_obs, reward or None, valid)``; ``valid`` is False where the prediction is
-            non-finite or wildly outside the range of the training data.
-        """
-        perm = th.randperm(obs.shape[0], device=obs.device)
-        next_obs, reward, valid = self.predictor().step(obs[perm], actions[perm])
-        inverse = th.empty_like(perm)
-        inverse[perm] = th.arange(perm.numel(), device=perm.device)
-        return next_obs[inverse], None if reward is None else reward[inverse], valid[inverse]
 
     @th.no_grad()
     def disagreement(self, obs: th.Tensor, actions: th.Tensor) -> float:
@@ -184,7 +170,9 @@ class ElitePredictor:
 
         :param deterministic: return the elites' mean predictions instead of a Gaussian draw.
 
-        :return: ``(next_obs, reward or None, valid)`` as :meth:`DynamicsModel.sample`.
+        :return: ``(next_obs, reward or None, valid)``: ``reward`` is ``None`` when the model predicts
+            none; ``valid`` is False where the prediction is non-finite or further than
+            ``out_of_range_margin`` data ranges outside the training data.
         """
         n, m = obs.shape[0], self.n_members
         per = -(-n // m)

@@ -9,8 +9,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch as th
 
-from sb3_causaldyna.dynamics.ensemble import ProbabilisticEnsemble
-from sb3_causaldyna.precision import autocast
+from sb3_causaldyna.common.dynamics.ensemble import ProbabilisticEnsemble
+from sb3_causaldyna.common.precision import autocast
 
 
 @dataclass

@@ -4,8 +4,8 @@
 ``torch.distributions.Normal`` at every call, and ``Normal`` validates its arguments and the sample
 (extra reductions and Python work). :func:`actor_sample` performs the same tensor operations in the
 same order on the actor's own layers, and draws the same noise from the global generator, so its
-actions and log-probabilities are bit-identical to SB3's (``tests/test_fast_update.py``) at about
-0.15 ms less per call at batch 256 on the CPU here. Actors this does not reproduce (gSDE, a
+actions and log-probabilities are bit-identical to SB3's (``tests/test_fast_update.py``), without
+that overhead. Actors this does not reproduce (gSDE, a
 subclass that overrides how the distribution is built, a different action distribution) go through
 SB3's own methods.
 """

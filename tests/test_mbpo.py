@@ -1,54 +1,50 @@
-"""The model side (issue 12): clocks, the first fit, resumed runs, SB3's parameter contract,
-TensorBoard names, the rollout-length schedule and model-buffer retention."""
+"""MBPO's model-based machinery, which CausalDyna inherits: refits (the first to convergence), the
+model buffer refilled at each refit or kept FIFO, the rollout-length schedule, clocks, resumed runs,
+SB3's parameter contract."""
 
 import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
+from conftest import learned, tiny
 from gymnasium import spaces
 from stable_baselines3.common.logger import configure
 
 from sb3_causaldyna import MBPO, CausalDyna
-from sb3_causaldyna.buffers import ModelReplayBuffer
-from sb3_causaldyna.dynamics.model import DynamicsModel
+from sb3_causaldyna.common.dynamics.model import DynamicsModel
 from sb3_causaldyna_envs.layout import ObservationLayout
 
-th.set_num_threads(1)
 
-TINY = dict(
-    learning_starts=300,
-    gradient_steps=1,
-    batch_size=64,
-    ensemble_size=3,
-    n_elites=2,
-    model_net_arch=(32, 32),
-    model_train_freq=100,
-    rollout_length=4,
-    n_rollouts=200,
-    model_max_epochs=3,
-    model_epoch_size=512,
-    model_first_fit_max_epochs=20,
-    policy_kwargs=dict(net_arch=[32, 32]),
-)
+def test_counterfactual_parameters_are_refused():
+    with pytest.raises(ValueError, match="counterfactual_ratio=0.5: MBPO has no counterfactual rollouts; use CausalDyna"):
+        MBPO("PuckMass-v0", counterfactual_ratio=0.5)
+    with pytest.raises(ValueError, match="counterfactual_space='env': MBPO"):
+        MBPO("PuckMass-v0", counterfactual_space="env")
 
 
-def tiny(cls=CausalDyna, env="PuckMass-v0", **kwargs):
-    return cls("MlpPolicy", env, **{**TINY, **kwargs})
-
-
-def learned(model, steps=450, reset=True):
+def test_model_buffer_is_replaced_at_each_refit():
+    model = tiny(MBPO, model_train_freq=100, seed=0)
     model.set_logger(configure(None, []))
-    model.learn(steps, reset_num_timesteps=reset)
-    return model
-
-
-def branch_rows(buf, branch_id):
-    return th.nonzero(buf.rollout_index[: buf.size()] == branch_id).flatten()
+    model.learn(301)  # learning starts at 300: the first train() refits
+    assert model.n_model_fits == 1
+    first = model.model_buffer.observations[: model.model_buffer.size()].clone()
+    model.learn(100, reset_num_timesteps=False)
+    assert model.n_model_fits == 2
+    assert model.model_buffer.size() <= model.n_rollouts * model.rollout_length
+    second = model.model_buffer.observations[: first.shape[0]]
+    assert not th.equal(first, second)
+    model.learn(250, reset_num_timesteps=False)
+    assert model.n_model_fits == 4  # every 100 env steps
+    for key in ("holdout_mse", "epochs", "transitions", "disagreement_factual", "disagreement_counterfactual"):
+        assert key in model.model_stats
+    assert all(v > 0 for v in model.timings.values())
 
 
 # ---------------------------------------------------------------------------------------- clocks
-def test_clocks_are_carried_forward_exactly_and_branches_end_with_the_episode():
-    model = learned(tiny(seed=0, rollout_length=10))
+def test_clocks_are_carried_forward_exactly_and_branches_end_with_the_episode(record_branches):
+    model = tiny(seed=0, rollout_length=10)
+    branches = record_branches(model)
+    learned(model)
     assert model.clocks == {0: (-0.1, 0.0)}, "PuckMass declares time_left as a clock"
     assert 0 not in model.dynamics_model.dynamic_idx.tolist(), "the ensemble does not predict the clock"
     buf = model.model_buffer
@@ -59,8 +55,9 @@ def test_clocks_are_carried_forward_exactly_and_branches_end_with_the_episode():
     reached = t_next < 0.05
     assert reached.sum() > 10
     assert (done[reached] == 0).all(), "truncation is not termination"
-    for b in th.unique(buf.rollout_index[:n][reached]).tolist():
-        rows = branch_rows(buf, b)
+    branch = branches.latest()
+    for b in th.unique(branch[reached]).tolist():
+        rows = th.nonzero(branch == b).flatten()
         assert bool(reached[rows[-1]]) and int(reached[rows].sum()) == 1, "a branch ends where the episode would"
     assert model.model_stats["truncated_share"] == pytest.approx(float(reached.float().mean()))
 
@@ -108,7 +105,7 @@ def test_bad_clock_indices_raise(clock_indices, match):
 def test_layout_clocks_are_validated_and_described():
     layout = ObservationLayout.build([("t", 1), ("x", 2), ("g", 1)], constant=["g"], clocks={"t": (-0.5, 0.0)})
     assert layout.clock_indices == {0: (-0.5, 0.0)} and hash(layout) == hash(layout)
-    assert layout.to_dict()["clocks"] == {"t": [-0.5, 0.0]}
+    assert layout.clocks == (("t", (-0.5, 0.0)),)
     assert ObservationLayout.build([("t", 1)], clocks={"t": (1, None)}).clock_indices == {0: (1.0, None)}
     for clocks, match in (
         ({"x": (-1, 0)}, "'x' must be a field of size 1"),
@@ -188,17 +185,10 @@ def test_checkpoints_with_integer_elites_still_load():
     assert model.ensemble.elites.tolist() == [0, 2]
 
 
-def test_tensorboard_runs_are_named_after_the_algorithm(tmp_path):
-    pytest.importorskip("tensorboard")
-    for cls in (CausalDyna, MBPO):
-        model = tiny(cls, learning_starts=100, tensorboard_log=str(tmp_path))
-        model.learn(120)
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["CausalDyna_1", "MBPO_1"]
-
-
 # ---------------------------------------------------------------------------------------- schedule / retention
-def test_rollout_length_schedule_is_mbpo_linear_rule_in_epochs_of_1000_steps():
-    model = learned(tiny(seed=0, rollout_length=[1, 3, 2, 6], n_rollouts=None), 400)
+def test_rollout_length_schedule_is_mbpo_linear_rule_in_epochs_of_1000_steps(record_branches):
+    model = learned(tiny(MBPO, seed=0, rollout_length=[1, 3, 2, 6], n_rollouts=None), 400)
+    branches = record_branches(model)
     lengths = [model._rollout_length_at(t) for t in (0, 999, 1000, 1999, 2000, 2500, 2999, 3000, 50_000)]
     assert lengths == [2, 2, 2, 2, 4, 4, 4, 6, 6]
     assert model.model_stats["rollout_length"] == 2 and model.current_rollout_length == 2
@@ -208,8 +198,8 @@ def test_rollout_length_schedule_is_mbpo_linear_rule_in_epochs_of_1000_steps():
     assert model.current_rollout_length == 6 and model.model_stats["rollout_length"] == 6
     # The default N_f follows K (each model transition drawn about once per refit).
     assert model.n_rollouts == pytest.approx(n_at_2 / 3, abs=1)
-    assert model.model_buffer.capacity == model.n_rollouts * 6
-    counts = th.bincount(model.model_buffer.rollout_index[: model.model_buffer.size()])
+    assert model.model_buffer.buffer_size == model.n_rollouts * 6
+    counts = th.bincount(branches.latest())
     assert int(counts.max()) == 6
 
 
@@ -220,9 +210,9 @@ def test_bad_rollout_length_raises(value):
 
 
 def test_model_buffer_keeps_the_rollouts_of_several_refits():
-    model = learned(tiny(seed=0, model_retain_refits=2), 301)
+    model = learned(tiny(MBPO, seed=0, model_retain_refits=2), 301)
     buf = model.model_buffer
-    assert buf.capacity == 2 * 200 * 4
+    assert buf.buffer_size == 2 * 200 * 4
     first_n = buf.size()
     first = buf.observations[:first_n].clone()
     learned(model, 100, reset=False)
@@ -230,44 +220,5 @@ def test_model_buffer_keeps_the_rollouts_of_several_refits():
     assert buf.size() == first_n + int(model.model_stats["transitions"]), "the previous refit's rollouts are kept"
     assert th.equal(buf.observations[:first_n], first)
     # The default empties it at each refit (the CausalDyna paper).
-    default = learned(tiny(seed=0), 401)
+    default = learned(tiny(MBPO, seed=0), 401)
     assert default.model_buffer.size() == int(default.model_stats["transitions"])
-
-
-def test_model_replay_buffer_is_a_fifo_ring_and_resizes_keeping_the_newest():
-    buf = ModelReplayBuffer(5, 1, 1)
-
-    def add(values):
-        x = th.tensor(values, dtype=th.float32)[:, None]
-        n = x.shape[0]
-        return buf.add_batch(x, x, x, x[:, 0], th.zeros(n), th.zeros(n, dtype=th.bool), th.arange(n))
-
-    assert add([1, 2, 3]) == 3 and buf.size() == 3
-    assert add([4, 5, 6, 7]) == 4 and buf.size() == 5
-    assert buf.observations[:, 0].tolist() == [6, 7, 3, 4, 5]
-    assert add(list(range(10, 17))) == 5 and sorted(buf.observations[:, 0].tolist()) == [12, 13, 14, 15, 16]
-    buf.reset()
-    add([1, 2, 3, 4, 5, 6, 7])
-    buf.resize(3)
-    assert buf.size() == 3 and buf.observations[:, 0].tolist() == [5, 6, 7]
-    buf.resize(6)
-    assert buf.size() == 3 and buf.observations[:3, 0].tolist() == [5, 6, 7] and not buf.full
-    add([8, 9, 10])
-    assert buf.size() == 6 and buf.full and buf.observations[:, 0].tolist() == [5, 6, 7, 8, 9, 10]
-    assert set(buf.sample(64).observations[:, 0].tolist()) <= {5.0, 6.0, 7.0, 8.0, 9.0, 10.0}
-
-
-@pytest.mark.parametrize(
-    "kwargs, match",
-    [
-        (dict(model_retain_refits=0), "model_retain_refits=0 must be an integer >= 1"),
-        (dict(model_holdout_eval_size=0), "model_holdout_eval_size=0"),
-        (dict(model_first_fit_max_epochs=0), "model_first_fit_max_epochs=0"),
-        (dict(model_first_fit_patience=1.5), "model_first_fit_patience=1.5"),
-        (dict(model_epoch_size=0), "model_epoch_size=0"),
-        (dict(model_prefit_baseline=1), "model_prefit_baseline=1 must be True or False"),
-    ],
-)
-def test_bad_model_parameters_raise(kwargs, match):
-    with pytest.raises(ValueError, match=match):
-        CausalDyna("MlpPolicy", "PuckMass-v0", **kwargs)

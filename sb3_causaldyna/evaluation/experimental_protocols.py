@@ -4,13 +4,14 @@ Two protocols exist, matching the two presets of every task:
 
 - ``"ood"`` (section 5.2): the policy trains on a range of a property and is tested beyond it. The
   *seen* values are those inside the support of the training distribution, the *unseen* values
-  those outside; the test distribution of the learning curves is the env's ``counterfactual_space``
+  those outside; the test distribution of the learning curves is the env's ``test_distributions``
   (the unseen test range).
 - ``"unbalanced"`` (section 5.3): the training distribution is a :class:`Choice` with one *head*
   value (the most probable) and *tail* values (the others), and the policy is tested on all of them.
 
 Everything here reads only the env contract of :mod:`sb3_causaldyna_envs.base`
-(``property_distributions``, ``counterfactual_space``, ``evaluation_values``, ``preset``).
+(``property_distributions``, ``test_distributions``, ``evaluation_values``, ``preset``), never an
+algorithm's counterfactual space (CausalDyna's ``M`` may differ from the test distributions).
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ _SUPPORT_RTOL = 1e-9
 
 
 def varied_property(env: gym.Env, property_name: str | None = None) -> str:
-    """The property an experiment varies: ``property_name`` if given, else the only one in ``counterfactual_space``.
+    """The property an experiment varies: ``property_name`` if given, else the only one in ``test_distributions``.
 
     :param env: an env following the :class:`~sb3_causaldyna_envs.base.PropertyEnv` contract (wrapped or not).
     :param property_name: an explicit choice, checked against the env's properties.
@@ -43,10 +44,10 @@ def varied_property(env: gym.Env, property_name: str | None = None) -> str:
                 f"property_name={property_name!r} is not a property of {type(base).__name__}; allowed are {sorted(base.property_distributions)}"
             )
         return property_name
-    candidates = sorted(base.counterfactual_space) or sorted(base.evaluation_values)
+    candidates = sorted(base.test_distributions) or sorted(base.evaluation_values)
     if len(candidates) != 1:
         raise ValueError(
-            f"{type(base).__name__} varies {candidates or 'no property'} (from counterfactual_space / evaluation_values); "
+            f"{type(base).__name__} varies {candidates or 'no property'} (from test_distributions / evaluation_values); "
             "pass property_name= to choose one"
         )
     return candidates[0]
@@ -167,7 +168,7 @@ def learning_curve_plan(
 ) -> EvaluationPlan:
     """The evaluation a learning-curve point runs, for a protocol.
 
-    - ``"ood"``: ``train`` = the training distribution, ``test`` = ``counterfactual_space`` (the unseen range).
+    - ``"ood"``: ``train`` = the training distribution, ``test`` = ``test_distributions`` (the unseen range).
     - ``"unbalanced"``: ``train`` = the training distribution (head-heavy, exact probabilities),
       ``head`` = the head value, ``tail`` = the tail values equally weighted, ``all`` = every training
       value equally weighted (the paper's Fig. 6 average).
@@ -187,13 +188,13 @@ def learning_curve_plan(
     base = env.unwrapped
     rng = np.random.default_rng(seed)
     if check_protocol(protocol) == "ood":
-        if name not in base.counterfactual_space:
+        if name not in base.test_distributions:
             raise ValueError(
-                f"protocol 'ood' needs counterfactual_space[{name!r}] (the unseen test range); the env has {sorted(base.counterfactual_space)}"
+                f"protocol 'ood' needs test_distributions[{name!r}] (the unseen test range); the env has {sorted(base.test_distributions)}"
             )
         group_points = {
             "train": _distribution_points(base.property_distributions[name], n_episodes, rng),
-            "test": _distribution_points(base.counterfactual_space[name], n_episodes, rng),
+            "test": _distribution_points(base.test_distributions[name], n_episodes, rng),
         }
     else:
         head, tail = head_and_tail(env, name)

@@ -1,0 +1,16 @@
+"""Parts MBPO and CausalDyna share (as ``sb3_contrib.common`` holds those of sb3-contrib's algorithms).
+
+- :mod:`~sb3_causaldyna.common.dynamics`: the probabilistic ensemble, its fit, and the world model
+  as the paper's structural causal model;
+- :mod:`~sb3_causaldyna.common.model_env` and :mod:`~sb3_causaldyna.common.rollouts`: the fitted
+  model as a batched env of model transitions, and the branched rollouts run on it;
+- :mod:`~sb3_causaldyna.common.model_buffer` and :mod:`~sb3_causaldyna.common.batch_mix`: the model
+  buffer (an SB3 buffer) and the real/model mix of SAC's batches;
+- :mod:`~sb3_causaldyna.common.observation_roles`: which observation entries are properties,
+  constants and clocks, and the counterfactual space ``M``
+  (:mod:`~sb3_causaldyna.common.counterfactual`);
+- :mod:`~sb3_causaldyna.common.transition_functions` and :mod:`~sb3_causaldyna.common.termination`:
+  the reward and termination of model transitions;
+- :mod:`~sb3_causaldyna.common.fused_sac`: the fused SAC update;
+- :mod:`~sb3_causaldyna.common.precision`: ``precision="bfloat16"``.
+"""

@@ -1,0 +1,158 @@
+"""What each observation entry is to the world model: a property, a constant, a clock, or predicted;
+and the counterfactual space ``M`` over the properties.
+
+:func:`resolve_observation_roles` answers it once, from the env's
+:class:`~sb3_causaldyna_envs.ObservationLayout` (``env.unwrapped.observation_layout``) and test
+distributions (``env.unwrapped.test_distributions``) and from what the user gave
+(``property_indices``, ``constant_indices``, ``clock_indices``, ``counterfactual_space``), which
+overrides the env. Properties and constants are inputs the model copies through unchanged; clocks
+are carried forward by their known step; everything else is predicted.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from sb3_causaldyna.common.counterfactual import CounterfactualSpace
+from sb3_causaldyna_envs.layout import ObservationLayout, parse_clock
+from sb3_causaldyna_envs.properties import DistributionLike, PropertyDistribution, as_distribution
+
+#: ``counterfactual_space="env"``: M is the env's test distributions.
+FROM_ENV = "env"
+
+
+@dataclass(frozen=True)
+class ObservationRoles:
+    """The resolved roles of the observation entries.
+
+    :param property_indices: property name -> observation index.
+    :param constant_mask: True for the entries constant within an episode (properties included).
+    :param clocks: observation index -> ``(step, end)`` of the clock entries, in observation units.
+    :param counterfactual_space: ``M`` (``None``: none asked for, or none known).
+    """
+
+    property_indices: dict[str, int]
+    constant_mask: np.ndarray
+    clocks: dict[int, tuple[float, float | None]]
+    counterfactual_space: CounterfactualSpace | None = None
+
+
+def resolve_observation_roles(
+    obs_dim: int,
+    layout: ObservationLayout | None,
+    property_indices: Mapping[str, int] | None = None,
+    constant_indices: Sequence[int] | None = None,
+    clock_indices: Mapping[int, tuple[float, float | None]] | None = None,
+    counterfactual_space: str | Mapping[str, DistributionLike] | None = None,
+    test_distributions: Mapping[str, PropertyDistribution] | None = None,
+) -> ObservationRoles:
+    """Resolve the roles of the observation entries against what the env declares.
+
+    :param obs_dim: observation width.
+    :param layout: the env's layout (``None`` if it declares none). Its property indices are used
+        as they are; its constant entries, clocks and physical -> observed map only if it has
+        ``obs_dim`` entries (a wrapper may have changed the observation).
+    :param property_indices: explicit ``name -> observation index`` (overrides the layout's).
+    :param constant_indices: explicit constant entries (default: the layout's); the properties are
+        always constant.
+    :param clock_indices: explicit ``index -> (step, end)`` clocks (default: the layout's).
+    :param counterfactual_space: ``M``: ``"env"`` (the env's ``test_distributions``), ``None`` (no
+        intervention: MBPO) or an explicit ``name -> distribution`` mapping (physical units).
+    :param test_distributions: the env's test distributions (``None`` if it declares none).
+    :raises ValueError: naming the parameter, the value and what is allowed.
+    """
+    full_layout = layout if layout is not None and layout.size == obs_dim else None
+    indices = _property_indices(property_indices, layout, obs_dim)
+    space = _counterfactual_space(counterfactual_space, indices, test_distributions, full_layout)
+    mask = np.zeros(obs_dim, dtype=bool)
+    if constant_indices is not None:
+        bad = [i for i in constant_indices if not 0 <= i < obs_dim]
+        if bad:
+            raise ValueError(f"constant_indices={list(constant_indices)!r}: index {bad[0]} is outside [0, {obs_dim - 1}]")
+        mask[list(constant_indices)] = True
+    elif full_layout is not None:
+        mask |= full_layout.constant_mask
+    for idx in indices.values():
+        mask[idx] = True
+    clocks = _clocks(clock_indices, full_layout, mask)
+    if (mask | np.isin(np.arange(obs_dim), list(clocks))).all():
+        raise ValueError(
+            "constant_indices: every observation entry is constant or a clock; nothing is left for the model to predict"
+        )
+    return ObservationRoles(indices, mask, clocks, space)
+
+
+def _property_indices(
+    property_indices: Mapping[str, int] | None, layout: ObservationLayout | None, obs_dim: int
+) -> dict[str, int]:
+    if property_indices is None:
+        indices = dict(layout.property_indices) if layout is not None else {}
+    elif not isinstance(property_indices, Mapping):
+        raise ValueError(f"property_indices={property_indices!r}: expected a mapping name -> observation index")
+    else:
+        indices = {str(k): v for k, v in property_indices.items()}
+    for name, idx in indices.items():
+        if isinstance(idx, bool) or not isinstance(idx, (int, np.integer)) or not 0 <= int(idx) < obs_dim:
+            raise ValueError(f"property_indices[{name!r}]={idx!r}: must be an integer index in [0, {obs_dim - 1}]")
+    if len(set(int(i) for i in indices.values())) != len(indices):
+        raise ValueError(f"property_indices={indices!r}: indices overlap; each property needs its own observation entry")
+    return {name: int(idx) for name, idx in indices.items()}
+
+
+def _counterfactual_space(
+    spec: str | Mapping[str, DistributionLike] | None,
+    indices: Mapping[str, int],
+    test_distributions: Mapping[str, PropertyDistribution] | None,
+    layout: ObservationLayout | None,
+) -> CounterfactualSpace | None:
+    """``M`` from ``counterfactual_space``; ``None`` when none is asked for or none is known."""
+    allowed = f"allowed are {FROM_ENV!r} (the env's test distributions), None or a mapping name -> distribution"
+    if spec is None:
+        return None
+    if isinstance(spec, str):
+        if spec != FROM_ENV:
+            raise ValueError(f"counterfactual_space={spec!r}: {allowed}")
+        if not test_distributions:
+            return None
+        dists = dict(test_distributions)
+    elif isinstance(spec, Mapping):
+        dists = {str(n): as_distribution(v, str(n), f"counterfactual_space[{n!r}]") for n, v in spec.items()}
+    else:
+        raise ValueError(f"counterfactual_space={spec!r}: {allowed}")
+    missing = sorted(set(dists) - set(indices))
+    if missing:
+        raise ValueError(
+            f"counterfactual_space names property {missing[0]!r}, whose observation index is unknown; "
+            f"known properties are {sorted(indices)} (give property_indices={{{missing[0]!r}: index}})"
+        )
+    if not dists:
+        return None
+    maps = {}
+    if layout is not None and layout.normalized:
+        maps = {n: (float(layout.scale[indices[n]]), float(layout.offset[indices[n]])) for n in dists}
+    return CounterfactualSpace({n: indices[n] for n in dists}, dists, maps)
+
+
+def _clocks(
+    clock_indices: Mapping[int, tuple[float, float | None]] | None, layout: ObservationLayout | None, constant_mask: np.ndarray
+) -> dict[int, tuple[float, float | None]]:
+    """``clock_indices`` if given (checked against the observation), else the layout's clocks."""
+    obs_dim = constant_mask.shape[0]
+    if clock_indices is None:
+        return dict(layout.clock_indices) if layout is not None else {}
+    if not isinstance(clock_indices, Mapping):
+        raise ValueError(f"clock_indices={clock_indices!r}: expected a mapping observation index -> (step, end)")
+    clocks = {}
+    for idx, spec in clock_indices.items():
+        if isinstance(idx, bool) or not isinstance(idx, (int, np.integer)) or not 0 <= int(idx) < obs_dim:
+            raise ValueError(f"clock_indices: key {idx!r} must be an observation index in [0, {obs_dim - 1}]")
+        if constant_mask[int(idx)]:
+            raise ValueError(f"clock_indices: index {idx} is also a constant or property entry; a clock changes every step")
+        clocks[int(idx)] = parse_clock(spec, f"clock_indices[{idx}]")
+    return clocks
+
+
+__all__ = ["FROM_ENV", "ObservationRoles", "resolve_observation_roles"]

@@ -1,0 +1,96 @@
+"""Shared by the tests: the tiny algorithm settings, and helpers to train and inspect tiny models.
+
+The test modules import the names they use (``from conftest import TINY, learned, tiny``): one copy
+of the tiny configurations, as SB3's tests keep one per algorithm.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import pytest
+import torch as th
+from stable_baselines3 import SAC
+from stable_baselines3.common.logger import configure
+
+from sb3_causaldyna import MBPO, CausalDyna
+
+th.set_num_threads(1)
+
+#: Tiny model-based settings on PuckMass-v0: small networks and batches, one SAC update per env step,
+#: learning from step 300, a refit every 100 steps (the first to convergence, capped at 20 epochs).
+TINY: dict[str, Any] = dict(
+    learning_starts=300,
+    gradient_steps=1,
+    batch_size=64,
+    ensemble_size=3,
+    n_elites=2,
+    model_net_arch=(32, 32),
+    model_train_freq=100,
+    rollout_length=4,
+    n_rollouts=200,
+    model_max_epochs=3,
+    model_epoch_size=512,
+    model_first_fit_max_epochs=20,
+    policy_kwargs=dict(net_arch=[32, 32]),
+)
+
+#: SAC at the same SAC settings.
+TINY_SAC: dict[str, Any] = {k: TINY[k] for k in ("learning_starts", "gradient_steps", "batch_size", "policy_kwargs")}
+
+#: The package's algorithms (SAC is SB3's own, the baseline where it applies).
+MODEL_BASED = [CausalDyna, MBPO]
+
+
+def tiny(cls: type = CausalDyna, env: Any = "PuckMass-v0", **kwargs: Any) -> Any:
+    """A tiny ``cls`` (CausalDyna, MBPO or SAC) on ``env``; ``kwargs`` override the tiny settings."""
+    return cls("MlpPolicy", env, **{**(TINY_SAC if cls is SAC else TINY), **kwargs})
+
+
+def learned(model: Any, steps: int = 450, reset: bool = True) -> Any:
+    """``model`` after ``learn(steps)``, logging nowhere."""
+    model.set_logger(configure(None, []))
+    model.learn(steps, reset_num_timesteps=reset)
+    return model
+
+
+class BranchRecorder:
+    """Records which branch every stored model transition belongs to, refit by refit.
+
+    The model buffer keeps no branch index (the rollout engine hands it to the store); with the
+    default ``model_retain_refits=1`` the buffer's rows are the latest refit's transitions in store
+    order, so :meth:`latest` lines up with them.
+    """
+
+    def __init__(self, model: Any):
+        self.model = model
+        self.by_refit: dict[int, list[th.Tensor]] = {}
+        store = model._store_rollout_step
+
+        def recording(rollout: Any) -> None:
+            self.by_refit.setdefault(model.n_model_fits, []).append(rollout.branch.clone())
+            store(rollout)
+
+        model._store_rollout_step = recording
+
+    def latest(self) -> th.Tensor:
+        """Branch index of every transition of the latest refit, in the order they were stored."""
+        return th.cat(self.by_refit[self.model.n_model_fits])
+
+    def close(self) -> None:
+        # the instance attribute shadowed the method; a saved model must not pickle the recorder
+        self.model.__dict__.pop("_store_rollout_step", None)
+
+
+@pytest.fixture
+def record_branches():
+    """``record_branches(model)`` -> a :class:`BranchRecorder` on ``model``, removed after the test."""
+    recorders: list[BranchRecorder] = []
+
+    def attach(model: Any) -> BranchRecorder:
+        recorders.append(BranchRecorder(model))
+        return recorders[-1]
+
+    yield attach
+    for recorder in recorders:
+        recorder.close()
