@@ -50,6 +50,9 @@ TINY = dict(
     model_epoch_size=512,
     model_first_fit_max_epochs=20,
     policy_kwargs=dict(net_arch=[32, 32]),
+    # The fixture was recorded when the pre-fit baseline was the default (it is now False, c96fb18):
+    # pinned explicitly, so the recorded values stay the reference.
+    model_prefit_baseline=True,
 )
 
 

@@ -12,5 +12,6 @@
 - :mod:`~sb3_causaldyna.common.transition_functions` and :mod:`~sb3_causaldyna.common.termination`:
   the reward and termination of model transitions;
 - :mod:`~sb3_causaldyna.common.fused_sac`: the fused SAC update;
-- :mod:`~sb3_causaldyna.common.precision`: ``precision="bfloat16"``.
+- :mod:`~sb3_causaldyna.common.precision`: ``precision="bfloat16"``;
+- :mod:`~sb3_causaldyna.common.hyperparams`: the one hyperparameter schema of both front-ends.
 """
