@@ -130,8 +130,11 @@ def test_same_messages_for_front_end_kwargs_unknown_and_inapplicable_keys() -> N
             schema.check_entry("causaldyna", {"rollout_lenght": 3}, "f", front_end)
         with pytest.raises(ValueError, match="unknown key 'alpha'.*counterfactual_ratio"):
             schema.check_entry("causaldyna", {"alpha": 0.2}, "f", front_end)
-        with pytest.raises(ValueError, match="'counterfactual_ratio' does not apply to mbpo"):
+        # not a table of exceptions: MBPO, CausalDyna's base, simply has no such parameter
+        with pytest.raises(ValueError, match="'counterfactual_ratio' does not apply to mbpo: it is a parameter of causaldyna$"):
             schema.check_entry("mbpo", {"counterfactual_ratio": 0.2}, "f", front_end)
+        with pytest.raises(ValueError, match="'rollout_length' does not apply to sac: it is a parameter of causaldyna, mbpo$"):
+            schema.check_entry("sac", {"rollout_length": 3}, "f", front_end)
     with pytest.raises(ValueError, match="front_end='x'"):
         schema.refusal("sac", "normalize", True, "x")
 

@@ -59,11 +59,6 @@ ALGORITHMS: dict[str, Algorithm] = {
     "sac": Algorithm("stable_baselines3", "SAC", model_based=False),
 }
 
-#: Parameters a class inherits but refuses. MBPO is CausalDyna with no counterfactual rollouts: it
-#: accepts CausalDyna's kwargs through ``**kwargs`` but rejects the counterfactual ones.
-NOT_APPLICABLE: dict[str, frozenset[str]] = {"mbpo": frozenset({"counterfactual_ratio", "counterfactual_space"})}
-
-
 def get_algorithm_class(name: str) -> type:
     """The algorithm class for a name of :data:`ALGORITHMS`, imported now.
 
@@ -198,7 +193,7 @@ def allowed_keys(algo: str, algorithm_class: type | None = None) -> frozenset[st
         which knows more algorithms).
     """
     cls = algorithm_class or get_algorithm_class(algo)
-    return (constructor_parameters(cls) - FRONT_END_KWARGS - NOT_APPLICABLE.get(algo, frozenset())) | frozenset(ENTRY_KEYS)
+    return (constructor_parameters(cls) - FRONT_END_KWARGS) | frozenset(ENTRY_KEYS)
 
 
 def refusal(algo: str, key: str, value: Any, front_end: str) -> str | None:
@@ -230,6 +225,12 @@ def unknown_key_hint(key: str, allowed: Iterable[str]) -> str:
     return f"; did you mean {close[0]!r}?" if close else ""
 
 
+def _algorithms_with_parameter(key: str, exclude: str) -> list[str]:
+    """The algorithms of :data:`ALGORITHMS` other than ``exclude`` whose constructor takes ``key``
+    (e.g. ``counterfactual_ratio``, CausalDyna's and not its base MBPO's)."""
+    return [name for name in ALGORITHMS if name != exclude and key in constructor_parameters(get_algorithm_class(name))]
+
+
 def check_entry(algo: str, entry: Mapping[str, Any], where: str, front_end: str, algorithm_class: type | None = None) -> None:
     """Check the keys of an entry (after the command line's overrides were merged in) for one front-end.
 
@@ -247,9 +248,10 @@ def check_entry(algo: str, entry: Mapping[str, Any], where: str, front_end: str,
     for key, value in entry.items():
         if key in FRONT_END_KWARGS:
             raise ValueError(f"{where}: key {key!r} is set by {front_end} itself (from its command line); remove it")
-        if key in NOT_APPLICABLE.get(algo, ()):
-            raise ValueError(f"{where}: key {key!r} does not apply to {algo}")
         if key not in allowed:
+            owners = _algorithms_with_parameter(key, exclude=algo)
+            if owners:
+                raise ValueError(f"{where}: key {key!r} does not apply to {algo}: it is a parameter of {', '.join(owners)}")
             hint = unknown_key_hint(key, allowed) or f"; allowed are {sorted(allowed)}"
             raise ValueError(f"{where}: unknown key {key!r}: neither an rl-zoo3 key nor a parameter of {cls.__name__}{hint}")
         reason = refusal(algo, key, value, front_end)
