@@ -35,9 +35,9 @@ import torch as th
 from stable_baselines3.common.logger import configure
 
 from sb3_causaldyna import CausalDyna
-from sb3_causaldyna.common.real_buffer import real_transitions
 from sb3_causaldyna.common.dynamics.model import DynamicsModel
 from sb3_causaldyna.common.dynamics.trainer import FitResult
+from sb3_causaldyna.common.real_buffer import real_transitions
 from sb3_causaldyna.experiments.records import machine_description, read_json, software_versions, source_commit, write_json
 
 

@@ -36,8 +36,8 @@ from stable_baselines3 import SAC
 from stable_baselines3.common.logger import configure
 
 import sb3_causaldyna_envs  # noqa: F401  (registers the task ids)
-from sb3_causaldyna.experiments.records import machine_description, software_versions, source_commit
 from sb3_causaldyna.common.fused_sac import fused_sac_train, set_optimizer_impl
+from sb3_causaldyna.experiments.records import machine_description, software_versions, source_commit
 
 ROOT = Path(__file__).resolve().parent.parent
 VARIANTS = ("sb3", "fused")

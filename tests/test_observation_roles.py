@@ -52,7 +52,10 @@ def test_explicit_roles_override_the_env_and_are_checked():
         (dict(constant_indices=[0, 1, 2, 3]), "nothing is left for the model to predict"),
         (dict(property_indices={"gain": 3}, clock_indices={3: (1.0, None)}), "index 3 is also a constant or property entry"),
         (dict(counterfactual_space={"gain": Uniform(1, 2)}), "'gain', whose observation index is unknown"),
-        (dict(counterfactual_space="everything"), "counterfactual_space='everything': allowed are 'env' \\(the env's test distributions\\)"),
+        (
+            dict(counterfactual_space="everything"),
+            "counterfactual_space='everything': allowed are 'env' \\(the env's test distributions\\)",
+        ),
     ):
         with pytest.raises(ValueError, match=match):
             resolve_observation_roles(4, None, **kwargs)

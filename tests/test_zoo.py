@@ -161,7 +161,9 @@ def test_train_writes_zoo_layout_and_model_loads(trained, algo: str) -> None:
     if algo == "causaldyna":
         assert model.rollout_length == 2 and model.counterfactual_ratio == pytest.approx(0.2)  # -params / YAML
     if algo == "mbpo":
-        assert type(model).__name__ == "MBPO" and not hasattr(model, "counterfactual_ratio"), "MBPO has no counterfactual rollouts"
+        assert type(model).__name__ == "MBPO" and not hasattr(model, "counterfactual_ratio"), (
+            "MBPO has no counterfactual rollouts"
+        )
     env = gym.make(ENV_ID)
     obs, _ = env.reset(seed=0)
     action, _ = model.predict(obs, deterministic=True)

@@ -59,6 +59,7 @@ ALGORITHMS: dict[str, Algorithm] = {
     "sac": Algorithm("stable_baselines3", "SAC", model_based=False),
 }
 
+
 def get_algorithm_class(name: str) -> type:
     """The algorithm class for a name of :data:`ALGORITHMS`, imported now.
 
