@@ -53,7 +53,8 @@ def test_load_config_checks_keys(tmp_path):
     for bad, match in (
         ({"normalize": True}, "normalize"),
         ({"frame_stack": 2}, "not supported"),
-        ({"rollout_length": 3}, "neither"),
+        ({"rollout_length": 3}, "does not apply to sac: it is a parameter of causaldyna, mbpo"),
+        ({"rollout_lenght": 3}, "neither"),
     ):
         (tmp_path / "sac.yml").write_text("E-v0:\n  n_timesteps: 10\n" + "".join(f"  {k}: {v}\n" for k, v in bad.items()))
         with pytest.raises(ValueError, match=match):

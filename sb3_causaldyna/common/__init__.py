@@ -11,7 +11,11 @@
   (:mod:`~sb3_causaldyna.common.counterfactual`);
 - :mod:`~sb3_causaldyna.common.transition_functions` and :mod:`~sb3_causaldyna.common.termination`:
   the reward and termination of model transitions;
-- :mod:`~sb3_causaldyna.common.fused_sac`: the fused SAC update;
+- :mod:`~sb3_causaldyna.common.samples` and :mod:`~sb3_causaldyna.common.real_buffer`: SB3's
+  ``ReplayBufferSamples`` split and joined, and SB3's ``ReplayBuffer`` read for the model fit;
+- :mod:`~sb3_causaldyna.common.fused_sac`: the fused SAC update, and
+  :mod:`~sb3_causaldyna.common.squashed_gaussian`: SAC's actor sampling it (and the rollouts) use;
 - :mod:`~sb3_causaldyna.common.precision`: ``precision="bfloat16"``;
-- :mod:`~sb3_causaldyna.common.hyperparams`: the one hyperparameter schema of both front-ends.
+- :mod:`~sb3_causaldyna.common.hyperparams`: the one hyperparameter schema of both front-ends;
+- :mod:`~sb3_causaldyna.common.checks`: argument checks with SB3-like messages.
 """
