@@ -10,7 +10,7 @@ variants start from the same weights and are interleaved rep by rep, so that the
 under the same machine load:
 
 - ``sb3``: ``SAC.train``;
-- ``fused``: :func:`~sb3_causaldyna.sac_update.fused_sac_train` on fused Adam optimisers, as
+- ``fused``: :func:`~sb3_causaldyna.common.fused_sac.fused_sac_train` on fused Adam optimisers, as
   CausalDyna configures them.
 
 ``--profile`` also prints a torch.profiler op table per variant. Writes ``--out`` + ``.json`` and
@@ -36,8 +36,8 @@ from stable_baselines3 import SAC
 from stable_baselines3.common.logger import configure
 
 import sb3_causaldyna_envs  # noqa: F401  (registers the task ids)
+from sb3_causaldyna.common.fused_sac import fused_sac_train, set_optimizer_impl
 from sb3_causaldyna.experiments.records import machine_description, software_versions, source_commit
-from sb3_causaldyna.sac_update import fused_sac_train, set_optimizer_impl
 
 ROOT = Path(__file__).resolve().parent.parent
 VARIANTS = ("sb3", "fused")

@@ -38,7 +38,7 @@ from pathlib import Path
 from typing import Any, NoReturn
 
 from sb3_causaldyna.common.hyperparams import ALGORITHMS, parse_overrides
-from sb3_causaldyna.evaluation.protocols import check_protocol, infer_protocol, training_support, varied_property
+from sb3_causaldyna.evaluation.experimental_protocols import check_protocol, infer_protocol, training_support, varied_property
 from sb3_causaldyna.experiments.analysis import MODEL_ERROR_FILE, MODEL_ERROR_SEED, compare_arms, model_error_by_property
 from sb3_causaldyna.experiments.cell import (
     DEFAULT_CHECKPOINT_INTERVAL_S,
