@@ -29,7 +29,7 @@ from stable_baselines3.common.save_util import load_from_pkl
 
 import sb3_causaldyna_envs  # noqa: F401
 from sb3_causaldyna import CausalDyna
-from sb3_causaldyna.buffers import real_transitions
+from sb3_causaldyna.common.real_buffer import real_transitions
 from sb3_causaldyna.experiments.records import machine_description, software_versions, source_commit
 
 
