@@ -6,116 +6,27 @@ import copy
 import numpy as np
 import pytest
 import torch as th
-from gymnasium import spaces
 from stable_baselines3 import SAC
-from stable_baselines3.common.logger import configure
-from stable_baselines3.common.type_aliases import ReplayBufferSamples
 
 from sb3_causaldyna import CausalDyna
-from sb3_causaldyna.common.fused_sac import fast_path_supported, fused_sac_train, sample_batches, set_optimizer_impl
+from sb3_causaldyna.common.fused_sac import fused_sac_train, sample_batches
+from sb3_causaldyna.common.fused_sac.equivalence import BATCH, CASES, OBS_DIM, compare_with_sb3, random_batches, small_sac
 
 th.set_num_threads(1)
 
-OBS_DIM, ACT_DIM, BATCH = 12, 4, 64
+# One implementation of the comparison, shared with benchmarks/gpu_check.py (which runs it on CUDA).
+_model, _batches = small_sac, random_batches
 
 
-def _model(ent_coef, target_update_interval=1, seed=0) -> SAC:
-    import gymnasium as gym
-
-    class Dummy(gym.Env):
-        observation_space = spaces.Box(-5, 5, (OBS_DIM,), np.float32)
-        action_space = spaces.Box(-1, 1, (ACT_DIM,), np.float32)
-
-        def reset(self, seed=None, options=None):
-            return np.zeros(OBS_DIM, np.float32), {}
-
-        def step(self, action):
-            return np.zeros(OBS_DIM, np.float32), 0.0, False, False, {}
-
-    model = SAC(
-        "MlpPolicy",
-        Dummy(),
-        learning_rate=1e-3,
-        batch_size=BATCH,
-        ent_coef=ent_coef,
-        target_update_interval=target_update_interval,
-        policy_kwargs={"net_arch": [64, 64]},
-        seed=seed,
-        device="cpu",
-    )
-    model.set_logger(configure(None, [""]))
-    return model
-
-
-def _batches(n, nstep, seed=1):
-    g = th.Generator().manual_seed(seed)
-    out = []
-    for _ in range(n):
-        disc = None
-        if nstep:
-            disc = 0.99 ** th.randint(1, 4, (BATCH, 1), generator=g).float()
-        out.append(
-            ReplayBufferSamples(
-                th.randn(BATCH, OBS_DIM, generator=g),
-                th.rand(BATCH, ACT_DIM, generator=g) * 2 - 1,
-                th.randn(BATCH, OBS_DIM, generator=g),
-                (th.rand(BATCH, 1, generator=g) < 0.05).float(),
-                th.randn(BATCH, 1, generator=g),
-                disc,
-            )
-        )
-    return out
-
-
-class _ListBuffer:
-    def __init__(self, batches):
-        self.batches, self.i = batches, 0
-
-    def sample(self, batch_size, env=None):
-        self.i += 1
-        return self.batches[self.i - 1]
-
-
-def _state(model):
-    params = {f"policy.{k}": v.detach().clone() for k, v in model.policy.state_dict().items()}
-    if model.log_ent_coef is not None:
-        params["log_ent_coef"] = model.log_ent_coef.detach().clone()
-    return params
-
-
-@pytest.mark.parametrize(
-    "ent_coef, interval, nstep, optimizer_impl",
-    [
-        ("auto", 1, False, "default"),
-        ("auto", 1, False, "fused"),
-        (0.1, 1, False, "default"),
-        (0.1, 1, False, "fused"),
-        ("auto_0.5", 2, True, "fused"),
-    ],
-)
-def test_fused_update_matches_sb3(ent_coef, interval, nstep, optimizer_impl):
-    ref = _model(ent_coef, interval)
-    fast = copy.deepcopy(ref)
-    fast.set_logger(ref.logger)
-    assert fast_path_supported(fast)[0]
-    set_optimizer_impl([fast.actor.optimizer, fast.critic.optimizer, fast.ent_coef_optimizer], optimizer_impl)
-    batches = _batches(100, nstep)
-    before = _state(ref)
-    assert all(th.equal(before[k], v) for k, v in _state(fast).items())
-
-    ref.replay_buffer = _ListBuffer(batches)
-    th.manual_seed(7)
-    for _ in range(20):  # 20 train() calls of 5 gradient steps: the local target_update_interval index
-        SAC.train(ref, 5, BATCH)
-    th.manual_seed(7)
-    for call in range(20):
-        fused_sac_train(fast, 5, BATCH, batches=batches[5 * call : 5 * call + 5])
-    a, b = _state(ref), _state(fast)
-    moved = max(float((a[k] - before[k]).abs().max()) for k in a)
-    assert moved > 1e-2, "the updates must actually change the parameters"
-    for key in a:
-        th.testing.assert_close(b[key], a[key], rtol=1e-4, atol=1e-5, msg=lambda m, k=key: f"{k}: {m}")
-    assert fast._n_updates == ref._n_updates == 100
+@pytest.mark.parametrize("ent_coef, interval, nstep, optimizer_impl, sb3_calls_first", CASES)
+def test_fused_update_matches_sb3(ent_coef, interval, nstep, optimizer_impl, sb3_calls_first):
+    # 20 train() calls of 5 gradient steps: the local target_update_interval index; with
+    # sb3_calls_first, the fused update continues from the state SB3's default Adam created.
+    result = compare_with_sb3(ent_coef, interval, nstep, optimizer_impl, sb3_calls_first=sb3_calls_first)
+    assert result.moved > 1e-2, "the updates must actually change the parameters"
+    assert not result.mismatches, result.mismatches
+    assert result.n_updates == (100, 100)
+    assert result.ok and result.devices == {"cpu"}
 
 
 def test_freezing_critic_leaves_its_gradients_untouched():

@@ -28,6 +28,24 @@ def set_optimizer_impl(optimizers: Sequence[th.optim.Optimizer], impl: str) -> N
                 group["foreach"] = True if impl == "foreach" else None
             if "fused" in group:
                 group["fused"] = True if impl == "fused" else None
+        if impl == "fused":
+            _steps_to_param_device(opt)
+
+
+def _steps_to_param_device(optimizer: th.optim.Optimizer) -> None:
+    """Move the ``step`` counters of existing state next to their parameters (float32).
+
+    The default (non-fused, non-capturable) Adam keeps its step counters on the CPU even for CUDA
+    parameters, while the fused kernel reads them on the parameters' device: without this, the state
+    of an optimiser that has stepped on the default kernel (SB3's ``SAC.train``) cannot be stepped by
+    the fused one. It is what ``Optimizer.load_state_dict`` does for a fused group.
+    """
+    for group in optimizer.param_groups:
+        for p in group["params"]:
+            st = optimizer.state.get(p)
+            step = st.get("step") if st else None
+            if isinstance(step, th.Tensor) and (step.device != p.device or step.dtype != th.float32):
+                st["step"] = step.to(device=p.device, dtype=th.float32)
 
 
 class AdamKernelStep:
