@@ -112,7 +112,7 @@ def worker(args: argparse.Namespace) -> dict:
         gradient_steps=5,
         policy_kwargs={"net_arch": [256, 256]},
         seed=args.seed,
-        device="cpu",
+        device=getattr(args, "device", "cpu"),
         verbose=0,
     )
     model_kw = dict(model_train_freq=250, rollout_length=10, ensemble_size=7, model_net_arch=(200, 200, 200))
@@ -304,6 +304,7 @@ def main() -> None:
     ap.add_argument("--learning-starts", type=int, default=1000)
     ap.add_argument("--algos", default=",".join(ALGOS))
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--device", default="cpu", help="torch device of every algorithm (benchmarks/gpu_check.py runs it on cuda)")
     ap.add_argument("--label", default="run")
     ap.add_argument(
         "--fast-update", type=int, choices=(0, 1), default=None, help="CausalDyna/MBPO fast_update (default: the class default)"

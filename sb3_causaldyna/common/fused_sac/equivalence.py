@@ -152,6 +152,8 @@ def compare_with_sb3(
     :param rtol: relative tolerance.
     :param atol: absolute tolerance.
     """
+    if not 0 <= sb3_calls_first < n_calls:
+        raise ValueError(f"sb3_calls_first={sb3_calls_first!r} must be in [0, n_calls={n_calls}): the fused update must run")
     ref = small_sac(ent_coef, target_update_interval, device=device)
     fast = copy.deepcopy(ref)
     fast.set_logger(ref.logger)
