@@ -7,10 +7,19 @@ import numpy as np
 import pytest
 import torch as th
 from stable_baselines3 import SAC
+from stable_baselines3.common.logger import configure
 
 from sb3_causaldyna import CausalDyna
 from sb3_causaldyna.common.fused_sac import fused_sac_train, sample_batches
-from sb3_causaldyna.common.fused_sac.equivalence import BATCH, CASES, OBS_DIM, compare_with_sb3, random_batches, small_sac
+from sb3_causaldyna.common.fused_sac.equivalence import (
+    BATCH,
+    CASES,
+    OBS_DIM,
+    ListBuffer,
+    compare_with_sb3,
+    random_batches,
+    small_sac,
+)
 
 th.set_num_threads(1)
 
@@ -27,6 +36,23 @@ def test_fused_update_matches_sb3(ent_coef, interval, nstep, optimizer_impl, sb3
     assert not result.mismatches, result.mismatches
     assert result.n_updates == (100, 100)
     assert result.ok and result.devices == {"cpu"}
+
+
+@pytest.mark.parametrize("ent_coef", ["auto", 0.1])
+def test_fused_update_logs_what_sb3_logs(ent_coef):
+    ref = _model(ent_coef)
+    fast = copy.deepcopy(ref)
+    fast.set_logger(configure(None, [""]))
+    batches = _batches(5, False)
+    ref.replay_buffer = ListBuffer(batches)
+    th.manual_seed(7)
+    SAC.train(ref, 5, BATCH)
+    th.manual_seed(7)
+    fused_sac_train(fast, 5, BATCH, batches=batches)
+    logged, expected = fast.logger.name_to_value, ref.logger.name_to_value
+    assert logged.keys() == expected.keys() and "train/actor_loss" in logged
+    for key, value in expected.items():
+        assert logged[key] == pytest.approx(value, rel=1e-5, abs=1e-7), key
 
 
 def test_freezing_critic_leaves_its_gradients_untouched():

@@ -170,11 +170,13 @@ def fused_sac_train(
     model._n_updates += gradient_steps
     logger = model.logger
     logger.record("train/n_updates", model._n_updates, exclude="tensorboard")
-    logger.record("train/ent_coef", float(th.stack(ent_coefs).mean()))
-    logger.record("train/actor_loss", float(th.stack(actor_losses).mean()))
-    logger.record("train/critic_loss", float(th.stack(critic_losses).mean()))
+    logged = {"train/ent_coef": ent_coefs, "train/actor_loss": actor_losses, "train/critic_loss": critic_losses}
     if ent_coef_losses:
-        logger.record("train/ent_coef_loss", float(th.stack(ent_coef_losses).mean()))
+        logged["train/ent_coef_loss"] = ent_coef_losses
+    # One device-to-host transfer for all the means (on a GPU each float() would be a synchronisation of its own).
+    means = th.stack([th.stack(values).mean() for values in logged.values()]).tolist()
+    for key, mean in zip(logged, means, strict=True):
+        logger.record(key, mean)
 
 
 __all__ = ["fast_path_supported", "fused_sac_train", "sample_batches"]
