@@ -79,7 +79,9 @@ def path_outputs(model, n: int = 16) -> Iterator[tuple[str, th.Tensor]]:
     buffer. The generators are left as they were (``_model_rng`` and torch's), so training goes on
     with the same random stream.
     """
-    devices = [model.device.index or 0] if model.device.type == "cuda" else []
+    devices = []
+    if model.device.type == "cuda":  # "cuda" without an index is the current device
+        devices = [model.device.index if model.device.index is not None else th.cuda.current_device()]
     rng = copy.deepcopy(model._model_rng)
     try:
         yield from _run_paths(model, n, devices)
