@@ -22,12 +22,14 @@ It runs three checks on ``--device`` and writes ``--out`` + ``.json`` and ``.md`
    saved on the device, loaded with ``device="cpu"`` (parameters and optimiser states equal, the same
    deterministic actions), trained on for ``--resume-steps`` (a refit included) on the CPU, saved,
    loaded back onto the device, trained on again; after each load no tensor may be elsewhere;
+2b. **bfloat16**: a shorter CausalDyna run (``--bf16-train-steps`` after ``--learning-starts``) with
+   ``precision="bfloat16"``, audited as in 2;
 3. **speed**: SB3 SAC and CausalDyna env steps/s side by side on the device, with
    ``benchmarks/bench_training.py``'s worker (the paper's settings, ``--bench-steps`` env steps of which
    ``--bench-learning-starts`` random; ``--tiny``: a small model side), one after the other in this
    process. Reported, not judged.
 
-Exit status: 0 when checks 1 and 2 pass, 1 when one fails (an exception counts as a failure; the
+Exit status: 0 when checks 1, 2 and 2b pass, 1 when one fails (an exception counts as a failure; the
 others still run), 2 for bad arguments (e.g. ``--device cuda`` without CUDA).
 """
 
@@ -156,17 +158,19 @@ def _differences(a: CausalDyna, b: CausalDyna) -> list[str]:
     return sorted(k for k in sa.keys() | sb.keys() if k not in sa or k not in sb or not th.equal(sa[k], sb[k].to(sa[k].dtype)))
 
 
-def check_causaldyna_run(args: argparse.Namespace, device: th.device) -> dict[str, Any]:
-    """Check 2: a CausalDyna run on the device, then the save/load round trip device -> CPU -> device."""
-    settings = {**(TINY_RUN if args.tiny else {}), "learning_starts": args.learning_starts}
+def _train_and_audit(
+    args: argparse.Namespace, device: th.device, settings: dict[str, Any], steps: int
+) -> tuple[CausalDyna, dict[str, Any], list[str]]:
+    """A CausalDyna run of ``steps`` env steps on the device, its record, and what failed in it: a
+    tensor or path output off the device, no fit, no counterfactual transition, a non-finite value."""
     model = CausalDyna("MlpPolicy", args.env, device=device, seed=args.seed, verbose=0, **settings)
     model.set_logger(configure(None, []))
     start = time.perf_counter()
-    model.learn(args.steps)
+    model.learn(steps)
     wall = time.perf_counter() - start
     failures: list[str] = []
     out: dict[str, Any] = {
-        "settings": {k: v for k, v in settings.items()},
+        "settings": dict(settings),
         "model_device": str(model.device),
         "env_steps": model.num_timesteps,
         "wall_s": wall,
@@ -190,6 +194,13 @@ def check_causaldyna_run(args: argparse.Namespace, device: th.device) -> dict[st
         failures.append(f"non-finite model statistics: {bad}")
     if any(not th.isfinite(p).all() for p in model.policy.parameters()):
         failures.append("non-finite policy parameters")
+    return model, out, failures
+
+
+def check_causaldyna_run(args: argparse.Namespace, device: th.device) -> dict[str, Any]:
+    """Check 2: a CausalDyna run on the device, then the save/load round trip device -> CPU -> device."""
+    settings = {**(TINY_RUN if args.tiny else {}), "learning_starts": args.learning_starts}
+    model, out, failures = _train_and_audit(args, device, settings, args.steps)
 
     # The round trip: saved on the device, loaded on the CPU, trained, saved, loaded back.
     resume = {"model_first_fit_max_epochs": args.resume_first_fit_epochs}
@@ -232,6 +243,20 @@ def check_causaldyna_run(args: argparse.Namespace, device: th.device) -> dict[st
     return out
 
 
+def check_bfloat16(args: argparse.Namespace, device: th.device) -> dict[str, Any]:
+    """Check 2b: a shorter CausalDyna run with ``precision="bfloat16"`` (autocast on the device), audited
+    like check 2: ``--bf16-train-steps`` env steps after ``--learning-starts``."""
+    if device.type == "cuda" and not th.cuda.is_bf16_supported():
+        return {"ok": True, "skipped": f"{th.cuda.get_device_name(device)} has no bfloat16 support"}
+    settings = {**(TINY_RUN if args.tiny else {}), "learning_starts": args.learning_starts, "precision": "bfloat16"}
+    model, out, failures = _train_and_audit(args, device, settings, args.learning_starts + args.bf16_train_steps)
+    if model.compute_dtype is not th.bfloat16:
+        failures.append(f"compute_dtype is {model.compute_dtype}, not bfloat16")
+    out["failures"] = failures
+    out["ok"] = not failures
+    return out
+
+
 def check_speed(args: argparse.Namespace, device: th.device) -> dict[str, Any]:
     """Check 3: SB3 SAC and CausalDyna env steps/s on the device (``bench_training.py``'s worker)."""
     sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -257,6 +282,7 @@ def check_speed(args: argparse.Namespace, device: th.device) -> dict[str, Any]:
 CHECKS: dict[str, Callable[[argparse.Namespace, th.device], dict[str, Any]]] = {
     "fused_update": check_fused_update,
     "causaldyna_run": check_causaldyna_run,
+    "bfloat16_run": check_bfloat16,
     "speed": check_speed,
 }
 
@@ -322,6 +348,20 @@ def render_md(res: dict[str, Any]) -> str:
                     f"{len(r['mismatches_after_load'])} | {r['refits_after_load']} | {len(r['mismatches_after_training'])} |"
                 )
             lines += [""] + [f"- failure: {f}" for f in c["failures"]]
+    if "bfloat16_run" in checks:
+        c = checks["bfloat16_run"]
+        lines += ["", f'## 2b. CausalDyna with `precision="bfloat16"` on `{res["device"]}`', ""]
+        if "error" in c:
+            lines += ["```", c["error"], "```"]
+        elif "skipped" in c:
+            lines += [f"- skipped: {c['skipped']}"]
+        else:
+            lines += [
+                f"- {c['env_steps']} env steps in {c['wall_s']:.1f} s ({c['env_steps_per_s']:.1f} env steps/s), "
+                f"{c['n_model_fits']} refits; last holdout MSE {c['model_stats'].get('holdout_mse', float('nan')):.4f}",
+                f"- tensors or path outputs off the device: {len(c['mismatches'])}",
+            ]
+            lines += [f"- failure: {f}" for f in c["failures"]]
     if "speed" in checks:
         c = checks["speed"]
         lines += ["", f"## 3. SB3 SAC vs CausalDyna env steps/s on `{res['device']}`", ""]
@@ -357,6 +397,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--resume-steps", type=int, default=200, help="env steps trained after each load (a refit included)")
     ap.add_argument(
         "--resume-first-fit-epochs", type=int, default=20, help="model_first_fit_max_epochs of the refit after each load"
+    )
+    ap.add_argument(
+        "--bf16-train-steps", type=int, default=1000, help="env steps after --learning-starts of the bfloat16 run (check 2b)"
     )
     ap.add_argument("--bench-steps", type=int, default=3000, help="env steps per algorithm of the speed comparison (check 3)")
     ap.add_argument("--bench-learning-starts", type=int, default=1000, help="random-action steps of the speed comparison")

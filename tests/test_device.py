@@ -115,20 +115,14 @@ def _gpu_check():
 def test_gpu_check_runs_end_to_end_on_the_cpu(tmp_path, monkeypatch):
     gpu_check = _gpu_check()
     monkeypatch.setattr(sys, "path", list(sys.path))  # the speed check puts benchmarks/ on it
-    argv = ["--device", "cpu", "--tiny", "--steps", "450", "--learning-starts", "300", "--resume-steps", "120"]
-    argv += [
-        "--bench-steps",
-        "305",
-        "--bench-learning-starts",
-        "300",
-        "--equivalence-calls",
-        "4",
-        "--out",
-        str(tmp_path / "check"),
-    ]
+    tiny_flags = "--device cpu --tiny --steps 450 --learning-starts 300 --resume-steps 120 --bf16-train-steps 100"
+    tiny_flags += " --bench-steps 305 --bench-learning-starts 300 --equivalence-calls 4"
+    argv = [*tiny_flags.split(), "--out", str(tmp_path / "check")]
     assert gpu_check.main(argv) == 0
     res = json.loads((tmp_path / "check.json").read_text())
-    assert res["ok"] and res["device"] == "cpu" and set(res["checks"]) == {"fused_update", "causaldyna_run", "speed"}
+    assert (
+        res["ok"] and res["device"] == "cpu" and set(res["checks"]) == {"fused_update", "causaldyna_run", "bfloat16_run", "speed"}
+    )
     assert res["command"].startswith("python benchmarks/gpu_check.py --device cpu")
     assert res["commit"] and res["machine"]["cpu_count"] >= 1 and res["machine"]["gpu"] is None
     fused = res["checks"]["fused_update"]["cases"]
@@ -137,6 +131,8 @@ def test_gpu_check_runs_end_to_end_on_the_cpu(tmp_path, monkeypatch):
     assert run["env_steps"] == 450 and run["mismatches"] == {} and run["model_stats"]["counterfactual_share"] > 0
     assert [(r["from"], r["to"]) for r in run["round_trip"]] == [("cpu", "cpu"), ("cpu", "cpu")]
     assert all(r["refits_after_load"] >= 1 and not r["differences"] for r in run["round_trip"])
+    bf16 = res["checks"]["bfloat16_run"]
+    assert bf16["ok"] and bf16["settings"]["precision"] == "bfloat16" and bf16["env_steps"] == 400 and bf16["mismatches"] == {}
     speed = res["checks"]["speed"]
     assert set(speed["runs"]) == {"sac", "causaldyna"} and all(r["env_steps_per_s"] > 0 for r in speed["runs"].values())
     md = (tmp_path / "check.md").read_text()
