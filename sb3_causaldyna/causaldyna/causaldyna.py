@@ -70,6 +70,19 @@ class CausalDyna(MBPO):
             )
         self._set_observation_roles(roles)
 
+    def _adopt_env_metadata(self) -> None:
+        """On ``load(path, env=...)``, also ``M``: with ``counterfactual_space="env"`` the given env's test
+        distributions replace the saved ones (as for SB3 the given env replaces the saved one), with a warning
+        when they differ."""
+        saved = self.counterfactual_space
+        super()._adopt_env_metadata()
+        if self.counterfactual_space != saved:
+            warnings.warn(
+                f"{type(self).__name__}.load(): M (counterfactual_space={self.counterfactual_space_spec!r}) is now "
+                f"{self.counterfactual_space}, read from the given env; the saved model had {saved}",
+                stacklevel=5,
+            )
+
     def _branch_start_states(self, states: th.Tensor) -> tuple[th.Tensor, int]:
         """The paper's Alg. 1: the first ``round(counterfactual_ratio * n)`` start states get their
         properties replaced by draws from ``M`` (in the env's observed units)."""

@@ -19,4 +19,40 @@ def check_range(name: str, value: Any, low: float, high: float, allowed: str) ->
         raise ValueError(f"{name}={value!r} must be {allowed}")
 
 
-__all__ = ["check_int", "check_range"]
+def non_finite_entries(name: str, value: Any) -> list[str]:
+    """``name=value`` (``name[i]=value`` for an array entry) of every non-finite entry of ``value``."""
+    flat = np.asarray(value, dtype=np.float64)
+    if flat.ndim == 0:
+        return [] if np.isfinite(flat) else [f"{name}={float(flat)}"]
+    flat = flat.reshape(-1)
+    return [f"{name}[{i}]={flat[i]}" for i in np.flatnonzero(~np.isfinite(flat))]
+
+
+def check_finite_transitions(owner: str, num_timesteps: int, **arrays: Any) -> None:
+    """Refuse a step's transitions with a non-finite value, where they enter a replay buffer.
+
+    Reported the way SB3's ``VecCheckNan`` reports an env's values: what holds which non-finite values.
+
+    :param owner: who refuses (the algorithm's name), for the message.
+    :param num_timesteps: the step of the transitions, for the message.
+    :param arrays: name -> one row per env of what is stored (``obs=[n_envs, dim]``, ``reward=[n_envs]``, ...).
+    :raises ValueError: naming the step, each env index with a non-finite value and its entries.
+    """
+    # np.isfinite on a few small arrays per step: cheap enough to run at every step.
+    if all(np.isfinite(value).all() for value in arrays.values()):
+        return
+    n_envs = len(next(iter(arrays.values())))
+    found = []
+    for env in range(n_envs):
+        entries = [entry for name, value in arrays.items() for entry in non_finite_entries(name, value[env])]
+        if entries:
+            found.append(f"env index {env}: {', '.join(entries)}")
+    raise ValueError(
+        f"{owner}: non-finite values in the transition of step num_timesteps={num_timesteps} ({'; '.join(found)}); "
+        "refused before it enters the replay buffer, where one non-finite value turns the model fit and every SAC "
+        "update into NaN. (next_obs of a finished episode is its final observation, info['terminal_observation'].) "
+        "Wrap the env in stable_baselines3.common.vec_env.VecCheckNan to find where it comes from."
+    )
+
+
+__all__ = ["check_finite_transitions", "check_int", "check_range", "non_finite_entries"]

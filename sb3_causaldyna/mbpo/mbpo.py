@@ -20,10 +20,11 @@ from gymnasium import spaces
 from stable_baselines3 import SAC
 from stable_baselines3.common.save_util import open_path
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
+from stable_baselines3.common.vec_env import VecEnv
 from torch import nn
 
 from sb3_causaldyna.common.batch_mix import MixedReplayView
-from sb3_causaldyna.common.checks import check_int
+from sb3_causaldyna.common.checks import check_finite_transitions, check_int
 from sb3_causaldyna.common.dynamics.model import DynamicsModel
 from sb3_causaldyna.common.dynamics.trainer import FitResult
 from sb3_causaldyna.common.fused_sac import fast_path_supported, fused_sac_train, set_optimizer_impl
@@ -198,6 +199,12 @@ class MBPO(SAC):
                     f"{name}={kwargs[name]!r}: {type(self).__name__} has no counterfactual rollouts; use CausalDyna for that"
                 )
         rollout_length = _check_rollout_length(rollout_length)
+        model_net_arch = _check_model_net_arch(model_net_arch)
+        if not (isinstance(model_activation_fn, type) and issubclass(model_activation_fn, nn.Module)):
+            raise ValueError(
+                f"model_activation_fn={model_activation_fn!r} must be a torch.nn.Module class, such as torch.nn.SiLU "
+                "(the default) or torch.nn.ReLU (the class, not its name or an instance)"
+            )
         check_int("model_train_freq", model_train_freq, 1)
         check_int("ensemble_size", ensemble_size, 1)
         check_int("model_batch_size", model_batch_size, 1)
@@ -248,7 +255,7 @@ class MBPO(SAC):
         self.real_ratio = float(real_ratio)
         self.ensemble_size = int(ensemble_size)
         self.n_elites = int(n_elites)
-        self.model_net_arch = [int(w) for w in model_net_arch]
+        self.model_net_arch = model_net_arch
         self.model_activation_fn = model_activation_fn
         self.model_learning_rate = float(model_learning_rate)
         self.model_weight_decay = float(model_weight_decay)
@@ -290,10 +297,32 @@ class MBPO(SAC):
             _init_setup_model=False,
             **kwargs,
         )
+        check_int("buffer_size", buffer_size, 1)
+        # SB3's ReplayBuffer holds buffer_size // n_envs steps of every env; the model is fit once it
+        # holds a minibatch (train()), so a smaller buffer would silently never fit a model.
+        capacity = max(buffer_size // (self.n_envs or 1), 1) * (self.n_envs or 1)
+        if capacity < self.model_batch_size:
+            raise ValueError(
+                f"buffer_size={buffer_size!r} must be >= model_batch_size={self.model_batch_size!r}: the model is fit "
+                f"once the real replay buffer holds a minibatch, and this one holds at most {capacity} transitions"
+                + (f" ({self.n_envs} envs)" if (self.n_envs or 1) > 1 else "")
+            )
         if _init_setup_model:
             self._setup_model()
 
     # ------------------------------------------------------------------------------ set-up
+    @classmethod
+    def _wrap_env(cls, env: GymEnv, verbose: int = 0, monitor_wrapper: bool = True) -> VecEnv:  # type: ignore[override]
+        """SB3's ``_wrap_env`` (in ``__init__``, ``load`` and ``set_env``), refusing an action space that is
+        not a Box with a clear message before SB3's bare ``AssertionError``."""
+        env = super()._wrap_env(env, verbose, monitor_wrapper)
+        if not isinstance(env.action_space, spaces.Box):
+            raise ValueError(
+                f"action_space={env.action_space}: {cls.__name__} supports only Box (continuous) action spaces, as "
+                f"SAC does, not {type(env.action_space).__name__}"
+            )
+        return env
+
     def _setup_model(self) -> None:
         if not self.has_counterfactual_rollouts:
             # What a file of version 0.1 holds for an MBPO there (CausalDyna without counterfactual
@@ -308,8 +337,11 @@ class MBPO(SAC):
             raise ValueError(f"action_space={self.action_space}: {name} needs a Box action space")
         if not self._metadata_resolved:
             self._resolve_env_metadata()
+        elif self.env is not None:
+            # load(path, env=...): what the given env declares, not what the saved one did.
+            self._adopt_env_metadata()
         # Saved through JSON by SB3, which turns the integer keys into strings.
-        self.clocks = {int(i): (float(step), None if end is None else float(end)) for i, (step, end) in self.clocks.items()}
+        self.clocks = _clock_map(self.clocks)
         obs_dim, act_dim = self.observation_space.shape[0], self.action_space.shape[0]
         self.dynamics_model = DynamicsModel(
             obs_dim,
@@ -367,6 +399,47 @@ class MBPO(SAC):
 
     def _resolve_env_metadata(self) -> None:
         self._set_observation_roles(self._observation_roles())
+
+    def _adopt_env_metadata(self) -> None:
+        """On ``load(path, env=...)``: resolve the metadata against the given env, as ``__init__`` does.
+
+        A different clock step or end is adopted with a warning. An env whose entries play other
+        roles for the saved ensemble is refused: other predicted entries (constant entries or clocks
+        elsewhere), or a reward function where the ensemble has no reward head, or the reverse.
+
+        :raises ValueError: naming what differs.
+        """
+        saved_mask = np.asarray(self.constant_mask, dtype=bool)
+        saved_env_reward, n_rollouts = self.use_env_reward, self.n_rollouts
+        saved_clocks = _clock_map(self.clocks)
+        self._resolve_env_metadata()
+        # The run's N_f is the one its last refit set (a rollout-length schedule changes it).
+        self.n_rollouts = n_rollouts
+        clocks = _clock_map(self.clocks)
+        differences = []
+        if not np.array_equal(saved_mask, self.constant_mask):
+            differences.append(
+                f"constant entries {np.flatnonzero(saved_mask).tolist()} (saved) != {np.flatnonzero(self.constant_mask).tolist()}"
+            )
+        if set(saved_clocks) != set(clocks):
+            differences.append(f"clock entries {sorted(saved_clocks)} (saved) != {sorted(clocks)}")
+        if saved_env_reward and not self.use_env_reward:
+            differences.append(
+                f"the saved ensemble has no reward head (its env had {REWARD_METHOD}), this env has no {REWARD_METHOD}"
+            )
+        elif self.use_env_reward and not saved_env_reward:
+            differences.append(
+                f"the saved ensemble predicts the reward (its env had no {REWARD_METHOD}), this env has {REWARD_METHOD}"
+            )
+        name = type(self).__name__
+        if differences:
+            env_id = getattr(self._env_attr("spec"), "id", None)
+            raise ValueError(
+                f"{name}.load(..., env={env_id or self.env!r}): the saved world model does not fit this env: "
+                f"{'; '.join(differences)}. Load it with an env like the one it was trained on, or train a new model"
+            )
+        if clocks != saved_clocks:
+            warnings.warn(f"{name}.load(): the given env's clocks {clocks} replace the saved {saved_clocks}", stacklevel=5)
 
     def _set_observation_roles(self, roles: ObservationRoles) -> None:
         self.constant_mask = roles.constant_mask
@@ -427,6 +500,33 @@ class MBPO(SAC):
             )
             self._warned_learning_starts = True
         return total_timesteps, callback
+
+    def _store_transition(
+        self,
+        replay_buffer: Any,
+        buffer_action: np.ndarray,
+        new_obs: Any,
+        reward: np.ndarray,
+        dones: np.ndarray,
+        infos: list[dict[str, Any]],
+    ) -> None:
+        """SB3's ``_store_transition``, refusing a non-finite observation, action or reward before it
+        enters the replay buffer (:func:`~sb3_causaldyna.common.checks.check_finite_transitions`)."""
+        # What SB3 stores: the unnormalised values, and the final observation of a finished episode.
+        if self._vec_normalize_env is not None:
+            obs, next_obs = self._last_original_obs, self._vec_normalize_env.get_original_obs()
+            stored_reward = self._vec_normalize_env.get_original_reward()
+        else:
+            obs, next_obs, stored_reward = self._last_obs, new_obs, reward
+        final = [i for i, done in enumerate(dones) if done and infos[i].get("terminal_observation") is not None]
+        if final:
+            next_obs = np.array(next_obs, copy=True)
+            for i in final:
+                next_obs[i] = infos[i]["terminal_observation"]
+        check_finite_transitions(
+            type(self).__name__, self.num_timesteps, obs=obs, next_obs=next_obs, action=buffer_action, reward=stored_reward
+        )
+        super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)
 
     def train(self, gradient_steps: int, batch_size: int = 64) -> None:
         due = self._model_buffer_stale or self.num_timesteps - self._last_model_fit >= self.model_train_freq
@@ -521,6 +621,15 @@ class MBPO(SAC):
         }
         for key, value in self.model_stats.items():
             self.logger.record(f"model/{key}", value)
+        # Not in model_stats (whose keys the pinned behaviour fixes): minibatches with a non-finite loss.
+        self.logger.record("model/skipped_updates", fit.skipped_updates)
+        if fit.skipped_updates:
+            warnings.warn(
+                f"{type(self).__name__}: the model fit at num_timesteps={self.num_timesteps} skipped {fit.skipped_updates} "
+                f"of {fit.skipped_updates + fit.updates} minibatches whose loss was non-finite (no optimiser step on "
+                "them; the ensemble and its optimiser state stay finite). Real data of extreme magnitude can cause it.",
+                stacklevel=2,
+            )
         self.logger.record("model/elites", " ".join(map(str, fit.elites)), exclude=("tensorboard", "csv", "json"))
 
     def _update_rollout_length(self) -> None:
@@ -642,10 +751,17 @@ class MBPO(SAC):
     ) -> SelfMBPO:
         """SB3's ``load``, refusing a file of the other algorithm: an MBPO file does not load as
         CausalDyna, nor a CausalDyna file with counterfactual rollouts as MBPO. (Files of version 0.1,
-        where MBPO was CausalDyna without counterfactual rollouts, load into either.)"""
-        saved = _saved_counterfactual_settings(path)
+        where MBPO was CausalDyna without counterfactual rollouts, load into either.) A file without
+        the world model (e.g. SAC's) is refused, naming the missing part.
+
+        With ``env``, the env's metadata (reward function, properties, test distributions, clocks)
+        is read again, as at construction, and replaces the saved one: a different ``M`` or clock
+        is adopted with a warning; an env whose observation entries play other roles for the saved
+        ensemble (other predicted entries, a reward function where the ensemble has no reward head
+        or the reverse) is refused, as SB3 refuses other spaces."""
+        saved = _saved_archive(path)
         if saved is not None:
-            cls._check_saved_algorithm(saved, path)
+            cls._check_saved_parts(*saved, path)
         return super().load(
             path,
             env=env,
@@ -655,6 +771,30 @@ class MBPO(SAC):
             force_reset=force_reset,
             **kwargs,
         )
+
+    @classmethod
+    def _check_saved_parts(cls, data: dict[str, Any], names: list[str], path: Any) -> None:
+        """Refuse a file without the world model, or of the other algorithm (:meth:`_check_saved_algorithm`).
+
+        :param data: the file's ``data`` (JSON as saved).
+        :param names: the names of the parts of the file.
+        :param path: the file, for the message.
+        """
+        if "model_train_freq" not in data:
+            policy = data.get("policy_class")
+            module = policy.get("__module__", "?") if isinstance(policy, dict) else "?"
+            raise ValueError(
+                f"{path}: this file holds no MBPO / CausalDyna model (its data has no model_train_freq, its policy "
+                f"comes from {module}): it was saved by another algorithm; {cls.__name__}.load() cannot load it, load "
+                "it with that algorithm's class (e.g. SAC.load())"
+            )
+        missing = [part for part in ("dynamics_model.pth", "model_optimizer.pth") if part not in names]
+        if missing:
+            raise ValueError(
+                f"{path}: this file has no {' and no '.join(missing)} (the world model's ensemble and its optimiser "
+                f"state), which {cls.__name__}.load() needs; it holds {sorted(names)}"
+            )
+        cls._check_saved_algorithm({k: data[k] for k in ("counterfactual_ratio", "counterfactual_space_spec") if k in data}, path)
 
     @classmethod
     def _check_saved_algorithm(cls, saved: dict[str, Any], path: Any) -> None:
@@ -677,21 +817,26 @@ class MBPO(SAC):
             )
 
 
+def _clock_map(clocks: Mapping[Any, Any]) -> dict[int, tuple[float, float | None]]:
+    """Clocks as ``index -> (step, end)`` (saved through JSON by SB3: string keys, lists)."""
+    return {int(i): (float(step), None if end is None else float(end)) for i, (step, end) in clocks.items()}
+
+
 def _no_counterfactuals(saved: Mapping[str, Any]) -> bool:
     """Whether saved counterfactual settings are MBPO's of version 0.1 (``counterfactual_ratio=0``, no ``M``)."""
     return saved.get("counterfactual_ratio") == 0 and saved.get("counterfactual_space_spec") is None
 
 
-def _saved_counterfactual_settings(path: Any) -> dict[str, Any] | None:
-    """``counterfactual_ratio`` and ``counterfactual_space_spec`` as a saved model's ``data`` holds them
-    (nothing deserialised), or ``None`` when the file cannot be read that way (SB3's ``load`` then says why)."""
+def _saved_archive(path: Any) -> tuple[dict[str, Any], list[str]] | None:
+    """A saved model's ``data`` (JSON, nothing deserialised) and the names of the file's parts, or
+    ``None`` when the file cannot be read that way (SB3's ``load`` then says why)."""
     try:
         file = open_path(path, "r", verbose=0, suffix="zip")
     except (OSError, ValueError):
         return None
     try:
         with zipfile.ZipFile(file) as archive:
-            data = json.loads(archive.read("data"))
+            data, names = json.loads(archive.read("data")), archive.namelist()
     except (KeyError, ValueError, zipfile.BadZipFile):
         return None
     finally:
@@ -699,9 +844,23 @@ def _saved_counterfactual_settings(path: Any) -> dict[str, Any] | None:
             file.close()
         else:
             file.seek(0)
-    if not isinstance(data, dict) or "model_train_freq" not in data:
-        return None  # not a model of this package
-    return {k: data[k] for k in ("counterfactual_ratio", "counterfactual_space_spec") if k in data}
+    return (data, names) if isinstance(data, dict) else None
+
+
+def _check_model_net_arch(value: Any) -> list[int]:
+    """``model_net_arch``: the hidden widths, a non-empty sequence of integers >= 1."""
+    # No hidden layer (a linear model) is refused: the predictor folds the input normalisation into
+    # the first hidden layer, and a linear model of the dynamics is not the paper's model.
+    if (
+        isinstance(value, (str, bytes))
+        or not isinstance(value, Sequence)
+        or not value
+        or any(isinstance(w, bool) or not isinstance(w, (int, np.integer)) or w < 1 for w in value)
+    ):
+        raise ValueError(
+            f"model_net_arch={value!r} must be a non-empty list of hidden layer widths, integers >= 1 (e.g. [200, 200, 200])"
+        )
+    return [int(w) for w in value]
 
 
 def _check_rollout_length(value: Any) -> int | tuple[int, int, int, int]:

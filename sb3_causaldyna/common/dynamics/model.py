@@ -99,7 +99,12 @@ class DynamicsModel(nn.Module):
         rng: np.random.Generator,
         **kwargs,
     ) -> FitResult:
-        """Fit the ensemble on real transitions (see :func:`~sb3_causaldyna.common.dynamics.trainer.fit_ensemble`)."""
+        """Fit the ensemble on real transitions (see :func:`~sb3_causaldyna.common.dynamics.trainer.fit_ensemble`).
+
+        :raises ValueError: when a transition holds a non-finite value (before anything changes: one
+            such row would turn the normalisers, the ensemble and its Adam moments into NaN for good).
+        """
+        _check_finite_rows(obs=obs, actions=actions, next_obs=next_obs, rewards=rewards)
         dyn = next_obs[:, self.dynamic_idx]
         span = (dyn.max(0).values - dyn.min(0).values).clamp_min(1e-6)
         self.obs_low.copy_(dyn.min(0).values - self.out_of_range_margin * span)
@@ -198,6 +203,24 @@ class ElitePredictor:
             next_obs[:, self.model.clock_idx] = self.model.step_clocks(obs)
         reward = draw[:, self.n_dynamic] if self.learn_reward else None
         return next_obs, reward, valid
+
+
+def _check_finite_rows(**data: th.Tensor) -> None:
+    """Refuse transitions (``name -> [N, ...]`` tensors, one row per transition) with a non-finite value."""
+    bad = th.zeros(next(iter(data.values())).shape[0], dtype=th.bool, device=next(iter(data.values())).device)
+    for value in data.values():
+        bad |= ~th.isfinite(value.reshape(value.shape[0], -1)).all(1)
+    if not bool(bad.any()):
+        return
+    rows = th.nonzero(bad).flatten().tolist()
+    first = rows[0]
+    entries = [f"{name}={value[first].tolist()}" for name, value in data.items() if not bool(th.isfinite(value[first]).all())]
+    raise ValueError(
+        f"the model fit's data holds non-finite values in {len(rows)} of {bad.numel()} transitions (rows {rows[:10]}"
+        f"{' ...' if len(rows) > 10 else ''}; row {first}: {', '.join(entries)}); the model is not fit on them "
+        "(nothing was changed). Transitions from an env are checked where they enter the replay buffer: these "
+        "entered another way (a replay buffer loaded or written directly)."
+    )
 
 
 def _activation_inplace(activation: nn.Module, h: th.Tensor) -> th.Tensor:

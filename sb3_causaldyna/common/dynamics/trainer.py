@@ -27,6 +27,8 @@ class FitResult:
     n_train: int
     n_holdout: int
     n_holdout_eval: int
+    #: minibatches whose loss was non-finite: no optimiser step was taken on them.
+    skipped_updates: int = 0
 
 
 def fit_ensemble(
@@ -62,7 +64,8 @@ def fit_ensemble(
     counts as an improvement, so each member keeps at least one epoch of training; with it the first
     epoch must already beat the model's holdout error before the fit, so a member that never improves
     by ``min_improvement`` keeps its previous weights. ``compute_dtype`` (e.g.
-    ``torch.bfloat16``) runs the forward passes under ``torch.autocast`` (reduced precision).
+    ``torch.bfloat16``) runs the forward passes under ``torch.autocast`` (reduced precision). A
+    minibatch whose loss is non-finite takes no optimiser step (counted in ``skipped_updates``).
     """
     start = time.perf_counter()
     n = inputs.shape[0]
@@ -90,7 +93,7 @@ def fit_ensemble(
         best = th.full_like(best, math.inf)
     # Every parameter has the member dimension first, so a member's snapshot is a slice of it.
     snapshot = {k: p.detach().clone() for k, p in model.named_parameters()}
-    epochs_since_improvement, updates, epochs, train_loss = 0, 0, 0, float("nan")
+    epochs_since_improvement, updates, skipped, epochs, train_loss = 0, 0, 0, 0, float("nan")
     # Minibatches are drawn with replacement from each member's bootstrap, so an epoch is a fixed
     # number of updates: with a small buffer, a "pass over the data" would be a handful of updates
     # and early stopping would end the fit before the model has learned anything.
@@ -106,12 +109,18 @@ def fit_ensemble(
             yb = y_train.index_select(0, rows).view(n_members, batch_size, -1)
             with autocast(inputs.device, compute_dtype):
                 loss = model.nll_loss(xb, yb)
+            # Never an optimiser step on a non-finite loss (finite data can still overflow): its NaN
+            # gradients would turn the parameters and Adam's moments into NaN for good. On the GPU the
+            # check costs no extra synchronisation: the minibatch indices above are copied from the host.
+            if not bool(th.isfinite(loss)):
+                skipped += 1
+                continue
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
             losses.append(loss.detach())
             updates += 1
-        train_loss = float(th.stack(losses).mean()) / n_members
+        train_loss = float(th.stack(losses).mean()) / n_members if losses else float("nan")
         with autocast(inputs.device, compute_dtype):
             current = model.mse(x_hold, y_hold).float()
         # (Against an infinite best, i.e. without a pre-fit baseline, any finite error improves.)
@@ -144,4 +153,5 @@ def fit_ensemble(
         n_train=n_train,
         n_holdout=n_holdout,
         n_holdout_eval=int(x_hold.shape[0]) if n_holdout > 0 else 0,
+        skipped_updates=skipped,
     )

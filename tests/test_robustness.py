@@ -1,0 +1,215 @@
+"""Bad input to the algorithms (issue 13): non-finite data, bad model settings, unsupported spaces,
+buffers too small to fit a model, and load() with another env or a file without the world model."""
+
+from __future__ import annotations
+
+import warnings
+import zipfile
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+from conftest import MODEL_BASED, learned, tiny
+from gymnasium import spaces
+from stable_baselines3 import SAC
+from torch import nn
+
+from sb3_causaldyna import MBPO, CausalDyna
+from sb3_causaldyna.common.dynamics.model import DynamicsModel
+
+
+class NaNFinalObservation(gym.Wrapper):
+    """Emits a NaN in entry 2 of the final observation of its first episode (and nothing else)."""
+
+    def __init__(self, env: gym.Env):
+        super().__init__(env)
+        self.poisoned = False
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        if (terminated or truncated) and not self.poisoned:
+            obs = obs.copy()
+            obs[2] = np.nan
+            self.poisoned = True
+        return obs, reward, terminated, truncated, info
+
+
+class NaNReward(gym.Wrapper):
+    """Returns an infinite reward at its third step."""
+
+    def __init__(self, env: gym.Env):
+        super().__init__(env)
+        self.steps = 0
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self.steps += 1
+        return obs, (np.inf if self.steps == 3 else reward), terminated, truncated, info
+
+
+#: The non-finite tests stop before learning_starts (no update needed to reach the replay buffer).
+before_learning = pytest.mark.filterwarnings("ignore:.*not past learning_starts")
+
+
+# ------------------------------------------------------------------------ non-finite data
+@before_learning
+@pytest.mark.parametrize("cls", MODEL_BASED)
+def test_a_nan_final_observation_is_refused_before_the_replay_buffer(cls):
+    env = NaNFinalObservation(gym.make("PuckMass-v0", episode_steps=5))
+    model = tiny(cls, env, learning_starts=50)
+    with pytest.raises(ValueError) as info:
+        learned(model, 20)
+    message = str(info.value)
+    # the step, the env index and the entry, as VecCheckNan names them
+    assert "num_timesteps=5" in message and "env index 0: next_obs[2]=nan" in message, message
+    assert "terminal_observation" in message and "VecCheckNan" in message
+    # nothing of that step was stored: the buffer holds the 4 finite transitions before it
+    assert model.replay_buffer.size() == 4 and np.isfinite(model.replay_buffer.next_observations[:4]).all()
+
+
+@before_learning
+def test_an_infinite_reward_is_refused_naming_it():
+    model = tiny(MBPO, NaNReward(gym.make("PuckMass-v0")), learning_starts=50)
+    with pytest.raises(ValueError, match=r"num_timesteps=3 \(env index 0: reward=inf\)"):
+        learned(model, 10)
+
+
+def _fitted_model() -> tuple[DynamicsModel, th.optim.Adam, np.random.Generator, dict, tuple[th.Tensor, ...]]:
+    th.manual_seed(0)
+    model = DynamicsModel(4, 2, np.array([False, False, False, True]), learn_reward=True, n_members=3, n_elites=2, net_arch=[16])
+    optimizer = th.optim.Adam(model.parameters(), lr=1e-3)
+    rng = np.random.default_rng(0)
+    n = 200
+    obs, actions = th.randn(n, 4), th.randn(n, 2)
+    data = (obs, actions, obs + 0.1 * th.randn(n, 4), th.randn(n))
+    kwargs = dict(batch_size=32, epoch_size=64, max_epochs=2, patience=2, holdout_eval_size=None)
+    fit = model.fit(*data, optimizer, rng, **kwargs)
+    assert fit.updates == 4 and fit.skipped_updates == 0 and optimizer.state, "a first fit gives Adam its moments"
+    return model, optimizer, rng, kwargs, data
+
+
+def _all_finite(model: DynamicsModel, optimizer: th.optim.Optimizer) -> bool:
+    states = [v for state in optimizer.state.values() for v in state.values() if isinstance(v, th.Tensor)]
+    return all(bool(th.isfinite(t).all()) for t in [*model.parameters(), *states])
+
+
+def test_a_fit_on_data_with_a_nan_row_changes_nothing():
+    model, optimizer, rng, kwargs, (obs, actions, next_obs, rewards) = _fitted_model()
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    next_obs = next_obs.clone()
+    next_obs[7, 1] = float("nan")
+    with pytest.raises(ValueError, match=r"non-finite values in 1 of 200 transitions \(rows \[7\]; row 7: next_obs="):
+        model.fit(obs, actions, next_obs, rewards, optimizer, rng, **kwargs)
+    assert _all_finite(model, optimizer)
+    assert all(th.equal(before[k], v) for k, v in model.state_dict().items()), "no parameter or buffer changed"
+
+
+def test_a_fit_never_steps_on_a_non_finite_loss():
+    """Finite data of extreme magnitude overflows the normalisers: every loss is NaN, and no step is taken."""
+    model, optimizer, rng, kwargs, (obs, actions, next_obs, rewards) = _fitted_model()
+    params = [p.detach().clone() for p in model.parameters()]
+    obs = obs.clone()
+    obs[:5, 0] = 3e38
+    fit = model.fit(obs, actions, next_obs, rewards, optimizer, rng, **kwargs)
+    assert (fit.updates, fit.skipped_updates) == (0, 4) and np.isnan(fit.train_loss)
+    assert _all_finite(model, optimizer)
+    assert all(th.equal(a, b) for a, b in zip(params, model.parameters(), strict=True))
+    # and the next fit on sound data trains again
+    assert model.fit(obs.clamp(-10, 10), actions, next_obs, rewards, optimizer, rng, **kwargs).updates == 4
+
+
+# ------------------------------------------------------------------------ bad settings
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(model_net_arch=[]), r"model_net_arch=\[\] must be a non-empty list of hidden layer widths, integers >= 1"),
+        (dict(model_net_arch=[0]), r"model_net_arch=\[0\] must be"),
+        (dict(model_net_arch=[-5]), r"model_net_arch=\[-5\] must be"),
+        (dict(model_net_arch="200"), r"model_net_arch='200' must be"),
+        (dict(model_activation_fn="relu"), r"model_activation_fn='relu' must be a torch.nn.Module class"),
+        (dict(model_activation_fn=nn.ReLU()), r"model_activation_fn=ReLU\(\) must be a torch.nn.Module class"),
+        (dict(buffer_size=100), r"buffer_size=100 must be >= model_batch_size=256.*at most 100 transitions"),
+        (dict(buffer_size=0), r"buffer_size=0 must be an integer >= 1"),
+    ],
+)
+@pytest.mark.parametrize("cls", MODEL_BASED)
+def test_bad_model_settings_fail_in_init_naming_them(cls, kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        cls("MlpPolicy", "PuckMass-v0", **kwargs)
+
+
+def test_buffer_size_counts_every_env():
+    from stable_baselines3.common.env_util import make_vec_env
+
+    env = make_vec_env("PuckMass-v0", n_envs=4)
+    with pytest.raises(ValueError, match=r"buffer_size=258.*at most 256 transitions \(4 envs\)"):
+        MBPO("MlpPolicy", env, buffer_size=258, model_batch_size=257)
+    assert MBPO("MlpPolicy", env, buffer_size=256, model_batch_size=256).replay_buffer.buffer_size == 64
+
+
+def test_model_activation_class_is_used():
+    model = tiny(MBPO, model_activation_fn=nn.ReLU)
+    assert type(model.dynamics_model.ensemble.activation) is nn.ReLU
+
+
+class DiscreteActions(gym.Env):
+    observation_space = spaces.Box(-1.0, 1.0, (3,), np.float32)
+    action_space = spaces.Discrete(4)
+
+
+@pytest.mark.parametrize("cls", MODEL_BASED)
+def test_a_discrete_action_space_is_refused_clearly(cls):
+    with pytest.raises(ValueError, match=rf"action_space=Discrete\(4\): {cls.__name__} supports only Box .*not Discrete"):
+        cls("MlpPolicy", DiscreteActions())
+
+
+# ------------------------------------------------------------------------ load
+class NoMetadataPuck(gym.Env):
+    """PuckMass-v0's spaces, and nothing else: no layout, no reward function, no test distributions."""
+
+    observation_space = gym.make("PuckMass-v0").observation_space
+    action_space = gym.make("PuckMass-v0").action_space
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        return self.observation_space.sample(), {}
+
+    def step(self, action):
+        return self.observation_space.sample(), 0.0, False, False, {}
+
+
+def test_load_with_another_env_reads_its_metadata(tmp_path):
+    model = tiny(CausalDyna, "PuckMass-v0")
+    model.save(tmp_path / "cd.zip")
+    # another preset: the same roles, other test distributions; M follows the given env, with a warning
+    unbalanced = gym.make("PuckMassUnbalanced-v0")
+    with pytest.warns(UserWarning, match=r"M \(counterfactual_space='env'\) is now"):
+        loaded = CausalDyna.load(tmp_path / "cd.zip", env=unbalanced)
+    assert loaded.counterfactual_space.distributions == unbalanced.unwrapped.test_distributions
+    assert loaded.counterfactual_space != model.counterfactual_space and loaded.n_rollouts == model.n_rollouts
+    # the same env: nothing to say
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        same = CausalDyna.load(tmp_path / "cd.zip", env=gym.make("PuckMass-v0"))
+    assert same.counterfactual_space == model.counterfactual_space
+    # an env without the reward function the saved ensemble relies on: refused, naming why
+    with (
+        pytest.raises(ValueError, match=r"does not fit this env: constant entries \[5, 6, 7\] \(saved\) != \[\].*no reward head"),
+        pytest.warns(UserWarning, match="declares no properties"),
+    ):
+        CausalDyna.load(tmp_path / "cd.zip", env=NoMetadataPuck())
+
+
+def test_load_refuses_a_file_without_the_world_model(tmp_path):
+    tiny(SAC).save(tmp_path / "sac.zip")
+    for cls in MODEL_BASED:
+        with pytest.raises(ValueError, match=r"sac.zip: this file holds no MBPO / CausalDyna model.*stable_baselines3.sac"):
+            cls.load(tmp_path / "sac.zip")
+    tiny(MBPO).save(tmp_path / "mbpo.zip")
+    with zipfile.ZipFile(tmp_path / "mbpo.zip") as full, zipfile.ZipFile(tmp_path / "cut.zip", "w") as cut:
+        for name in full.namelist():
+            if name != "dynamics_model.pth":
+                cut.writestr(name, full.read(name))
+    with pytest.raises(ValueError, match=r"cut.zip: this file has no dynamics_model.pth \(the world model's ensemble"):
+        MBPO.load(tmp_path / "cut.zip")
