@@ -588,6 +588,22 @@ def test_bad_values_end_with_one_line_error(
     assert not list((tmp_path / "logs" / "causaldyna").glob(f"{ENV_ID}_*"))
 
 
+def test_bad_model_settings_end_with_one_line_error(
+    tmp_path: Path, capsys: pytest.CaptureFixture, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.chdir(tmp_path)
+    base = ["--algo", "causaldyna", "--env", ENV_ID, "-n", "100", "--num-threads", "1", "-f", "logs"]
+    for param, shown in [
+        ("model_net_arch:[]", "model_net_arch=[] must be a non-empty list"),
+        ("model_net_arch:[0]", "model_net_arch=[0] must be"),
+        ("model_net_arch:[-5]", "model_net_arch=[-5] must be"),
+        ("model_activation_fn:'relu'", "model_activation_fn='relu' must be a torch.nn.Module class"),
+        ("buffer_size:100", "buffer_size=100 must be >= model_batch_size="),
+    ]:
+        assert shown in run_train_main([*base, "-params", param], capsys)
+    assert not list((tmp_path / "logs" / "causaldyna").glob(f"{ENV_ID}_*"))
+
+
 def test_console_script_error_has_no_traceback(tmp_path: Path) -> None:
     result = cli("train", *train_args("causaldyna", "-conf", _conf_with(tmp_path, counterfactual_ratio=1.5)), cwd=tmp_path)
     assert result.returncode == 2

@@ -203,7 +203,7 @@ class MBPO(SAC):
         if not (isinstance(model_activation_fn, type) and issubclass(model_activation_fn, nn.Module)):
             raise ValueError(
                 f"model_activation_fn={model_activation_fn!r} must be a torch.nn.Module class, such as torch.nn.SiLU "
-                "(the default) or torch.nn.ReLU (the class, not its name or an instance)"
+                "(the default) or torch.nn.ReLU: the class, not its name or an instance (rl-zoo3: -params model_activation_fn:nn.ReLU)"
             )
         check_int("model_train_freq", model_train_freq, 1)
         check_int("ensemble_size", ensemble_size, 1)
@@ -300,12 +300,13 @@ class MBPO(SAC):
         check_int("buffer_size", buffer_size, 1)
         # SB3's ReplayBuffer holds buffer_size // n_envs steps of every env; the model is fit once it
         # holds a minibatch (train()), so a smaller buffer would silently never fit a model.
-        capacity = max(buffer_size // (self.n_envs or 1), 1) * (self.n_envs or 1)
+        n_envs = getattr(self, "n_envs", None) or 1  # (no env: set by load() or set_env())
+        capacity = max(buffer_size // n_envs, 1) * n_envs
         if capacity < self.model_batch_size:
             raise ValueError(
                 f"buffer_size={buffer_size!r} must be >= model_batch_size={self.model_batch_size!r}: the model is fit "
                 f"once the real replay buffer holds a minibatch, and this one holds at most {capacity} transitions"
-                + (f" ({self.n_envs} envs)" if (self.n_envs or 1) > 1 else "")
+                + (f" ({n_envs} envs)" if n_envs > 1 else "")
             )
         if _init_setup_model:
             self._setup_model()
