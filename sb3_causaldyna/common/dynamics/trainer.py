@@ -111,7 +111,8 @@ def fit_ensemble(
                 loss = model.nll_loss(xb, yb)
             # Never an optimiser step on a non-finite loss (finite data can still overflow): its NaN
             # gradients would turn the parameters and Adam's moments into NaN for good. On the GPU the
-            # check costs no extra synchronisation: the minibatch indices above are copied from the host.
+            # check is a second host synchronisation per minibatch, beside the copy of the indices above
+            # (its cost there not measured yet).
             if not bool(th.isfinite(loss)):
                 skipped += 1
                 continue
