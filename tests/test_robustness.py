@@ -17,6 +17,7 @@ from torch import nn
 
 from sb3_causaldyna import MBPO, CausalDyna
 from sb3_causaldyna.common.dynamics.model import DynamicsModel
+from sb3_causaldyna_envs import ObservationLayout, Uniform
 
 
 class NaNFinalObservation(gym.Wrapper):
@@ -195,10 +196,57 @@ def test_load_with_another_env_reads_its_metadata(tmp_path):
     assert same.counterfactual_space == model.counterfactual_space
     # an env without the reward function the saved ensemble relies on: refused, naming why
     with (
-        pytest.raises(ValueError, match=r"does not fit this env: constant entries \[5, 6, 7\] \(saved\) != \[\].*no reward head"),
+        pytest.raises(ValueError, match=r"does not fit this env: its ensemble has no reward head .*this env has no compute_tr"),
         pytest.warns(UserWarning, match="declares no properties"),
     ):
         CausalDyna.load(tmp_path / "cd.zip", env=NoMetadataPuck())
+
+
+class RewardOnlyPuck(NoMetadataPuck):
+    """PuckMass-v0's spaces and a reward function, but no layout (so no constant entries, no clock)."""
+
+    def compute_transition_reward(self, obs, action, next_obs):
+        return -np.linalg.norm(next_obs[:, 1:3] - next_obs[:, 5:7], axis=1)
+
+
+def test_load_keeps_what_the_saved_ensemble_is_shaped_by(tmp_path):
+    """The entries the ensemble predicts stay as saved (a file of an earlier version may predict an entry the
+    env now declares a clock), with a warning naming both; a learned reward head stays in use."""
+    model = tiny(MBPO, "PuckMass-v0")
+    model.save(tmp_path / "mbpo.zip")
+    with pytest.warns(
+        UserWarning, match=r"keeps its constant entries \[5, 6, 7\] and clocks \{0: \(-0.1, 0.0\)\}; this env declares \[\]"
+    ):
+        loaded = MBPO.load(tmp_path / "mbpo.zip", env=RewardOnlyPuck())
+    assert loaded.constant_mask.tolist() == model.constant_mask.tolist() and loaded.clocks == model.clocks
+    assert loaded.dynamics_model.dynamic_idx.tolist() == [1, 2, 3, 4] and loaded.use_env_reward
+    # an ensemble with a reward head, loaded with an env that has a reward function: the head stays in use
+    learned_reward = tiny(MBPO, NoMetadataPuck(), property_indices={"mass": 7})
+    assert not learned_reward.use_env_reward
+    learned_reward.save(tmp_path / "head.zip")
+    with pytest.warns(UserWarning, match="predicts the reward and keeps doing so"):
+        loaded = MBPO.load(tmp_path / "head.zip", env=RewardOnlyPuck(), learning_starts=20, model_batch_size=16)
+    assert not loaded.use_env_reward and loaded.dynamics_model.learn_reward
+    learned(loaded, 30)
+    assert loaded.n_model_fits == 1 and loaded.model_buffer.size() > 0  # rollouts with the learned reward
+
+
+class MassElsewherePuck(RewardOnlyPuck):
+    """PuckMass-v0's spaces with a layout whose property (mass) is entry 1, which PuckMass' ensemble predicts."""
+
+    observation_layout = ObservationLayout.build(
+        [("time_left", 1), ("mass", 1), ("rest", 6)], properties=["mass"], clocks={"time_left": (-0.1, 0.0)}
+    )
+    test_distributions = {"mass": Uniform(1.5, 4.0)}
+
+
+def test_load_refuses_an_env_whose_properties_the_ensemble_predicts(tmp_path):
+    tiny(CausalDyna, "PuckMass-v0").save(tmp_path / "cd.zip")
+    with (
+        pytest.raises(ValueError, match=r"properties \{'mass': 1\} .* are entries the saved ensemble predicts"),
+        pytest.warns(UserWarning, match="keeps its constant entries"),
+    ):
+        CausalDyna.load(tmp_path / "cd.zip", env=MassElsewherePuck())
 
 
 def test_load_refuses_a_file_without_the_world_model(tmp_path):

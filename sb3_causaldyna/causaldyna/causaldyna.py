@@ -73,9 +73,21 @@ class CausalDyna(MBPO):
     def _adopt_env_metadata(self) -> None:
         """On ``load(path, env=...)``, also ``M``: with ``counterfactual_space="env"`` the given env's test
         distributions replace the saved ones (as for SB3 the given env replaces the saved one), with a warning
-        when they differ."""
+        when they differ.
+
+        :raises ValueError: when a property of the new ``M`` is an entry the saved ensemble predicts (its
+            counterfactual value would not stay fixed along a branch).
+        """
         saved = self.counterfactual_space
         super()._adopt_env_metadata()
+        indices = self.counterfactual_space.indices if self.counterfactual_space else {}
+        predicted = {name: i for name, i in indices.items() if not self.constant_mask[i]}
+        if predicted:
+            raise ValueError(
+                f"{type(self).__name__}.load(): the given env's properties {predicted} (name: observation index) are "
+                "entries the saved ensemble predicts, not copies through: counterfactual values would not stay fixed. "
+                "Load it with an env like the one it was trained on, or train a new model"
+            )
         if self.counterfactual_space != saved:
             warnings.warn(
                 f"{type(self).__name__}.load(): M (counterfactual_space={self.counterfactual_space_spec!r}) is now "

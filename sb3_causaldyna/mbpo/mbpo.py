@@ -404,11 +404,12 @@ class MBPO(SAC):
     def _adopt_env_metadata(self) -> None:
         """On ``load(path, env=...)``: resolve the metadata against the given env, as ``__init__`` does.
 
-        A different clock step or end is adopted with a warning. An env whose entries play other
-        roles for the saved ensemble is refused: other predicted entries (constant entries or clocks
-        elsewhere), or a reward function where the ensemble has no reward head, or the reverse.
+        What the saved ensemble's shape depends on stays as saved, with a warning where the env
+        declares otherwise: which entries it predicts (the constant entries and clocks; a file of an
+        earlier version may predict an entry the env now declares a clock) and whether it predicts
+        the reward. A different clock step or end is adopted, with a warning.
 
-        :raises ValueError: naming what differs.
+        :raises ValueError: when the saved ensemble has no reward head and the env no reward function.
         """
         saved_mask = np.asarray(self.constant_mask, dtype=bool)
         saved_env_reward, n_rollouts = self.use_env_reward, self.n_rollouts
@@ -416,31 +417,30 @@ class MBPO(SAC):
         self._resolve_env_metadata()
         # The run's N_f is the one its last refit set (a rollout-length schedule changes it).
         self.n_rollouts = n_rollouts
-        clocks = _clock_map(self.clocks)
-        differences = []
-        if not np.array_equal(saved_mask, self.constant_mask):
-            differences.append(
-                f"constant entries {np.flatnonzero(saved_mask).tolist()} (saved) != {np.flatnonzero(self.constant_mask).tolist()}"
-            )
-        if set(saved_clocks) != set(clocks):
-            differences.append(f"clock entries {sorted(saved_clocks)} (saved) != {sorted(clocks)}")
-        if saved_env_reward and not self.use_env_reward:
-            differences.append(
-                f"the saved ensemble has no reward head (its env had {REWARD_METHOD}), this env has no {REWARD_METHOD}"
-            )
-        elif self.use_env_reward and not saved_env_reward:
-            differences.append(
-                f"the saved ensemble predicts the reward (its env had no {REWARD_METHOD}), this env has {REWARD_METHOD}"
-            )
         name = type(self).__name__
-        if differences:
+        if saved_env_reward and not self.use_env_reward:
             env_id = getattr(self._env_attr("spec"), "id", None)
             raise ValueError(
-                f"{name}.load(..., env={env_id or self.env!r}): the saved world model does not fit this env: "
-                f"{'; '.join(differences)}. Load it with an env like the one it was trained on, or train a new model"
+                f"{name}.load(..., env={env_id or self.env!r}): the saved world model does not fit this env: its "
+                f"ensemble has no reward head (its env had {REWARD_METHOD}(obs, action, next_obs)) and this env has no "
+                f"{REWARD_METHOD}, so model transitions would have no reward. Load it with an env that has one, or "
+                "train a new model"
             )
-        if clocks != saved_clocks:
-            warnings.warn(f"{name}.load(): the given env's clocks {clocks} replace the saved {saved_clocks}", stacklevel=5)
+        notes = []
+        if self.use_env_reward and not saved_env_reward:
+            self.use_env_reward = False
+            notes.append(f"the saved ensemble predicts the reward and keeps doing so (this env's {REWARD_METHOD} is not used)")
+        clocks = _clock_map(self.clocks)
+        if not np.array_equal(saved_mask, self.constant_mask) or set(saved_clocks) != set(clocks):
+            notes.append(
+                f"the saved ensemble keeps its constant entries {np.flatnonzero(saved_mask).tolist()} and clocks "
+                f"{saved_clocks}; this env declares {np.flatnonzero(self.constant_mask).tolist()} and {clocks}"
+            )
+            self.constant_mask, self.clocks = saved_mask, saved_clocks
+        elif clocks != saved_clocks:
+            notes.append(f"this env's clocks {clocks} replace the saved {saved_clocks}")
+        if notes:
+            warnings.warn(f"{name}.load(): {'; '.join(notes)}", stacklevel=5)
 
     def _set_observation_roles(self, roles: ObservationRoles) -> None:
         self.constant_mask = roles.constant_mask
@@ -756,10 +756,11 @@ class MBPO(SAC):
         the world model (e.g. SAC's) is refused, naming the missing part.
 
         With ``env``, the env's metadata (reward function, properties, test distributions, clocks)
-        is read again, as at construction, and replaces the saved one: a different ``M`` or clock
-        is adopted with a warning; an env whose observation entries play other roles for the saved
-        ensemble (other predicted entries, a reward function where the ensemble has no reward head
-        or the reverse) is refused, as SB3 refuses other spaces."""
+        is read again, as at construction (see :meth:`_adopt_env_metadata`): a different ``M`` or
+        clock is adopted with a warning; what the saved ensemble's shape depends on (the entries it
+        predicts, its reward head) stays as saved, with a warning where the env differs; an env
+        without a reward function for an ensemble without a reward head is refused, as SB3 refuses
+        other spaces."""
         saved = _saved_archive(path)
         if saved is not None:
             cls._check_saved_parts(*saved, path)
