@@ -118,6 +118,17 @@ def auto_distribution(
     return RangeExtension(low, high, float(extension), log_scale=low > 0)
 
 
+def logged_values(name: str, dist: PropertyDistribution) -> dict[str, float]:
+    """What SB3's logger records of property ``name``'s ``M`` (keys short enough for its console output):
+    a ``Choice``'s weight per value (``"mass=0.25"``), a ``RangeExtension``'s observed range
+    (``"mass_low"``, ``"mass_high"``: the draws lie beyond it, see :func:`describe`)."""
+    if isinstance(dist, Choice):
+        return {f"{name}={v:.6g}": float(p) for v, p in zip(dist.values, dist.probs, strict=True)}
+    if isinstance(dist, RangeExtension):
+        return {f"{name}_low": dist.low, f"{name}_high": dist.high}
+    return {}
+
+
 def describe(dist: PropertyDistribution) -> str:
     """One line for the logs: the values and weights of a ``Choice``, the sides of a ``RangeExtension``."""
     if isinstance(dist, Choice):

@@ -1,13 +1,23 @@
-"""counterfactual_space="auto": M from the property values of the real data (issue 18)."""
+"""counterfactual_space="auto": M from the property values of the real data (issue 18): the sampling
+rule, and CausalDyna's M rebuilt from its replay buffer at every refit, logged, saved and loaded."""
 
 from __future__ import annotations
 
+import itertools
 import math
 
+import gymnasium as gym
 import numpy as np
+import pandas as pd
 import pytest
+from conftest import learned, tiny
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.logger import configure
 
+from sb3_causaldyna import MBPO, CausalDyna
 from sb3_causaldyna.auto_space import RangeExtension, auto_distribution, describe
+from sb3_causaldyna.common.real_buffer import real_episode_count
 from sb3_causaldyna_envs import Choice
 
 
@@ -77,3 +87,198 @@ def test_bad_input_and_description():
         RangeExtension(0.1, 1.0, extension=0)
     assert describe(Choice((0.25, 3.0), (0.5, 0.5))) == "Choice(0.25: 0.500, 3: 0.500)"
     assert describe(RangeExtension(0.5, 1.5, 1.0)) == "RangeExtension([0.25, 0.5) | (1.5, 3] log)"
+
+
+# ------------------------------------------------------------------------------------ CausalDyna(counterfactual_space="auto")
+MASS = 7  # PuckMass's mass entry
+#: the unbalanced puck with a less extreme mix, so that a few hundred steps hold every value
+MIXED = dict(mass=Choice((0.25, 1.0, 3.0), (0.2, 0.6, 0.2)))
+
+
+def buffer_masses(model) -> np.ndarray:
+    rb = model.replay_buffer
+    return rb.observations[: rb.pos, 0, MASS].astype(np.float64)
+
+
+def branch_values(model, branches, index: int = MASS) -> tuple[np.ndarray, np.ndarray]:
+    """Per branch of the latest refit: the property value it carries, and whether it is counterfactual."""
+    n = model.model_buffer.size()
+    branch = branches.latest().numpy()
+    _, first = np.unique(branch, return_index=True)
+    values = model.model_buffer.observations[:n, index].numpy()[first]
+    return values, model.model_buffer.counterfactual[:n].numpy()[first]
+
+
+class RefitRecorder:
+    """M, the buffer's masses and its episode count as the hook on the branch start states sees them, refit by refit."""
+
+    def __init__(self, model):
+        self.model, self.seen = model, []
+        hook = model._branch_start_states
+
+        def recording(states):
+            m = model.counterfactual_space.distributions["mass"]
+            self.seen.append((m, buffer_masses(model), real_episode_count(model.replay_buffer)))
+            return hook(states)
+
+        model._branch_start_states = recording
+
+    def close(self):
+        self.model.__dict__.pop("_branch_start_states", None)
+
+
+def test_auto_m_draws_the_buffer_values_inversely_to_their_frequency(record_branches):
+    model = tiny(
+        env=gym.make("PuckMassUnbalanced-v0", **MIXED),
+        counterfactual_space="auto",
+        counterfactual_ratio=0.8,
+        n_rollouts=5000,
+        seed=0,
+    )
+    assert model.counterfactual_space.indices == {"mass": MASS} and not model.counterfactual_space.distributions
+    branches = record_branches(model)
+    learned(model, 301)  # one refit
+    values, counts = np.unique(buffer_masses(model), return_counts=True)
+    assert len(values) == 3, "precondition: the seed's first episodes hold every mass"
+    dist = model.counterfactual_space.distributions["mass"]
+    assert isinstance(dist, Choice) and dist.values == tuple(values.tolist())
+    np.testing.assert_allclose(dist.probs, (1 / counts) / (1 / counts).sum())
+    # the counterfactual branches carry those values with those probabilities
+    carried, cf = branch_values(model, branches)
+    drawn = carried[cf]
+    assert drawn.size > 3500 and set(drawn.tolist()) <= set(np.float32(values).tolist())
+    for value, p in zip(values, dist.probs, strict=True):
+        share = np.mean(drawn == np.float32(value))
+        assert abs(share - p) < 4 * math.sqrt(p * (1 - p) / drawn.size), (value, share, p)
+    # the factual branches keep the real masses, at the buffer's frequencies (the most common mass most)
+    factual = carried[~cf]
+    assert np.mean(factual == 1.0) > 0.4 > np.mean(drawn == 1.0)
+
+
+def test_auto_m_is_rebuilt_and_logged_at_every_refit(tmp_path):
+    model = tiny(
+        env=gym.make("PuckMassUnbalanced-v0", **MIXED), counterfactual_space="auto", counterfactual_temperature=0.5, seed=1
+    )
+    recorder = RefitRecorder(model)
+    model.set_logger(configure(str(tmp_path), ["csv", "log"]))
+    model.learn(650)  # refits at steps 301, 401, 501, 601
+    recorder.close()
+    assert len(recorder.seen) == model.n_model_fits == 4
+    for m, masses, n_episodes in recorder.seen:
+        assert m == auto_distribution(masses, n_episodes, temperature=0.5), "M is the buffer's at that refit"
+    assert all(a[0] != b[0] for a, b in itertools.pairwise(recorder.seen)), "the buffer changed, so did M"
+    # logged: the weight of every value, the whole M (not on the console), the disagreement per branch type
+    log = pd.read_csv(tmp_path / "progress.csv")
+    last = log.iloc[-1]
+    final = model.counterfactual_space.distributions["mass"]
+    for value, p in zip(final.values, final.probs, strict=True):
+        assert last[f"counterfactual/mass={value:.6g}"] == pytest.approx(p)
+    assert last["counterfactual/mass"] == describe(final)
+    assert np.isfinite(last["model/disagreement_counterfactual"]) and np.isfinite(last["model/disagreement_factual"])
+    console = (tmp_path / "log.txt").read_text()
+    assert "mass=0.25" in console and "Choice(" not in console
+
+
+def test_auto_m_of_a_continuous_property_lies_beyond_the_seen_range(record_branches):
+    model = tiny(counterfactual_space="auto", counterfactual_ratio=0.5, counterfactual_extension=0.5, seed=0)
+    branches = record_branches(model)
+    learned(model, 301)
+    masses = buffer_masses(model)
+    dist = model.counterfactual_space.distributions["mass"]
+    assert isinstance(dist, RangeExtension) and (dist.low, dist.high) == (masses.min(), masses.max())
+    assert dist.extension == 0.5 and dist.log_scale
+    carried, cf = branch_values(model, branches)
+    drawn = carried[cf].astype(np.float64)
+    assert drawn.size > 50
+    assert ((drawn < masses.min()) | (drawn > masses.max())).all(), "only masses the data never showed"
+    low, high = dist.support
+    assert low == pytest.approx(masses.min() / 1.5) and high == pytest.approx(masses.max() * 1.5)
+    assert (drawn >= np.float32(low)).all() and (drawn <= np.float32(high)).all()
+    assert set(carried[~cf].tolist()) <= set(np.float32(masses).tolist())
+
+
+def test_auto_m_is_in_physical_units_where_the_env_normalises_its_observations(record_branches):
+    model = tiny(
+        env=make_vec_env("PushingMass-v0", n_envs=1, seed=0),
+        counterfactual_space="auto",
+        counterfactual_ratio=0.5,
+        n_rollouts=100,
+        rollout_length=2,
+        model_train_freq=1000,
+        seed=0,
+    )
+    branches = record_branches(model)
+    learned(model, 301)
+    layout = gym.make("PushingMass-v0").unwrapped.observation_layout
+    i_mass, i_friction = layout.index("mass"), layout.index("friction")
+    observed = model.replay_buffer.observations[: model.replay_buffer.pos, 0]
+    kg = layout.property_from_observation("mass", observed[:, i_mass])
+    dist = model.counterfactual_space.distributions
+    assert isinstance(dist["mass"], RangeExtension) and (dist["mass"].low, dist["mass"].high) == (kg.min(), kg.max())
+    assert 0.015 <= kg.min() < kg.max() <= 0.045, "the training range in kg, not the observed [-1, 1] values"
+    assert dist["friction"] == Choice((float(layout.property_from_observation("friction", observed[0, i_friction])),))
+    mass, cf = branch_values(model, branches, i_mass)
+    drawn_kg = layout.property_from_observation("mass", mass[cf])
+    assert drawn_kg.size > 20 and ((drawn_kg < kg.min() - 1e-6) | (drawn_kg > kg.max() + 1e-6)).all()
+    friction, _ = branch_values(model, branches, i_friction)
+    assert (friction == observed[0, i_friction]).all(), "the one friction seen is written back as the env observes it"
+
+
+def test_auto_m_and_its_options_survive_save_and_load_and_keep_refreshing(tmp_path):
+    model = tiny(
+        env=gym.make("PuckMassUnbalanced-v0", **MIXED), counterfactual_space="auto", counterfactual_temperature=0.5, seed=2
+    )
+    learned(model, 450)
+    model.save(tmp_path / "model")
+    model.save_replay_buffer(tmp_path / "buffer")
+    loaded = CausalDyna.load(tmp_path / "model", env=gym.make("PuckMassUnbalanced-v0", **MIXED))
+    assert loaded.counterfactual_space == model.counterfactual_space and loaded.counterfactual_space.distributions
+    assert loaded.counterfactual_space_spec == "auto" and loaded.counterfactual_temperature == 0.5
+    loaded.load_replay_buffer(tmp_path / "buffer")
+    recorder = RefitRecorder(loaded)
+    learned(loaded, 120, reset=False)
+    recorder.close()
+    assert loaded.n_model_fits > model.n_model_fits and recorder.seen
+    m, masses, n_episodes = recorder.seen[-1]
+    assert m == auto_distribution(masses, n_episodes, temperature=0.5) != model.counterfactual_space.distributions["mass"]
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(counterfactual_temperature=-1), "counterfactual_temperature=-1 must be a finite number >= 0"),
+        (dict(counterfactual_temperature=float("nan")), "counterfactual_temperature=nan"),
+        (dict(counterfactual_temperature="high"), "counterfactual_temperature='high'"),
+        (dict(counterfactual_extension=0), "counterfactual_extension=0 must be a finite number > 0"),
+        (dict(counterfactual_extension=float("inf")), "counterfactual_extension=inf"),
+        (dict(counterfactual_max_distinct=0), "counterfactual_max_distinct=0 must be an integer >= 1"),
+        (dict(counterfactual_max_distinct=2.5), "counterfactual_max_distinct=2.5"),
+        (
+            dict(counterfactual_space="env", counterfactual_temperature=0.5),
+            "counterfactual_temperature=0.5 applies only to counterfactual_space='auto', not to counterfactual_space='env'",
+        ),
+        (dict(counterfactual_space=None, counterfactual_extension=2.0), "counterfactual_extension=2.0 applies only to"),
+        (dict(counterfactual_space="Auto"), "counterfactual_space='Auto': allowed are 'env' .*'auto'"),
+    ],
+)
+def test_bad_auto_parameters_raise_value_error_naming_them(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        CausalDyna("MlpPolicy", "PuckMass-v0", **{"counterfactual_space": "auto", **kwargs})
+
+
+def test_mbpo_refuses_the_auto_options():
+    with pytest.raises(ValueError, match="counterfactual_temperature=1.0: MBPO has no counterfactual rollouts"):
+        MBPO("PuckMass-v0", counterfactual_temperature=1.0)
+
+
+def test_episode_count_of_a_replay_buffer():
+    """Episode ends (terminations and time-outs) plus the episode each env is still in, also once the buffer wrapped."""
+    rb = ReplayBuffer(12, gym.spaces.Box(-1, 1, (1,)), gym.spaces.Box(-1, 1, (1,)), n_envs=2)  # 6 steps of 2 envs
+    assert real_episode_count(rb) == 0
+    obs, action = np.zeros((2, 1), np.float32), np.zeros((2, 1), np.float32)
+    # env 0: ends at steps 2 and 4, runs on; env 1: ends at step 5 (its last)
+    for dones in [(0, 0), (0, 0), (1, 0), (0, 0), (1, 0), (0, 1)]:
+        rb.add(obs, obs, action, np.zeros(2), np.array(dones, dtype=bool), [{}, {}])
+    assert real_episode_count(rb) == 3 + 1
+    rb.add(obs, obs, action, np.zeros(2), np.array([0, 0], dtype=bool), [{}, {}])  # wraps: drops the first step
+    assert real_episode_count(rb) == 3 + 2

@@ -24,7 +24,8 @@ class CounterfactualSpace:
     """Observation indices and counterfactual distributions of the intervened properties.
 
     :param indices: property name -> index in the observation.
-    :param distributions: property name -> distribution of ``m_CF`` in physical units (same keys as ``indices``).
+    :param distributions: property name -> distribution of ``m_CF`` in physical units (same keys as
+        ``indices``; with ``counterfactual_space="auto"`` empty until CausalDyna's first refit builds them).
     :param observation_maps: property name -> ``(scale, offset)`` of the env's physical -> observed map
         (``observed = physical * scale + offset``); properties not named are observed as they are.
     """
@@ -51,6 +52,14 @@ class CounterfactualSpace:
             return values
         scale, offset = self.observation_maps[name]
         return values * scale + offset
+
+    def to_physical(self, name: str, observed: np.ndarray) -> np.ndarray:
+        """Physical values (float64) of observed values of property ``name``; the inverse of :meth:`to_observation`."""
+        observed = np.asarray(observed, dtype=np.float64)
+        if name not in self.observation_maps:
+            return observed
+        scale, offset = self.observation_maps[name]
+        return (observed - offset) / scale
 
     def intervene(self, obs: th.Tensor, rng: np.random.Generator) -> th.Tensor:
         """Return a copy of ``obs`` (``[n, obs_dim]``) with every property replaced by a fresh draw from ``M``."""

@@ -61,7 +61,17 @@ ALGORITHMS: dict[str, Algorithm] = {
 
 #: Parameters a class inherits but refuses. MBPO is CausalDyna with no counterfactual rollouts: it
 #: accepts CausalDyna's kwargs through ``**kwargs`` but rejects the counterfactual ones.
-NOT_APPLICABLE: dict[str, frozenset[str]] = {"mbpo": frozenset({"counterfactual_ratio", "counterfactual_space"})}
+NOT_APPLICABLE: dict[str, frozenset[str]] = {
+    "mbpo": frozenset(
+        {
+            "counterfactual_ratio",
+            "counterfactual_space",
+            "counterfactual_temperature",
+            "counterfactual_extension",
+            "counterfactual_max_distinct",
+        }
+    )
+}
 
 
 def get_algorithm_class(name: str) -> type:

@@ -22,6 +22,8 @@ from sb3_causaldyna_envs.properties import DistributionLike, PropertyDistributio
 
 #: ``counterfactual_space="env"``: M is the env's test distributions.
 FROM_ENV = "env"
+#: ``counterfactual_space="auto"``: M is built from the real data at every refit (:mod:`sb3_causaldyna.auto_space`).
+AUTO = "auto"
 
 
 @dataclass(frozen=True)
@@ -59,8 +61,10 @@ def resolve_observation_roles(
     :param constant_indices: explicit constant entries (default: the layout's); the properties are
         always constant.
     :param clock_indices: explicit ``index -> (step, end)`` clocks (default: the layout's).
-    :param counterfactual_space: ``M``: ``"env"`` (the env's ``test_distributions``), ``None`` (no
-        intervention: MBPO) or an explicit ``name -> distribution`` mapping (physical units).
+    :param counterfactual_space: ``M``: ``"env"`` (the env's ``test_distributions``), ``"auto"``
+        (every known property, with no distributions yet: CausalDyna builds them from the real data at
+        every refit), ``None`` (no intervention: MBPO) or an explicit ``name -> distribution`` mapping
+        (physical units).
     :param test_distributions: the env's test distributions (``None`` if it declares none).
     :raises ValueError: naming the parameter, the value and what is allowed.
     """
@@ -109,15 +113,23 @@ def _counterfactual_space(
     layout: ObservationLayout | None,
 ) -> CounterfactualSpace | None:
     """``M`` from ``counterfactual_space``; ``None`` when none is asked for or none is known."""
-    allowed = f"allowed are {FROM_ENV!r} (the env's test distributions), None or a mapping name -> distribution"
+    allowed = (
+        f"allowed are {FROM_ENV!r} (the env's test distributions), {AUTO!r} (built from the replay buffer), "
+        "None or a mapping name -> distribution"
+    )
     if spec is None:
         return None
+    names = None
     if isinstance(spec, str):
-        if spec != FROM_ENV:
+        if spec not in (FROM_ENV, AUTO):
             raise ValueError(f"counterfactual_space={spec!r}: {allowed}")
-        if not test_distributions:
+        if spec == AUTO:
+            # every property; its distribution comes from the data, at the first refit
+            dists, names = {}, list(indices)
+        elif not test_distributions:
             return None
-        dists = dict(test_distributions)
+        else:
+            dists = dict(test_distributions)
     elif isinstance(spec, Mapping):
         dists = {str(n): as_distribution(v, str(n), f"counterfactual_space[{n!r}]") for n, v in spec.items()}
     else:
@@ -128,12 +140,13 @@ def _counterfactual_space(
             f"counterfactual_space names property {missing[0]!r}, whose observation index is unknown; "
             f"known properties are {sorted(indices)} (give property_indices={{{missing[0]!r}: index}})"
         )
-    if not dists:
+    names = list(dists) if names is None else names
+    if not names:
         return None
     maps = {}
     if layout is not None and layout.normalized:
-        maps = {n: (float(layout.scale[indices[n]]), float(layout.offset[indices[n]])) for n in dists}
-    return CounterfactualSpace({n: indices[n] for n in dists}, dists, maps)
+        maps = {n: (float(layout.scale[indices[n]]), float(layout.offset[indices[n]])) for n in names}
+    return CounterfactualSpace({n: indices[n] for n in names}, dists, maps)
 
 
 def _clocks(
@@ -155,4 +168,4 @@ def _clocks(
     return clocks
 
 
-__all__ = ["FROM_ENV", "ObservationRoles", "resolve_observation_roles"]
+__all__ = ["AUTO", "FROM_ENV", "ObservationRoles", "resolve_observation_roles"]

@@ -16,6 +16,18 @@ def real_terminal_count(buffer: ReplayBuffer) -> int:
     return int(dones.sum())
 
 
+def real_episode_count(buffer: ReplayBuffer) -> int:
+    """Number of episodes, whole or in part, that the transitions of an SB3 ``ReplayBuffer`` come from:
+    the episode ends it holds (terminations and time-outs), plus, per env, the episode still running at
+    its newest transition."""
+    n = buffer.buffer_size if buffer.full else buffer.pos
+    if n == 0:
+        return 0
+    dones = buffer.dones[:n] > 0
+    newest = (buffer.pos - 1) % buffer.buffer_size
+    return int(dones.sum() + (~dones[newest]).sum())
+
+
 def real_transitions(buffer: ReplayBuffer) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """All transitions stored in an SB3 ``ReplayBuffer``, flattened over envs:
     ``(obs, actions, next_obs, rewards)`` as ``[N, dim]`` arrays (rewards ``[N]``)."""
@@ -27,4 +39,4 @@ def real_transitions(buffer: ReplayBuffer) -> tuple[np.ndarray, np.ndarray, np.n
     return obs, actions, next_obs, rewards
 
 
-__all__ = ["real_terminal_count", "real_transitions"]
+__all__ = ["real_episode_count", "real_terminal_count", "real_transitions"]

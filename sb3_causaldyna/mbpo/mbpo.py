@@ -44,6 +44,9 @@ ROLLOUT_SCHEDULE_EPOCH = 1000
 #: rollouts) hold for MBPO too; MBPO drops them when it loads such a file.
 _COUNTERFACTUAL_ATTRIBUTES = ("counterfactual_ratio", "counterfactual_space", "counterfactual_space_spec")
 
+#: CausalDyna's options of ``counterfactual_space="auto"``, which MBPO refuses as it refuses ``counterfactual_space``.
+_AUTO_SPACE_KWARGS = ("counterfactual_temperature", "counterfactual_extension", "counterfactual_max_distinct")
+
 SelfMBPO = TypeVar("SelfMBPO", bound="MBPO")
 
 
@@ -192,7 +195,8 @@ class MBPO(SAC):
         is_env_id = isinstance(policy, str) and policy not in self.policy_aliases
         if env is None and (is_env_id or not isinstance(policy, (str, type))):
             policy, env = "MlpPolicy", policy
-        for name in ("counterfactual_ratio", "counterfactual_space"):
+        counterfactual_kwargs = ("counterfactual_ratio", "counterfactual_space", *_AUTO_SPACE_KWARGS)
+        for name in counterfactual_kwargs:
             if name in kwargs:
                 raise ValueError(
                     f"{name}={kwargs[name]!r}: {type(self).__name__} has no counterfactual rollouts; use CausalDyna for that"
