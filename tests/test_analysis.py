@@ -106,3 +106,37 @@ def test_compare_refuses_what_it_cannot_pair(folders, tmp_path, capsys, arms, me
     err = capsys.readouterr().err
     assert err.startswith("causaldyna-experiment: error: ") and message in err
     assert not (tmp_path / "x.md").exists()
+
+
+#: The committed experiments (the puck ones: CausalDyna, MBPO and SAC, 5 seeds each): real folders to compare.
+COMMITTED = Path(__file__).resolve().parents[1] / "results" / "experiments"
+
+
+def test_compare_picks_one_method_of_each_folder_and_reads_the_unbalanced_measures(tmp_path, capsys) -> None:
+    import shutil
+
+    declared = COMMITTED / "puck-unbalanced"
+    # a second arm: the same folder with MBPO's cells under CausalDyna's name
+    other = tmp_path / "other"
+    shutil.copytree(declared, other, ignore=shutil.ignore_patterns("*.png", "causaldyna"))
+    (other / "mbpo").rename(other / "causaldyna")
+    out = tmp_path / "cmp.md"
+    args = ["compare", "--arm", f"declared={declared}", "--arm", f"other={other}", "--method", "causaldyna", "--out", str(out)]
+    assert main(args) == 0
+    summary = json.loads(out.with_suffix(".json").read_text())
+    assert summary["protocol"] == "unbalanced" and summary["seeds"] == [0, 1, 2, 3, 4]
+    assert list(summary["metrics"]) == ["fsr_head", "fsr_tail", "auc_all", "return", "wall_time_s"]
+    for arm, folder in (("a", declared / "causaldyna"), ("b", declared / "mbpo")):
+        results = [json.loads((folder / f"seed_{s}" / "result.json").read_text()) for s in range(5)]
+        assert summary["metrics"]["fsr_tail"][arm] == [r["sweep_summary"]["tail"] for r in results]
+        assert summary["metrics"]["auc_all"][arm] == [r["auc_ratio"]["fsr_all"] for r in results]
+    tail = summary["metrics"]["fsr_tail"]
+    assert tail["verdict"] == ("loss" if tail["mean_diff"] < -2 * tail["se_diff"] else "no loss detected")
+    assert f"--arm other={other} --method causaldyna --out {out}" in capsys.readouterr().out
+    # a folder of several methods needs --method; arms of two protocols do not pair
+    for arms, message in (
+        (["--arm", f"a={declared}", "--arm", f"b={other}"], "pick one with --method"),
+        (["--arm", f"a={declared}", "--arm", f"b={COMMITTED / 'puck-ood'}", "--method", "causaldyna"], "different protocols"),
+    ):
+        assert main(["compare", *arms, "--out", str(tmp_path / "x.md")]) == 2
+        assert message in capsys.readouterr().err

@@ -4,8 +4,9 @@
   cells predict real transitions, per value of the varied property. Counterfactual rollouts are only
   as good as the model at the counterfactual values, which the real data never showed it.
 - :func:`compare_arms`: two experiment folders that differ in one setting (e.g. ``precision``), seed by
-  seed: final-sweep FSR on seen and unseen values, return and wall time, with the seed-paired
-  difference and a verdict rule fixed in advance.
+  seed: final-sweep FSR on seen and unseen values (out-of-distribution) or on the head and tail values
+  (unbalanced), the AUCRatio of the unseen range / of all values, return and wall time, with the
+  seed-paired difference and a verdict rule fixed in advance.
 
 Both read only the files the runner wrote (and, for the model error, the cells' saved models, which
 are checkpoints: present only where the cells ran) and write a Markdown table and a machine-readable
@@ -33,8 +34,19 @@ from sb3_causaldyna.experiments.report import load_cells
 MODEL_ERROR_SEED = 20_000
 MODEL_ERROR_FILE = "model_error_by_property"
 
-#: Final-sweep measures :func:`compare_arms` compares.
-COMPARED_METRICS = ("fsr_seen", "fsr_unseen", "return")
+#: Per protocol, the measures :func:`compare_arms` compares: name -> (entry of ``result.json``, key), and ``return``.
+COMPARED_MEASURES: dict[str, dict[str, tuple[str, str]]] = {
+    "ood": {
+        "fsr_seen": ("sweep_summary", "seen"),
+        "fsr_unseen": ("sweep_summary", "unseen"),
+        "auc_unseen": ("auc_ratio", "fsr_test"),
+    },
+    "unbalanced": {
+        "fsr_head": ("sweep_summary", "head"),
+        "fsr_tail": ("sweep_summary", "tail"),
+        "auc_all": ("auc_ratio", "fsr_all"),
+    },
+}
 
 
 class AnalysisError(ValueError):
@@ -165,32 +177,45 @@ def model_error_by_property(out: str | Path, episodes: int = 3, seed: int = MODE
 
 
 # ------------------------------------------------------------------------------------ comparison of two arms
-def _arm(folder: Path) -> tuple[dict[int, dict[str, float]], str]:
-    """``seed -> metrics`` of the one method of an experiment folder, and the command of its first finished cell."""
-    cells = [c for c in load_cells(folder) if c["result"].get("status") == "finished"]
+def _arm(folder: Path, method: str | None = None) -> tuple[dict[int, dict[str, float]], str, str]:
+    """``seed -> metrics`` of the one method (or of ``method``) of an experiment folder, the command of its
+    first finished cell, and its protocol (``"ood"`` or ``"unbalanced"``)."""
+    cells = [c for c in load_cells(folder) if c["result"].get("status") == "finished" and (method is None or c["algo"] == method)]
     methods = sorted({c["algo"] for c in cells})
     if len(methods) != 1:
-        raise AnalysisError(f"{folder}: expected finished cells of one method, found {methods or 'none'}")
-    metrics = {}
+        which = f" ({method!r})" if method else ""
+        hint = " (pick one with --method)" if len(methods) > 1 else ""
+        raise AnalysisError(f"{folder}: expected finished cells of one method{which}, found {methods or 'none'}{hint}")
+    metrics, protocols = {}, set()
     for c in cells:
         summary = c["result"]["sweep_summary"]
-        if not {"seen", "unseen"} <= set(summary):
-            raise AnalysisError(f"{c['dir']}: compare needs the out-of-distribution protocol's seen / unseen FSR")
+        groups = set(summary)
+        protocol = "ood" if {"seen", "unseen"} <= groups else "unbalanced" if {"head", "tail"} <= groups else None
+        if protocol is None:
+            raise AnalysisError(
+                f"{c['dir']}: compare needs the out-of-distribution protocol's seen / unseen FSR or the unbalanced one's head / tail FSR"
+            )
+        protocols.add(protocol)
         metrics[c["seed"]] = {
-            "fsr_seen": float(summary["seen"]),
-            "fsr_unseen": float(summary["unseen"]),
+            **{name: float(c["result"][entry][key]) for name, (entry, key) in COMPARED_MEASURES[protocol].items()},
             "return": float(c["sweep"]["return"].mean()),
             "wall_time_s": float(c["result"]["wall_time_s"]),
         }
-    return metrics, str(cells[0]["result"].get("command", ""))
+    if len(protocols) != 1:
+        raise AnalysisError(f"{folder}: its cells are of several protocols ({sorted(protocols)})")
+    return metrics, str(cells[0]["result"].get("command", "")), protocols.pop()
 
 
-def compare_arms(arms: Mapping[str, str | Path], out: str | Path, title: str = "Comparison") -> dict[str, Any]:
+def compare_arms(
+    arms: Mapping[str, str | Path], out: str | Path, title: str = "Comparison", method: str | None = None
+) -> dict[str, Any]:
     """Two experiment folders of one method, differing in one setting, compared seed by seed on the final sweep.
 
-    For every seed both arms finished: FSR on the seen and the unseen property values, the mean episode
-    return of the sweep and the wall time; per measure the mean ± sample SD of each arm and the
-    seed-paired difference (second arm minus first) with its standard error. Verdict rule (fixed before
+    For every seed both arms finished: FSR on the seen and the unseen property values and the AUCRatio
+    of the unseen range (out-of-distribution), or FSR on the head and the tail values and the AUCRatio
+    of all values (unbalanced), the mean episode return of the sweep and the wall time; per measure the
+    mean ± sample SD of each arm and the seed-paired difference (second arm minus first) with its
+    standard error. Verdict rule (fixed before
     the runs it was made for): a measure shows a **loss** when the mean paired difference is below zero by
     more than two standard errors, otherwise **no loss detected**; with 3-5 seeds this detects only
     large losses, and "no loss detected" is not evidence of equality.
@@ -200,43 +225,50 @@ def compare_arms(arms: Mapping[str, str | Path], out: str | Path, title: str = "
     :param arms: two ``name -> experiment folder``, the reference first.
     :param out: the Markdown file to write.
     :param title: the table's heading.
-    :return: what the ``.json`` holds: ``arms``, ``seeds`` and per measure both arms' values, means, the
+    :param method: the method whose cells are compared (needed where a folder holds several; default: the
+        folders' one method).
+    :return: what the ``.json`` holds: ``arms``, ``seeds``, ``protocol`` and per measure both arms' values, means, the
         paired difference, its standard error and the verdict.
-    :raises AnalysisError: for other than two arms, an arm with other than one method or without finished
-        out-of-distribution cells, or no seed both arms finished.
+    :raises AnalysisError: for other than two arms, an arm with other than one method (or none of
+        ``method``) or without finished cells of a protocol it knows, arms of different protocols, or no
+        seed both arms finished.
     """
     if len(arms) != 2:
         raise AnalysisError(f"--arm: give exactly two (e.g. float32=DIR bfloat16=DIR), got {list(arms)}")
     names = list(arms)
-    loaded = [_arm(Path(arms[n])) for n in names]
-    values = [metrics for metrics, _ in loaded]
+    loaded = [_arm(Path(arms[n]), method) for n in names]
+    values = [metrics for metrics, _, _ in loaded]
+    protocols = [protocol for _, _, protocol in loaded]
+    if protocols[0] != protocols[1]:
+        raise AnalysisError(f"the arms {names} are of different protocols ({protocols[0]} and {protocols[1]})")
+    measures = (*COMPARED_MEASURES[protocols[0]], "return")
     seeds = sorted(set(values[0]) & set(values[1]))
     if not seeds:
         raise AnalysisError(f"the arms {names} have no finished seed in common")
     out = Path(out)
-    arm_args = " ".join(f"--arm {n}={arms[n]}" for n in names)
+    arm_args = " ".join(f"--arm {n}={arms[n]}" for n in names) + (f" --method {method}" if method else "")
     lines = [
         f"# {title}",
         "",
         "Commands:",
         "",
         "```bash",
-        *(command for _, command in loaded),
+        *(command for _, command, _ in loaded),
         f"causaldyna-experiment compare {arm_args} --out {out}",
         "```",
         "",
-        "| seed | " + " | ".join(f"{n} {m}" for m in COMPARED_METRICS for n in names) + " |",
-        "|---:|" + "---:|" * (len(COMPARED_METRICS) * 2),
+        "| seed | " + " | ".join(f"{n} {m}" for m in measures for n in names) + " |",
+        "|---:|" + "---:|" * (len(measures) * 2),
     ]
     for s in seeds:
-        lines.append(f"| {s} | " + " | ".join(f"{values[i][s][m]:.3f}" for m in COMPARED_METRICS for i in range(2)) + " |")
+        lines.append(f"| {s} | " + " | ".join(f"{values[i][s][m]:.3f}" for m in measures for i in range(2)) + " |")
     lines += [
         "",
         f"| metric | {names[0]} mean ± sd | {names[1]} mean ± sd | paired diff ({names[1]} - {names[0]}) ± se | verdict |",
         "|---|---:|---:|---:|---|",
     ]
-    summary: dict[str, Any] = {"arms": names, "seeds": seeds, "metrics": {}}
-    for m in (*COMPARED_METRICS, "wall_time_s"):
+    summary: dict[str, Any] = {"arms": names, "seeds": seeds, "protocol": protocols[0], "metrics": {}}
+    for m in (*measures, "wall_time_s"):
         a, b = ([values[i][s][m] for s in seeds] for i in range(2))
         diffs = [y - x for x, y in zip(a, b, strict=True)]
         (ma, sa), (mb, sb), (md, sd) = mean_std(a), mean_std(b), mean_std(diffs)

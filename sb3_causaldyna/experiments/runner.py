@@ -774,6 +774,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--arm", action="append", required=True, metavar="NAME=FOLDER", help="an arm (twice: the reference first)")
     p.add_argument("--out", required=True, help="Markdown file to write (a .json is written beside it)")
     p.add_argument("--title", default="Comparison", help="heading of the table")
+    p.add_argument("--method", default=None, help="the method compared, where a folder holds several (e.g. causaldyna)")
     return parser
 
 
@@ -802,7 +803,7 @@ def _analysis(args: argparse.Namespace) -> int:
         if name in arms:
             raise UsageError(f"--arm {item!r}: the name {name!r} is given twice")
         arms[name] = folder
-    compare_arms(arms, args.out, args.title)
+    compare_arms(arms, args.out, args.title, method=args.method)
     print(Path(args.out).read_text(), end="")
     return 0
 
