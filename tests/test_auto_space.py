@@ -17,7 +17,11 @@ from stable_baselines3.common.logger import configure
 
 from sb3_causaldyna import MBPO, CausalDyna
 from sb3_causaldyna.auto_space import RangeExtension, auto_distribution, describe
+from sb3_causaldyna.common.hyperparams import parse_overrides
 from sb3_causaldyna.common.real_buffer import real_episode_count
+from sb3_causaldyna.experiments.cell import build_model
+from sb3_causaldyna.experiments.config import load_config
+from sb3_causaldyna.experiments.runner import prepare_experiment
 from sb3_causaldyna_envs import Choice
 
 
@@ -269,6 +273,33 @@ def test_bad_auto_parameters_raise_value_error_naming_them(kwargs, match):
 def test_mbpo_refuses_the_auto_options():
     with pytest.raises(ValueError, match="counterfactual_temperature=1.0: MBPO has no counterfactual rollouts"):
         MBPO("PuckMass-v0", counterfactual_temperature=1.0)
+
+
+def test_the_experiment_runner_takes_auto_for_causaldyna_and_checks_its_options_before_running(tmp_path):
+    """``--hyperparams counterfactual_space=auto``: CausalDyna's cells use it, MBPO's do not get it."""
+    overrides = parse_overrides(["gradient_steps=1", "counterfactual_space=auto", "counterfactual_temperature=0.5"])
+    plan = prepare_experiment(
+        "unbalanced", "PuckMass-v0", tmp_path / "exp", algos=["causaldyna", "mbpo"], seeds=[0, 1], hyperparams=overrides
+    )
+    entries = {spec.config.algo: spec.config.entry for spec in plan.specs}
+    assert entries["causaldyna"]["counterfactual_space"] == "auto" and entries["causaldyna"]["counterfactual_temperature"] == 0.5
+    assert "counterfactual_space" not in entries["mbpo"] and entries["mbpo"]["gradient_steps"] == 1
+    config = next(spec.config for spec in plan.specs if spec.config.algo == "causaldyna")
+    model = build_model(config, make_vec_env(plan.env_id, n_envs=1, seed=0), seed=0, device="cpu")
+    assert model.auto_counterfactual_space and model.counterfactual_temperature == 0.5
+    assert not (tmp_path / "exp").exists(), "prepare_experiment writes nothing"
+    with pytest.raises(ValueError, match="counterfactual_temperature=-1 must be a finite number >= 0"):
+        prepare_experiment(
+            "ood",
+            "PuckMass-v0",
+            tmp_path / "bad",
+            algos=["causaldyna"],
+            seeds=[0],
+            hyperparams={**overrides, "counterfactual_temperature": -1},
+        )
+    # the auto options do not apply to MBPO (a YAML entry that gives them fails, naming the key)
+    with pytest.raises(ValueError, match="key 'counterfactual_extension' does not apply to mbpo"):
+        load_config("mbpo", "PuckMass-v0", {"counterfactual_extension": 1.0})
 
 
 def test_episode_count_of_a_replay_buffer():
