@@ -195,8 +195,7 @@ class MBPO(SAC):
         is_env_id = isinstance(policy, str) and policy not in self.policy_aliases
         if env is None and (is_env_id or not isinstance(policy, (str, type))):
             policy, env = "MlpPolicy", policy
-        counterfactual_kwargs = ("counterfactual_ratio", "counterfactual_space", *_AUTO_SPACE_KWARGS)
-        for name in counterfactual_kwargs:
+        for name in ("counterfactual_ratio", "counterfactual_space", *_AUTO_SPACE_KWARGS):
             if name in kwargs:
                 raise ValueError(
                     f"{name}={kwargs[name]!r}: {type(self).__name__} has no counterfactual rollouts; use CausalDyna for that"
