@@ -114,16 +114,17 @@ def branch_values(model, branches, index: int = MASS) -> tuple[np.ndarray, np.nd
 
 
 class RefitRecorder:
-    """M, the buffer's masses and its episode count as the hook on the branch start states sees them, refit by refit."""
+    """M as the hook on the branch start states drew from it, with the buffer's masses and episode count then, refit by refit."""
 
     def __init__(self, model):
         self.model, self.seen = model, []
         hook = model._branch_start_states
 
         def recording(states):
+            out = hook(states)
             m = model.counterfactual_space.distributions["mass"]
             self.seen.append((m, buffer_masses(model), real_episode_count(model.replay_buffer)))
-            return hook(states)
+            return out
 
         model._branch_start_states = recording
 

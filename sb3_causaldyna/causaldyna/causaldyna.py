@@ -104,13 +104,6 @@ class CausalDyna(MBPO):
         """Whether ``M`` is rebuilt from the real data at every refit (``counterfactual_space="auto"``)."""
         return isinstance(self.counterfactual_space_spec, str) and self.counterfactual_space_spec == AUTO
 
-    def refit_and_rollout(self) -> None:
-        """MBPO's refit and rollouts; with ``counterfactual_space="auto"``, ``M`` is rebuilt from the
-        real replay buffer first, so that this refit's counterfactual branches draw from it."""
-        if self.auto_counterfactual_space and self.counterfactual_space is not None:
-            self.update_counterfactual_space()
-        super().refit_and_rollout()
-
     def update_counterfactual_space(self) -> None:
         """``counterfactual_space="auto"``: rebuild every property's ``M`` from the values (in
         physical units) that the real replay buffer holds now, and log it under ``counterfactual/``:
@@ -138,7 +131,11 @@ class CausalDyna(MBPO):
 
     def _branch_start_states(self, states: th.Tensor) -> tuple[th.Tensor, int]:
         """The paper's Alg. 1: the first ``round(counterfactual_ratio * n)`` start states get their
-        properties replaced by draws from ``M`` (in the env's observed units)."""
+        properties replaced by draws from ``M`` (in the env's observed units). With
+        ``counterfactual_space="auto"``, ``M`` is first rebuilt from the real replay buffer
+        (:meth:`update_counterfactual_space`): the hook runs once per refit, before its rollouts."""
+        if self.auto_counterfactual_space and self.counterfactual_space is not None:
+            self.update_counterfactual_space()
         n_cf = int(round(self.counterfactual_ratio * states.shape[0])) if self.counterfactual_space else 0
         if n_cf:
             states[:n_cf] = self.counterfactual_space.intervene(states[:n_cf], self._model_rng)
