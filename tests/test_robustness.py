@@ -202,6 +202,17 @@ def test_load_with_another_env_reads_its_metadata(tmp_path):
         CausalDyna.load(tmp_path / "cd.zip", env=NoMetadataPuck())
 
 
+def test_set_env_reads_the_new_envs_metadata_like_load():
+    model = tiny(CausalDyna, "PuckMass-v0")
+    declared = model.counterfactual_space
+    unbalanced = gym.make("PuckMassUnbalanced-v0")
+    with pytest.warns(UserWarning, match=r"M \(counterfactual_space='env'\) is now"):
+        model.set_env(unbalanced)
+    assert model.counterfactual_space.distributions == unbalanced.unwrapped.test_distributions != declared.distributions
+    with pytest.raises(ValueError, match=r"does not fit this env: its ensemble has no reward head"), pytest.warns(UserWarning):
+        model.set_env(NoMetadataPuck())
+
+
 class RewardOnlyPuck(NoMetadataPuck):
     """PuckMass-v0's spaces and a reward function, but no layout (so no constant entries, no clock)."""
 

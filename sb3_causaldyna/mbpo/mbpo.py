@@ -404,6 +404,18 @@ class MBPO(SAC):
     def _resolve_env_metadata(self) -> None:
         self._set_observation_roles(self._observation_roles())
 
+    def set_env(self, env: GymEnv, force_reset: bool = True) -> None:
+        """SB3's ``set_env``, then the new env's metadata read as :meth:`load` reads it
+        (:meth:`_adopt_env_metadata`: its reward function, clocks and, for CausalDyna, ``M``), so the
+        model transitions follow the env the model now trains on.
+
+        :param env: the new environment (same spaces, checked by SB3).
+        :param force_reset: as SB3's.
+        """
+        super().set_env(env, force_reset=force_reset)
+        if getattr(self, "_metadata_resolved", False) and getattr(self, "dynamics_model", None) is not None:
+            self._adopt_env_metadata()
+
     def _adopt_env_metadata(self) -> None:
         """On ``load(path, env=...)``: resolve the metadata against the given env, as ``__init__`` does.
 
