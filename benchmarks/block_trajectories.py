@@ -1,0 +1,129 @@
+"""Where does a trained TriFinger policy move the block? A diagnostic for runs whose FSR stays at 0.
+
+Loads a saved model (any SB3 algorithm of this package), runs deterministic episodes on a task with
+the evaluation seeds of the experiment runner, and records the block's start, end and largest
+displacement, its closest approach to the goal, the end-of-episode fractional success and the
+episode's reward-term sums. A policy that never touches the block, one that pushes it but not towards
+the goal, and one that reaches the goal and loses it look different here, while their FSR is the same 0.
+
+Usage::
+
+    python benchmarks/block_trajectories.py /work/runs/pushing-ood/sac/seed_0/checkpoint/step_100000/model.zip \\
+        --env PushingMass-v0 --episodes 10 --out results/experiments/pushing-ood-pilot/block_trajectories_sac
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import sys
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import torch as th
+from stable_baselines3.common.base_class import BaseAlgorithm
+
+import sb3_causaldyna_envs  # noqa: F401  (registers the task ids)
+from sb3_causaldyna import MBPO, CausalDyna
+from sb3_causaldyna.experiments.records import machine_description, source_commit
+
+EVAL_SEED = 10_000
+
+
+def load_any(path: str) -> BaseAlgorithm:
+    """The saved model, whichever of SAC, MBPO and CausalDyna wrote it."""
+    from stable_baselines3 import SAC
+
+    errors = []
+    for cls in (CausalDyna, MBPO, SAC):
+        try:
+            return cls.load(path, device="cpu")
+        except (ValueError, KeyError, RuntimeError) as exc:
+            errors.append(f"{cls.__name__}: {exc}")
+    raise ValueError(f"{path}: no algorithm of this package loads it ({'; '.join(errors)})")
+
+
+def episode_record(model: BaseAlgorithm, env: gym.Env, seed: int) -> dict:
+    """One deterministic episode: the block's path relative to its start and to the goal (metres)."""
+    layout = env.unwrapped.observation_layout
+    block, goal = layout.slice("object_position"), layout.slice("goal_position")
+    obs, _ = env.reset(seed=seed)
+    physical = [layout.to_physical(obs[None])[0]]
+    info: dict = {}
+    done = False
+    while not done:
+        action, _ = model.predict(obs, deterministic=True)
+        obs, _, terminated, truncated, info = env.step(action)
+        physical.append(layout.to_physical(obs[None])[0])
+        done = terminated or truncated
+    path = np.asarray(physical)
+    start, goal_xy = path[0, block][:2], path[0, goal][:2]
+    xy = path[:, block][:, :2]
+    to_goal = np.linalg.norm(xy - goal_xy, axis=1)
+    return {
+        "seed": seed,
+        "block_start_xy": start.round(4).tolist(),
+        "block_end_xy": xy[-1].round(4).tolist(),
+        "goal_xy": goal_xy.round(4).tolist(),
+        "largest_displacement_m": float(np.linalg.norm(xy - start, axis=1).max()),
+        "start_distance_to_goal_m": float(to_goal[0]),
+        "closest_distance_to_goal_m": float(to_goal.min()),
+        "end_distance_to_goal_m": float(to_goal[-1]),
+        "fractional_success_end": float(info.get("fractional_success", float("nan"))),
+        "reward_terms": {k: float(v) for k, v in info.get("episode_reward_terms", {}).items()},
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("model", help="a saved model .zip")
+    parser.add_argument("--env", default="PushingMass-v0")
+    parser.add_argument("--episodes", type=int, default=10)
+    parser.add_argument("--seed", type=int, default=EVAL_SEED, help="first episode seed (the runner's evaluation seed)")
+    parser.add_argument("--out", required=True, help="path of the .json and .md, without suffix")
+    args = parser.parse_args(argv)
+    if args.episodes < 1:
+        parser.error(f"--episodes {args.episodes}: must be >= 1")
+    th.set_num_threads(1)
+    model = load_any(args.model)
+    env = gym.make(args.env)
+    rows = [episode_record(model, env, args.seed + k) for k in range(args.episodes)]
+    record = {
+        "command": "python " + " ".join(shlex.quote(a) for a in sys.argv),
+        "commit": source_commit(),
+        "model": args.model,
+        "algorithm": type(model).__name__,
+        "num_timesteps": int(model.num_timesteps),
+        "env": args.env,
+        "episodes": rows,
+        "machine": machine_description(),
+    }
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.with_suffix(".json").write_text(json.dumps(record, indent=2))
+    lines = [
+        f"# Block trajectories: {record['algorithm']} after {record['num_timesteps']:,} env steps on {args.env}",
+        "",
+        f"`{record['command']}`; commit {record['commit']}; deterministic actions; metres in the arena's x-y plane.",
+        "",
+        "| seed | block start -> end | goal | largest displacement | distance to goal: start / closest / end | FS at the end |",
+        "|---:|---|---|---:|---|---:|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['seed']} | {r['block_start_xy']} -> {r['block_end_xy']} | {r['goal_xy']} | {r['largest_displacement_m']:.3f} | "
+            f"{r['start_distance_to_goal_m']:.3f} / {r['closest_distance_to_goal_m']:.3f} / {r['end_distance_to_goal_m']:.3f} | "
+            f"{r['fractional_success_end']:.2f} |"
+        )
+    moved = np.mean([r["largest_displacement_m"] for r in rows])
+    closer = np.mean([r["start_distance_to_goal_m"] - r["end_distance_to_goal_m"] for r in rows])
+    lines += ["", f"Mean largest displacement {moved:.3f} m; mean change of the distance to the goal {-closer:+.3f} m."]
+    out.with_suffix(".md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
