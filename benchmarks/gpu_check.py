@@ -55,26 +55,14 @@ from stable_baselines3.common.utils import get_device
 from sb3_causaldyna import CausalDyna
 from sb3_causaldyna.common.devices import device_mismatches
 from sb3_causaldyna.common.fused_sac.equivalence import CASES, compare_with_sb3
+from sb3_causaldyna.common.hyperparams import TINY_MODEL_BASED
 from sb3_causaldyna.experiments.records import machine_description, software_versions, source_commit, write_json
 
 ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_OUT = ROOT / "results" / "benchmarks" / "gpu_check"
 
-#: ``--tiny`` settings of the CausalDyna run (check 2): seconds on one CPU core.
-TINY_RUN = dict(
-    gradient_steps=1,
-    batch_size=64,
-    ensemble_size=3,
-    n_elites=2,
-    model_net_arch=(32, 32),
-    model_train_freq=100,
-    rollout_length=4,
-    n_rollouts=200,
-    model_max_epochs=3,
-    model_epoch_size=512,
-    model_first_fit_max_epochs=20,
-    policy_kwargs=dict(net_arch=[32, 32]),
-)
+#: ``--tiny`` settings of the CausalDyna run (check 2): seconds on one CPU core (its ``learning_starts`` is replaced).
+TINY_RUN = TINY_MODEL_BASED
 #: ``--tiny`` model side of the speed comparison (check 3), as ``bench_training.py --model-kwargs``.
 TINY_BENCH_MODEL = [
     "ensemble_size=2",

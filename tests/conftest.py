@@ -6,6 +6,7 @@ of the tiny configurations, as SB3's tests keep one per algorithm.
 
 from __future__ import annotations
 
+import copy
 from typing import Any
 
 import pytest
@@ -14,26 +15,12 @@ from stable_baselines3 import SAC
 from stable_baselines3.common.logger import configure
 
 from sb3_causaldyna import MBPO, CausalDyna
+from sb3_causaldyna.common.hyperparams import TINY_MODEL_BASED
 
 th.set_num_threads(1)
 
-#: Tiny model-based settings on PuckMass-v0: small networks and batches, one SAC update per env step,
-#: learning from step 300, a refit every 100 steps (the first to convergence, capped at 20 epochs).
-TINY: dict[str, Any] = dict(
-    learning_starts=300,
-    gradient_steps=1,
-    batch_size=64,
-    ensemble_size=3,
-    n_elites=2,
-    model_net_arch=(32, 32),
-    model_train_freq=100,
-    rollout_length=4,
-    n_rollouts=200,
-    model_max_epochs=3,
-    model_epoch_size=512,
-    model_first_fit_max_epochs=20,
-    policy_kwargs=dict(net_arch=[32, 32]),
-)
+#: Tiny model-based settings on PuckMass-v0 (the package's smoke-test settings; copied so a test may edit them).
+TINY: dict[str, Any] = copy.deepcopy(TINY_MODEL_BASED)
 
 #: SAC at the same SAC settings.
 TINY_SAC: dict[str, Any] = {k: TINY[k] for k in ("learning_starts", "gradient_steps", "batch_size", "policy_kwargs")}

@@ -330,3 +330,26 @@ GROUP_LABELS: dict[str, str] = {
     "tail": "tail values",
     "all": "all values, equally weighted",
 }
+
+
+# ------------------------------------------------------------------------------------ smoke tests
+
+#: Tiny model-based settings (CausalDyna, MBPO) for checks that must run in seconds on one CPU core: the
+#: test suite's and ``benchmarks/gpu_check.py --tiny``'s. Small networks and batches, one SAC update per
+#: env step, learning from step 300, a refit every 100 steps (the first to convergence, capped at 20
+#: epochs). Not for learning anything but the tests' toy tasks.
+TINY_MODEL_BASED: dict[str, Any] = dict(
+    learning_starts=300,
+    gradient_steps=1,
+    batch_size=64,
+    ensemble_size=3,
+    n_elites=2,
+    model_net_arch=(32, 32),
+    model_train_freq=100,
+    rollout_length=4,
+    n_rollouts=200,
+    model_max_epochs=3,
+    model_epoch_size=512,
+    model_first_fit_max_epochs=20,
+    policy_kwargs=dict(net_arch=[32, 32]),
+)
