@@ -3,8 +3,11 @@
 Loads a saved model (any SB3 algorithm of this package), runs deterministic episodes on a task with
 the evaluation seeds of the experiment runner, and records the block's start, end and largest
 displacement, its closest approach to the goal, the end-of-episode fractional success and the
-episode's reward-term sums. A policy that never touches the block, one that pushes it but not towards
-the goal, and one that reaches the goal and loses it look different here, while their FSR is the same 0.
+episode's reward-term sums, how often the block is tilted (rolled rather than slid) and how often its
+observed quaternion flips sign (PyBullet's ``q`` and ``-q`` are the same orientation; a flip is a jump in
+the observation that no model of the state can predict). A policy that never touches the block, one that
+pushes it but not towards the goal, one that rolls it, and one that reaches the goal and loses it look
+different here, while their FSR is the same 0.
 
 Usage::
 
@@ -44,10 +47,27 @@ def load_any(path: str) -> BaseAlgorithm:
     raise ValueError(f"{path}: no algorithm of this package loads it ({'; '.join(errors)})")
 
 
+#: A block whose own z axis is more than this far from vertical is tilted (degrees).
+TILT_DEG = 25.0
+
+
+def tilt_deg(quaternions: np.ndarray) -> np.ndarray:
+    """Angle between the block's own z axis and the vertical, per ``(x, y, z, w)`` quaternion (degrees)."""
+    x, y = quaternions[:, 0], quaternions[:, 1]
+    return np.degrees(np.arccos(np.clip(1.0 - 2.0 * (x * x + y * y), -1.0, 1.0)))
+
+
+def sign_flips(quaternions: np.ndarray) -> int:
+    """Steps where the observed quaternion jumps to (nearly) minus its previous value."""
+    q0, q1 = quaternions[:-1], quaternions[1:]
+    return int(np.sum((np.abs(q1 - q0).max(axis=1) > 0.5) & (np.abs(q1 + q0).max(axis=1) < 0.5)))
+
+
 def episode_record(model: BaseAlgorithm, env: gym.Env, seed: int) -> dict:
     """One deterministic episode: the block's path relative to its start and to the goal (metres)."""
     layout = env.unwrapped.observation_layout
     block, goal = layout.slice("object_position"), layout.slice("goal_position")
+    orientation = layout.slice("object_orientation")
     obs, _ = env.reset(seed=seed)
     physical = [layout.to_physical(obs[None])[0]]
     info: dict = {}
@@ -63,6 +83,7 @@ def episode_record(model: BaseAlgorithm, env: gym.Env, seed: int) -> dict:
     to_goal = np.linalg.norm(xy - goal_xy, axis=1)
     return {
         "seed": seed,
+        "steps": len(path) - 1,
         "block_start_xy": start.round(4).tolist(),
         "block_end_xy": xy[-1].round(4).tolist(),
         "goal_xy": goal_xy.round(4).tolist(),
@@ -71,6 +92,8 @@ def episode_record(model: BaseAlgorithm, env: gym.Env, seed: int) -> dict:
         "closest_distance_to_goal_m": float(to_goal.min()),
         "end_distance_to_goal_m": float(to_goal[-1]),
         "fractional_success_end": float(info.get("fractional_success", float("nan"))),
+        "tilted_share": float(np.mean(tilt_deg(path[1:, orientation]) > TILT_DEG)),
+        "quaternion_sign_flips": sign_flips(path[:, orientation]),
         "reward_terms": {k: float(v) for k, v in info.get("episode_reward_terms", {}).items()},
     }
 
@@ -107,18 +130,25 @@ def main(argv: list[str] | None = None) -> int:
         "",
         f"`{record['command']}`; commit {record['commit']}; deterministic actions; metres in the arena's x-y plane.",
         "",
-        "| seed | block start -> end | goal | largest displacement | distance to goal: start / closest / end | FS at the end |",
-        "|---:|---|---|---:|---|---:|",
+        f"| seed | block start -> end | goal | largest displacement | distance to goal: start / closest / end | FS at the end | steps tilted > {TILT_DEG:.0f} deg | quaternion sign flips |",
+        "|---:|---|---|---:|---|---:|---:|---:|",
     ]
     for r in rows:
         lines.append(
             f"| {r['seed']} | {r['block_start_xy']} -> {r['block_end_xy']} | {r['goal_xy']} | {r['largest_displacement_m']:.3f} | "
             f"{r['start_distance_to_goal_m']:.3f} / {r['closest_distance_to_goal_m']:.3f} / {r['end_distance_to_goal_m']:.3f} | "
-            f"{r['fractional_success_end']:.2f} |"
+            f"{r['fractional_success_end']:.2f} | {r['tilted_share']:.0%} | {r['quaternion_sign_flips']} |"
         )
     moved = np.mean([r["largest_displacement_m"] for r in rows])
     closer = np.mean([r["start_distance_to_goal_m"] - r["end_distance_to_goal_m"] for r in rows])
-    lines += ["", f"Mean largest displacement {moved:.3f} m; mean change of the distance to the goal {-closer:+.3f} m."]
+    tilted = np.mean([r["tilted_share"] for r in rows])
+    flips = sum(r["quaternion_sign_flips"] for r in rows)
+    steps = sum(r["steps"] for r in rows)
+    lines += [
+        "",
+        f"Mean largest displacement {moved:.3f} m; mean change of the distance to the goal {-closer:+.3f} m; block tilted "
+        f"more than {TILT_DEG:.0f} deg in {tilted:.0%} of the steps; {flips} quaternion sign flips in {steps} steps.",
+    ]
     out.with_suffix(".md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     return 0

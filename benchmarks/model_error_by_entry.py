@@ -1,0 +1,173 @@
+"""Which observation entries does a trained world model predict, and does it predict the block's motion?
+
+A diagnostic for model-based runs on the TriFinger tasks. ``causaldyna-experiment model-error`` gives
+one number per property value (the mean over all dynamic entries); this script splits the one-step
+error of a saved CausalDyna / MBPO model by observation field, on real transitions of the model's own
+policy:
+
+- per field, the MSE of the elites' mean predicted change in the model's normalised target units
+  (1.0 = the variance of its training targets), and the same for the "no change" prediction, so that a
+  field the model does not beat "nothing moves" stands out;
+- for the block (``object_position``), in metres: the mean true displacement per step and the mean
+  error of the predicted displacement, on all steps and on the steps where the block moved more than
+  1 mm (contact), where predicting the pushes is what a model of pushing is for.
+
+Usage::
+
+    python benchmarks/model_error_by_entry.py /work/runs/pushing-ood/causaldyna/seed_0/checkpoint/step_100000/model.zip \\
+        --env PushingMass-v0 --episodes 5 --out results/experiments/pushing-ood-pilot/model_error_by_entry_causaldyna
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import sys
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import torch as th
+from block_trajectories import load_any
+
+import sb3_causaldyna_envs  # noqa: F401  (registers the task ids)
+from sb3_causaldyna import MBPO
+from sb3_causaldyna.common.hyperparams import EVAL_SEED
+from sb3_causaldyna.experiments.records import machine_description, source_commit
+
+#: A step moves the block when its centre moves more than this (metres).
+MOVING_M = 1e-3
+
+
+def load_model_based(path: str) -> MBPO:
+    """The saved CausalDyna or MBPO model."""
+    model = load_any(path)
+    if not isinstance(model, MBPO):
+        raise ValueError(f"{path}: a {type(model).__name__} model has no world model")
+    return model
+
+
+def real_transitions(model: MBPO, env: gym.Env, episodes: int, seed: int, deterministic: bool) -> tuple[np.ndarray, ...]:
+    """``(obs, scaled actions, next obs)`` of ``episodes`` real episodes of the model's policy."""
+    obs_l, act_l, next_l = [], [], []
+    for episode in range(episodes):
+        obs, _ = env.reset(seed=seed + episode)
+        done = False
+        while not done:
+            action, _ = model.predict(obs, deterministic=deterministic)
+            next_obs, _, terminated, truncated, _ = env.step(action)
+            obs_l.append(obs)
+            act_l.append(model.policy.scale_action(action))  # the model sees actions in [-1, 1]
+            next_l.append(next_obs)
+            obs, done = next_obs, terminated or truncated
+    return np.array(obs_l, np.float32), np.array(act_l, np.float32), np.array(next_l, np.float32)
+
+
+def predicted_next(model: MBPO, obs: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The elites' mean predicted next observation and its normalised change (dynamic entries)."""
+    dynamics = model.dynamics_model
+    ensemble, n, idx = dynamics.ensemble, dynamics.n_dynamic, dynamics.dynamic_idx.cpu().numpy()
+    with th.no_grad():
+        o, a = th.as_tensor(obs), th.as_tensor(actions)
+        x = ensemble.normalize_inputs(th.cat([o, a], 1)).expand(ensemble.elites.numel(), -1, -1)
+        mean, _ = ensemble(x, ensemble.elites)
+        normalised = mean.mean(0)[:, :n]
+        delta = normalised * ensemble.target_std[:n] + ensemble.target_mean[:n]
+    nxt = obs.copy()
+    nxt[:, idx] += delta.numpy()
+    return nxt, normalised.numpy()
+
+
+def error_by_field(model: MBPO, layout, obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray) -> dict:
+    """Per-field normalised MSE (model and "no change") and the block's displacement errors in metres."""
+    dynamics = model.dynamics_model
+    ensemble, n, idx = dynamics.ensemble, dynamics.n_dynamic, dynamics.dynamic_idx.cpu().numpy()
+    mean, std = ensemble.target_mean[:n].numpy(), ensemble.target_std[:n].numpy()
+    target = (next_obs[:, idx] - obs[:, idx] - mean) / std
+    no_change = (0.0 - mean) / std
+    pred_next, pred = predicted_next(model, obs, actions)
+    column = {int(i): k for k, i in enumerate(idx)}
+    fields = {}
+    for name, sl in layout.slices.items():
+        cols = [column[i] for i in range(sl.start, sl.stop) if i in column]
+        if not cols:
+            continue  # constant or copied forward (clocks, properties, goal): not predicted
+        fields[name] = {
+            "model_mse": float(((pred[:, cols] - target[:, cols]) ** 2).mean()),
+            "no_change_mse": float(((no_change[cols] - target[:, cols]) ** 2).mean()),
+        }
+    block = layout.slice("object_position")
+    true_xyz = layout.to_physical(next_obs)[:, block] - layout.to_physical(obs)[:, block]
+    pred_xyz = layout.to_physical(pred_next)[:, block] - layout.to_physical(obs)[:, block]
+    true_norm = np.linalg.norm(true_xyz, axis=1)
+    err_norm = np.linalg.norm(pred_xyz - true_xyz, axis=1)
+    moving = true_norm > MOVING_M
+    block_m = {
+        "steps": int(len(obs)),
+        "moving_steps": int(moving.sum()),
+        "mean_true_displacement_m": float(true_norm.mean()),
+        "mean_error_m": float(err_norm.mean()),
+        "moving_mean_true_displacement_m": float(true_norm[moving].mean()) if moving.any() else None,
+        "moving_mean_error_m": float(err_norm[moving].mean()) if moving.any() else None,
+        "moving_mean_predicted_displacement_m": float(np.linalg.norm(pred_xyz[moving], axis=1).mean()) if moving.any() else None,
+    }
+    return {"fields": fields, "block": block_m}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("model", help="a saved CausalDyna or MBPO .zip")
+    parser.add_argument("--env", default="PushingMass-v0")
+    parser.add_argument("--episodes", type=int, default=5)
+    parser.add_argument("--seed", type=int, default=EVAL_SEED, help="seed of the first episode")
+    parser.add_argument("--stochastic", action="store_true", help="sample actions (as in training) instead of the mean")
+    parser.add_argument("--out", required=True, help="output path without suffix (.json and .md are written)")
+    args = parser.parse_args(argv)
+    if args.episodes < 1:
+        parser.error(f"--episodes {args.episodes}: must be >= 1")
+    th.set_num_threads(1)
+    model = load_model_based(args.model)
+    env = gym.make(args.env)
+    layout = env.unwrapped.observation_layout
+    data = real_transitions(model, env, args.episodes, args.seed, not args.stochastic)
+    env.close()
+    result = error_by_field(model, layout, *data)
+    command = "python benchmarks/model_error_by_entry.py " + shlex.join(sys.argv[1:] if argv is None else argv)
+    record = {"command": command, "commit": source_commit(), "machine": machine_description(), **result}
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.with_suffix(".json").write_text(json.dumps(record, indent=2) + "\n")
+    b = result["block"]
+    lines = [
+        f"# World-model one-step error by observation field: {Path(args.model).name} on {args.env}",
+        "",
+        f"`{command}`; commit {record['commit']}; {args.episodes} real episodes of the model's "
+        f"{'sampled' if args.stochastic else 'deterministic'} policy, {b['steps']} transitions.",
+        "",
+        "MSE of the elites' mean predicted change in the model's normalised target units (1.0 = the variance of "
+        'its training targets), against predicting "no change":',
+        "",
+        "| field | model | no change | model / no change |",
+        "|---|---:|---:|---:|",
+        *(
+            f"| {name} | {v['model_mse']:.3f} | {v['no_change_mse']:.3f} | {v['model_mse'] / max(v['no_change_mse'], 1e-12):.2f} |"
+            for name, v in result["fields"].items()
+        ),
+        "",
+        f"The block's centre, metres per step: mean true displacement {b['mean_true_displacement_m']:.5f}, mean error "
+        f"of the predicted displacement {b['mean_error_m']:.5f} (all {b['steps']} steps).",
+    ]
+    if b["moving_steps"]:
+        lines.append(
+            f"On the {b['moving_steps']} steps where the block moved more than {MOVING_M * 1000:.0f} mm: true "
+            f"{b['moving_mean_true_displacement_m']:.5f}, predicted {b['moving_mean_predicted_displacement_m']:.5f}, "
+            f"error {b['moving_mean_error_m']:.5f}."
+        )
+    out.with_suffix(".md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
