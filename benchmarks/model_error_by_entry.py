@@ -34,6 +34,7 @@ from block_trajectories import load_any
 import sb3_causaldyna_envs  # noqa: F401  (registers the task ids)
 from sb3_causaldyna import MBPO
 from sb3_causaldyna.common.hyperparams import EVAL_SEED
+from sb3_causaldyna.experiments.analysis import real_transitions
 from sb3_causaldyna.experiments.records import machine_description, source_commit
 
 #: A step moves the block when its centre moves more than this (metres).
@@ -46,22 +47,6 @@ def load_model_based(path: str) -> MBPO:
     if not isinstance(model, MBPO):
         raise ValueError(f"{path}: a {type(model).__name__} model has no world model")
     return model
-
-
-def real_transitions(model: MBPO, env: gym.Env, episodes: int, seed: int, deterministic: bool) -> tuple[np.ndarray, ...]:
-    """``(obs, scaled actions, next obs)`` of ``episodes`` real episodes of the model's policy."""
-    obs_l, act_l, next_l = [], [], []
-    for episode in range(episodes):
-        obs, _ = env.reset(seed=seed + episode)
-        done = False
-        while not done:
-            action, _ = model.predict(obs, deterministic=deterministic)
-            next_obs, _, terminated, truncated, _ = env.step(action)
-            obs_l.append(obs)
-            act_l.append(model.policy.scale_action(action))  # the model sees actions in [-1, 1]
-            next_l.append(next_obs)
-            obs, done = next_obs, terminated or truncated
-    return np.array(obs_l, np.float32), np.array(act_l, np.float32), np.array(next_l, np.float32)
 
 
 def predicted_next(model: MBPO, obs: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -130,7 +115,7 @@ def main(argv: list[str] | None = None) -> int:
     model = load_model_based(args.model)
     env = gym.make(args.env)
     layout = env.unwrapped.observation_layout
-    data = real_transitions(model, env, args.episodes, args.seed, not args.stochastic)
+    data = real_transitions(model, env, args.episodes, args.seed, deterministic=not args.stochastic)
     env.close()
     result = error_by_field(model, layout, *data)
     command = "python benchmarks/model_error_by_entry.py " + shlex.join(sys.argv[1:] if argv is None else argv)

@@ -65,14 +65,24 @@ def _saved_model(cell_dir: Path) -> Path:
     raise AnalysisError(f"{cell_dir}: no saved model (checkpoints are not committed: run this where the cells ran)")
 
 
-def _real_transitions(model: Any, env: Any, name: str, value: float, episodes: int, seed: int) -> tuple[np.ndarray, ...]:
-    """``episodes`` real episodes of ``model``'s deterministic policy with property ``name`` set to ``value``."""
+def real_transitions(
+    model: Any, env: Any, episodes: int, seed: int, options: dict | None = None, deterministic: bool = True
+) -> tuple[np.ndarray, ...]:
+    """``(obs, actions scaled to [-1, 1], next obs)`` of ``episodes`` real episodes of ``model``'s policy.
+
+    :param model: a trained SB3 algorithm.
+    :param env: the (unwrapped or Gymnasium-wrapped) env to run.
+    :param episodes: the number of episodes; episode ``k`` is reset with seed ``seed + k``.
+    :param seed: the seed of the first episode.
+    :param options: ``reset`` options of every episode (e.g. ``{"mass": 0.05}``; ``None``: the env's draws).
+    :param deterministic: the policy's mean action instead of a sample.
+    """
     obs_l, act_l, next_l = [], [], []
     for episode in range(episodes):
-        obs, _ = env.reset(seed=seed + episode, options={name: value})
+        obs, _ = env.reset(seed=seed + episode, options=options)
         done = False
         while not done:
-            action, _ = model.predict(obs, deterministic=True)
+            action, _ = model.predict(obs, deterministic=deterministic)
             next_obs, _, terminated, truncated, _ = env.step(action)
             obs_l.append(obs)
             act_l.append(model.policy.scale_action(action))  # the model sees actions in [-1, 1]
@@ -137,7 +147,7 @@ def model_error_by_property(out: str | Path, episodes: int = 3, seed: int = MODE
             algo = cell_dir.parent.name
             model = get_algorithm_class(algo).load(_saved_model(cell_dir), device="cpu")
             for value in values:
-                data = _real_transitions(model, env, name, float(value), int(episodes), int(seed))
+                data = real_transitions(model, env, int(episodes), int(seed), options={name: float(value)})
                 rows.append(
                     {
                         "algo": algo,
