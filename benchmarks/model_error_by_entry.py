@@ -10,7 +10,10 @@ policy:
   field the model does not beat "nothing moves" stands out;
 - for the block (``object_position``), in metres: the mean true displacement per step and the mean
   error of the predicted displacement, on all steps and on the steps where the block moved more than
-  1 mm (contact), where predicting the pushes is what a model of pushing is for.
+  1 mm (contact), where predicting the pushes is what a model of pushing is for;
+- the reward the model's transitions carry: each weighted reward term computed on the predicted next
+  observation (as the model rollouts compute it) against the same term on the true one (mean absolute
+  value, mean absolute error, correlation), since the policy learns from 80% model rewards.
 
 Usage::
 
@@ -36,6 +39,7 @@ from sb3_causaldyna import MBPO
 from sb3_causaldyna.common.hyperparams import EVAL_SEED
 from sb3_causaldyna.experiments.analysis import real_transitions
 from sb3_causaldyna.experiments.records import machine_description, source_commit
+from sb3_causaldyna_envs.trifinger import rewards
 
 #: A step moves the block when its centre moves more than this (metres).
 MOVING_M = 1e-3
@@ -64,8 +68,10 @@ def predicted_next(model: MBPO, obs: np.ndarray, actions: np.ndarray) -> tuple[n
     return nxt, normalised.numpy()
 
 
-def error_by_field(model: MBPO, layout, obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray) -> dict:
-    """Per-field normalised MSE (model and "no change") and the block's displacement errors in metres."""
+def error_by_field(model: MBPO, env_unwrapped, obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray) -> dict:
+    """Per-field normalised MSE (model and "no change"), the block's displacement errors in metres and the
+    reward terms' errors."""
+    layout = env_unwrapped.observation_layout
     dynamics = model.dynamics_model
     ensemble, n, idx = dynamics.ensemble, dynamics.n_dynamic, dynamics.dynamic_idx.cpu().numpy()
     mean, std = ensemble.target_mean[:n].numpy(), ensemble.target_std[:n].numpy()
@@ -97,7 +103,40 @@ def error_by_field(model: MBPO, layout, obs: np.ndarray, actions: np.ndarray, ne
         "moving_mean_error_m": float(err_norm[moving].mean()) if moving.any() else None,
         "moving_mean_predicted_displacement_m": float(np.linalg.norm(pred_xyz[moving], axis=1).mean()) if moving.any() else None,
     }
-    return {"fields": fields, "block": block_m}
+    return {"fields": fields, "block": block_m, "reward_terms": reward_term_errors(env_unwrapped, obs, next_obs, pred_next)}
+
+
+def reward_term_errors(task_env, obs: np.ndarray, next_obs: np.ndarray, pred_next: np.ndarray) -> dict:
+    """Each weighted reward term on the predicted next observation against the true one."""
+    physical = task_env.observation_layout.to_physical
+
+    def terms(nxt: np.ndarray) -> np.ndarray:
+        return rewards.weighted_terms(
+            task_env.task,
+            physical(obs),
+            physical(nxt),
+            type(task_env).observation_layout,
+            task_env.dense_reward_weights,
+            task_env.fractional_reward_weight,
+            task_env.dt,
+        )
+
+    true, pred = terms(next_obs), terms(pred_next)
+    names = (*rewards.TERM_NAMES[task_env.task], "fractional_success")
+    out = {}
+    for k, name in enumerate(names):
+        t, q = true[:, k], pred[:, k]
+        if not np.any(t) and not np.any(q):
+            continue  # a term with weight 0
+        corr = float(np.corrcoef(t, q)[0, 1]) if t.std() > 0 and q.std() > 0 else None
+        out[name] = {"mean_abs_true": float(np.abs(t).mean()), "mean_abs_error": float(np.abs(q - t).mean()), "correlation": corr}
+    t, q = true.sum(1), pred.sum(1)
+    out["total"] = {
+        "mean_abs_true": float(np.abs(t).mean()),
+        "mean_abs_error": float(np.abs(q - t).mean()),
+        "correlation": float(np.corrcoef(t, q)[0, 1]),
+    }
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -114,10 +153,9 @@ def main(argv: list[str] | None = None) -> int:
     th.set_num_threads(1)
     model = load_model_based(args.model)
     env = gym.make(args.env)
-    layout = env.unwrapped.observation_layout
     data = real_transitions(model, env, args.episodes, args.seed, deterministic=not args.stochastic)
     env.close()
-    result = error_by_field(model, layout, *data)
+    result = error_by_field(model, env.unwrapped, *data)
     command = "python benchmarks/model_error_by_entry.py " + shlex.join(sys.argv[1:] if argv is None else argv)
     record = {"command": command, "commit": source_commit(), "machine": machine_description(), **result}
     out = Path(args.out)
@@ -149,6 +187,19 @@ def main(argv: list[str] | None = None) -> int:
             f"{b['moving_mean_true_displacement_m']:.5f}, predicted {b['moving_mean_predicted_displacement_m']:.5f}, "
             f"error {b['moving_mean_error_m']:.5f}."
         )
+    lines += [
+        "",
+        "The reward terms of the model's transitions (each computed on the predicted next observation, as the rollouts do) "
+        "against the same terms on the true one, per step:",
+        "",
+        "| term | mean abs (true) | mean abs error | correlation |",
+        "|---|---:|---:|---:|",
+        *(
+            f"| {name} | {v['mean_abs_true']:.5f} | {v['mean_abs_error']:.5f} | "
+            f"{'n/a' if v['correlation'] is None else format(v['correlation'], '.2f')} |"
+            for name, v in result["reward_terms"].items()
+        ),
+    ]
     out.with_suffix(".md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     return 0
