@@ -13,7 +13,9 @@ policy:
   1 mm (contact), where predicting the pushes is what a model of pushing is for;
 - the reward the model's transitions carry: each weighted reward term computed on the predicted next
   observation (as the model rollouts compute it) against the same term on the true one (mean absolute
-  value, mean absolute error, correlation), since the policy learns from 80% model rewards.
+  value, mean absolute error, correlation), since the policy learns from 80% model rewards; and the same
+  with the fingertips computed from the predicted joints by forward kinematics, to see how much of the
+  error is the fingertips' own.
 
 Usage::
 
@@ -103,7 +105,30 @@ def error_by_field(model: MBPO, env_unwrapped, obs: np.ndarray, actions: np.ndar
         "moving_mean_error_m": float(err_norm[moving].mean()) if moving.any() else None,
         "moving_mean_predicted_displacement_m": float(np.linalg.norm(pred_xyz[moving], axis=1).mean()) if moving.any() else None,
     }
-    return {"fields": fields, "block": block_m, "reward_terms": reward_term_errors(env_unwrapped, obs, next_obs, pred_next)}
+    return {
+        "fields": fields,
+        "block": block_m,
+        "reward_terms": reward_term_errors(env_unwrapped, obs, next_obs, pred_next),
+        # the same with the fingertips computed from the predicted joint positions instead of predicted
+        "reward_terms_fingertips_from_joints": reward_term_errors(
+            env_unwrapped, obs, next_obs, fingertips_from_joints(env_unwrapped, pred_next)
+        ),
+    }
+
+
+def fingertips_from_joints(task_env, obs: np.ndarray) -> np.ndarray:
+    """``obs`` with its fingertip positions replaced by PyBullet's forward kinematics of its joint positions.
+
+    Uses (and afterwards resets) the env's own robot: call it between episodes, not during one.
+    """
+    layout = task_env.observation_layout
+    physical = layout.to_physical(obs)
+    joints, tips = layout.slice("joint_positions"), layout.slice("fingertip_positions")
+    for row in physical:
+        task_env.robot.reset(row[joints])
+        row[tips] = task_env.robot.fingertip_positions().ravel()
+    task_env.robot.reset()
+    return (physical * layout.scale + layout.offset).astype(np.float32)
 
 
 def reward_term_errors(task_env, obs: np.ndarray, next_obs: np.ndarray, pred_next: np.ndarray) -> dict:
@@ -139,6 +164,15 @@ def reward_term_errors(task_env, obs: np.ndarray, next_obs: np.ndarray, pred_nex
     return out
 
 
+def term_table(terms: dict) -> list[str]:
+    """Markdown rows of :func:`reward_term_errors`' result."""
+    rows = ["| term | mean abs (true) | mean abs error | correlation |", "|---|---:|---:|---:|"]
+    for name, v in terms.items():
+        corr = "n/a" if v["correlation"] is None else f"{v['correlation']:.2f}"
+        rows.append(f"| {name} | {v['mean_abs_true']:.5f} | {v['mean_abs_error']:.5f} | {corr} |")
+    return rows
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("model", help="a saved CausalDyna or MBPO .zip")
@@ -154,8 +188,8 @@ def main(argv: list[str] | None = None) -> int:
     model = load_model_based(args.model)
     env = gym.make(args.env)
     data = real_transitions(model, env, args.episodes, args.seed, deterministic=not args.stochastic)
-    env.close()
     result = error_by_field(model, env.unwrapped, *data)
+    env.close()
     command = "python benchmarks/model_error_by_entry.py " + shlex.join(sys.argv[1:] if argv is None else argv)
     record = {"command": command, "commit": source_commit(), "machine": machine_description(), **result}
     out = Path(args.out)
@@ -192,13 +226,12 @@ def main(argv: list[str] | None = None) -> int:
         "The reward terms of the model's transitions (each computed on the predicted next observation, as the rollouts do) "
         "against the same terms on the true one, per step:",
         "",
-        "| term | mean abs (true) | mean abs error | correlation |",
-        "|---|---:|---:|---:|",
-        *(
-            f"| {name} | {v['mean_abs_true']:.5f} | {v['mean_abs_error']:.5f} | "
-            f"{'n/a' if v['correlation'] is None else format(v['correlation'], '.2f')} |"
-            for name, v in result["reward_terms"].items()
-        ),
+        *term_table(result["reward_terms"]),
+        "",
+        "The same with the fingertip positions computed from the predicted joint positions by PyBullet's forward "
+        "kinematics instead of predicted (not what the package's rollouts do; a check of how much of the error is the fingertips'):",
+        "",
+        *term_table(result["reward_terms_fingertips_from_joints"]),
     ]
     out.with_suffix(".md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
