@@ -148,19 +148,12 @@ def reward_term_errors(task_env, obs: np.ndarray, next_obs: np.ndarray, pred_nex
 
     true, pred = terms(next_obs), terms(pred_next)
     names = (*rewards.TERM_NAMES[task_env.task], "fractional_success")
+    columns = {name: (true[:, k], pred[:, k]) for k, name in enumerate(names) if np.any(true[:, k]) or np.any(pred[:, k])}
+    columns["total"] = (true.sum(1), pred.sum(1))  # terms with weight 0 are left out above
     out = {}
-    for k, name in enumerate(names):
-        t, q = true[:, k], pred[:, k]
-        if not np.any(t) and not np.any(q):
-            continue  # a term with weight 0
+    for name, (t, q) in columns.items():
         corr = float(np.corrcoef(t, q)[0, 1]) if t.std() > 0 and q.std() > 0 else None
         out[name] = {"mean_abs_true": float(np.abs(t).mean()), "mean_abs_error": float(np.abs(q - t).mean()), "correlation": corr}
-    t, q = true.sum(1), pred.sum(1)
-    out["total"] = {
-        "mean_abs_true": float(np.abs(t).mean()),
-        "mean_abs_error": float(np.abs(q - t).mean()),
-        "correlation": float(np.corrcoef(t, q)[0, 1]),
-    }
     return out
 
 

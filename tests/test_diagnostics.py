@@ -39,3 +39,54 @@ def test_sign_flips_count_jumps_to_minus_q_not_fast_rotations(trajectories):
     # q -> -q twice; 40 deg about x -> 120 deg about z and 120 -> 0 deg are large real rotations, not flips
     assert trajectories.sign_flips(path) == 2
     assert trajectories.sign_flips(np.stack([about("z", d) for d in range(0, 180, 10)])) == 0
+
+
+@pytest.fixture(scope="module")
+def model_error():
+    import sys
+
+    sys.path.insert(0, str(ROOT / "benchmarks"))  # model_error_by_entry imports block_trajectories
+    try:
+        spec = importlib.util.spec_from_file_location("model_error_by_entry", ROOT / "benchmarks" / "model_error_by_entry.py")
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+    finally:
+        sys.path.remove(str(ROOT / "benchmarks"))
+    return module
+
+
+@pytest.fixture(scope="module")
+def pushing_transitions():
+    import gymnasium as gym
+
+    import sb3_causaldyna_envs  # noqa: F401
+
+    env = gym.make("PushingMass-v0")
+    obs, _ = env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    before, after = [], []
+    for _ in range(60):
+        nxt, *_ = env.step(rng.uniform(-1, 1, 9).astype(np.float32))
+        before.append(obs)
+        after.append(nxt)
+        obs = nxt
+    yield env.unwrapped, np.array(before), np.array(after)
+    env.close()
+
+
+def test_fingertips_from_joints_reproduce_the_observed_fingertips(model_error, pushing_transitions):
+    task_env, _, after = pushing_transitions
+    moved = after.copy()
+    tips = task_env.observation_layout.slice("fingertip_positions")
+    moved[:, tips] += 0.3  # wrong fingertips: forward kinematics of the joints must put them back
+    np.testing.assert_allclose(model_error.fingertips_from_joints(task_env, moved), after, atol=1e-5)
+
+
+def test_reward_term_errors_vanish_for_the_true_next_observation(model_error, pushing_transitions):
+    task_env, before, after = pushing_transitions
+    exact = model_error.reward_term_errors(task_env, before, after, after)
+    assert exact["total"]["mean_abs_true"] > 0 and exact["total"]["mean_abs_error"] == 0
+    assert exact["total"]["correlation"] == pytest.approx(1.0)
+    assert "goal_rotation" not in exact  # weight 0 in the pushing task: left out
+    stale = model_error.reward_term_errors(task_env, before, after, before)  # "nothing moves"
+    assert stale["tip_approach"]["mean_abs_error"] == pytest.approx(stale["tip_approach"]["mean_abs_true"])
