@@ -98,17 +98,29 @@ def episode_record(model: BaseAlgorithm, env: gym.Env, seed: int) -> dict:
     }
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("model", help="a saved model .zip")
+def diagnostic_arguments(doc: str, source: str, source_help: str, episodes: int) -> argparse.ArgumentParser:
+    """The command line the pilot's diagnostics share: ``source --env --episodes --seed --out``."""
+    parser = argparse.ArgumentParser(description=doc.split("\n\n")[0])
+    parser.add_argument(source, help=source_help)
     parser.add_argument("--env", default="PushingMass-v0")
-    parser.add_argument("--episodes", type=int, default=10)
-    parser.add_argument("--seed", type=int, default=EVAL_SEED, help="first episode seed (the runner's evaluation seed)")
-    parser.add_argument("--out", required=True, help="path of the .json and .md, without suffix")
+    parser.add_argument("--episodes", type=int, default=episodes, help="real episodes")
+    parser.add_argument("--seed", type=int, default=EVAL_SEED, help="seed of the first episode (the runner's evaluation seed)")
+    parser.add_argument("--out", required=True, help="output path without suffix (.json and .md are written)")
+    return parser
+
+
+def parse_diagnostic_arguments(parser: argparse.ArgumentParser, argv: list[str] | None) -> argparse.Namespace:
+    """Parsed and checked arguments; one torch thread, as the runner's cells use."""
     args = parser.parse_args(argv)
     if args.episodes < 1:
         parser.error(f"--episodes {args.episodes}: must be >= 1")
     th.set_num_threads(1)
+    return args
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = diagnostic_arguments(__doc__, "model", "a saved model .zip", episodes=10)
+    args = parse_diagnostic_arguments(parser, argv)
     model = load_any(args.model)
     env = gym.make(args.env)
     rows = [episode_record(model, env, args.seed + k) for k in range(args.episodes)]

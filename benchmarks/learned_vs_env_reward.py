@@ -17,7 +17,6 @@ Usage::
 
 from __future__ import annotations
 
-import argparse
 import json
 import shlex
 import sys
@@ -27,12 +26,11 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import torch as th
-from block_trajectories import load_any
+from block_trajectories import diagnostic_arguments, load_any, parse_diagnostic_arguments
 
 import sb3_causaldyna_envs  # noqa: F401  (registers the task ids)
 from sb3_causaldyna import MBPO
 from sb3_causaldyna.common.dynamics.model import DynamicsModel
-from sb3_causaldyna.common.hyperparams import EVAL_SEED
 from sb3_causaldyna.common.real_buffer import real_transitions as buffer_transitions
 from sb3_causaldyna.experiments.analysis import real_transitions
 from sb3_causaldyna.experiments.records import machine_description, source_commit
@@ -75,16 +73,10 @@ def score(true: np.ndarray, pred: np.ndarray) -> dict[str, float]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("checkpoint", help="a runner checkpoint folder (model.zip and replay_buffer.pkl)")
-    parser.add_argument("--env", default="PushingMass-v0")
-    parser.add_argument("--episodes", type=int, default=5, help="fresh real episodes per policy mode")
-    parser.add_argument("--seed", type=int, default=EVAL_SEED, help="seed of the first episode and of the fits")
-    parser.add_argument("--out", required=True, help="output path without suffix (.json and .md are written)")
-    args = parser.parse_args(argv)
-    if args.episodes < 1:
-        parser.error(f"--episodes {args.episodes}: must be >= 1")
-    th.set_num_threads(1)
+    parser = diagnostic_arguments(
+        __doc__, "checkpoint", "a runner checkpoint folder (model.zip and replay_buffer.pkl)", episodes=5
+    )
+    args = parse_diagnostic_arguments(parser, argv)  # --seed also seeds the two fits
     folder = Path(args.checkpoint)
     run = load_any(str(folder / "model.zip"))
     if not isinstance(run, MBPO):

@@ -25,7 +25,6 @@ Usage::
 
 from __future__ import annotations
 
-import argparse
 import json
 import shlex
 import sys
@@ -34,11 +33,10 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import torch as th
-from block_trajectories import load_any
+from block_trajectories import diagnostic_arguments, load_any, parse_diagnostic_arguments
 
 import sb3_causaldyna_envs  # noqa: F401  (registers the task ids)
 from sb3_causaldyna import MBPO
-from sb3_causaldyna.common.hyperparams import EVAL_SEED
 from sb3_causaldyna.experiments.analysis import real_transitions
 from sb3_causaldyna.experiments.records import machine_description, source_commit
 from sb3_causaldyna_envs.trifinger import rewards
@@ -167,17 +165,9 @@ def term_table(terms: dict) -> list[str]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("model", help="a saved CausalDyna or MBPO .zip")
-    parser.add_argument("--env", default="PushingMass-v0")
-    parser.add_argument("--episodes", type=int, default=5)
-    parser.add_argument("--seed", type=int, default=EVAL_SEED, help="seed of the first episode")
+    parser = diagnostic_arguments(__doc__, "model", "a saved CausalDyna or MBPO .zip", episodes=5)
     parser.add_argument("--stochastic", action="store_true", help="sample actions (as in training) instead of the mean")
-    parser.add_argument("--out", required=True, help="output path without suffix (.json and .md are written)")
-    args = parser.parse_args(argv)
-    if args.episodes < 1:
-        parser.error(f"--episodes {args.episodes}: must be >= 1")
-    th.set_num_threads(1)
+    args = parse_diagnostic_arguments(parser, argv)
     model = load_model_based(args.model)
     env = gym.make(args.env)
     data = real_transitions(model, env, args.episodes, args.seed, deterministic=not args.stochastic)
