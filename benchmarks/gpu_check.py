@@ -61,8 +61,6 @@ from sb3_causaldyna.experiments.records import machine_description, software_ver
 ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_OUT = ROOT / "results" / "benchmarks" / "gpu_check"
 
-#: ``--tiny`` settings of the CausalDyna run (check 2): seconds on one CPU core (its ``learning_starts`` is replaced).
-TINY_RUN = TINY_MODEL_BASED
 #: ``--tiny`` model side of the speed comparison (check 3), as ``bench_training.py --model-kwargs``.
 TINY_BENCH_MODEL = [
     "ensemble_size=2",
@@ -187,7 +185,7 @@ def _train_and_audit(
 
 def check_causaldyna_run(args: argparse.Namespace, device: th.device) -> dict[str, Any]:
     """Check 2: a CausalDyna run on the device, then the save/load round trip device -> CPU -> device."""
-    settings = {**(TINY_RUN if args.tiny else {}), "learning_starts": args.learning_starts}
+    settings = {**(TINY_MODEL_BASED if args.tiny else {}), "learning_starts": args.learning_starts}
     model, out, failures = _train_and_audit(args, device, settings, args.steps)
 
     # The round trip: saved on the device, loaded on the CPU, trained, saved, loaded back.
@@ -236,7 +234,7 @@ def check_bfloat16(args: argparse.Namespace, device: th.device) -> dict[str, Any
     like check 2: ``--bf16-train-steps`` env steps after ``--learning-starts``."""
     if device.type == "cuda" and not th.cuda.is_bf16_supported():
         return {"ok": True, "skipped": f"{th.cuda.get_device_name(device)} has no bfloat16 support"}
-    settings = {**(TINY_RUN if args.tiny else {}), "learning_starts": args.learning_starts, "precision": "bfloat16"}
+    settings = {**(TINY_MODEL_BASED if args.tiny else {}), "learning_starts": args.learning_starts, "precision": "bfloat16"}
     model, out, failures = _train_and_audit(args, device, settings, args.learning_starts + args.bf16_train_steps)
     if model.compute_dtype is not th.bfloat16:
         failures.append(f"compute_dtype is {model.compute_dtype}, not bfloat16")

@@ -27,6 +27,7 @@ import gymnasium as gym
 import numpy as np
 import torch as th
 from block_trajectories import diagnostic_arguments, load_any, parse_diagnostic_arguments
+from model_error_by_entry import predicted_next
 
 import sb3_causaldyna_envs  # noqa: F401  (registers the task ids)
 from sb3_causaldyna import MBPO
@@ -49,18 +50,6 @@ def fresh_model(run: MBPO, learn_reward: bool) -> DynamicsModel:
         activation_fn=run.model_activation_fn,
         clock_steps={i: step for i, (step, _) in run.clocks.items()},
     )
-
-
-def mean_prediction(model: DynamicsModel, obs: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
-    """The elites' mean next observation and (for a reward head) mean reward."""
-    ens, n, idx = model.ensemble, model.n_dynamic, model.dynamic_idx.numpy()
-    with th.no_grad():
-        x = ens.normalize_inputs(th.cat([th.as_tensor(obs), th.as_tensor(actions)], 1)).expand(ens.elites.numel(), -1, -1)
-        mean, _ = ens(x, ens.elites)
-        out = (mean.mean(0) * ens.target_std + ens.target_mean).numpy()
-    nxt = obs.copy()
-    nxt[:, idx] += out[:, :n]
-    return nxt, (out[:, n] if model.learn_reward else None)
 
 
 def score(true: np.ndarray, pred: np.ndarray) -> dict[str, float]:
@@ -100,7 +89,7 @@ def main(argv: list[str] | None = None) -> int:
         true = task.compute_transition_reward(obs, actions, next_obs)
         results[mode] = {"steps": int(len(obs))}
         for name, model in models.items():
-            pred_next, reward = mean_prediction(model, obs, actions)
+            pred_next, _, reward = predicted_next(model, obs, actions)
             pred = reward if reward is not None else task.compute_transition_reward(obs, actions, pred_next)
             results[mode][name] = score(true, pred)
     env.close()

@@ -37,6 +37,7 @@ from block_trajectories import diagnostic_arguments, load_any, parse_diagnostic_
 
 import sb3_causaldyna_envs  # noqa: F401  (registers the task ids)
 from sb3_causaldyna import MBPO
+from sb3_causaldyna.common.dynamics.model import DynamicsModel
 from sb3_causaldyna.experiments.analysis import real_transitions
 from sb3_causaldyna.experiments.records import machine_description, source_commit
 from sb3_causaldyna_envs.trifinger import rewards
@@ -53,19 +54,17 @@ def load_model_based(path: str) -> MBPO:
     return model
 
 
-def predicted_next(model: MBPO, obs: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The elites' mean predicted next observation and its normalised change (dynamic entries)."""
-    dynamics = model.dynamics_model
+def predicted_next(
+    dynamics: DynamicsModel, obs: np.ndarray, actions: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """The elites' mean predicted next observation, its normalised change (dynamic entries) and, for a model
+    with a reward output, its mean predicted reward (``None`` otherwise)."""
     ensemble, n, idx = dynamics.ensemble, dynamics.n_dynamic, dynamics.dynamic_idx.cpu().numpy()
-    with th.no_grad():
-        o, a = th.as_tensor(obs), th.as_tensor(actions)
-        x = ensemble.normalize_inputs(th.cat([o, a], 1)).expand(ensemble.elites.numel(), -1, -1)
-        mean, _ = ensemble(x, ensemble.elites)
-        normalised = mean.mean(0)[:, :n]
-        delta = normalised * ensemble.target_std[:n] + ensemble.target_mean[:n]
+    normalised = dynamics.elite_means(th.as_tensor(obs), th.as_tensor(actions)).mean(0)
+    raw = (normalised * ensemble.target_std + ensemble.target_mean).numpy()
     nxt = obs.copy()
-    nxt[:, idx] += delta.numpy()
-    return nxt, normalised.numpy()
+    nxt[:, idx] += raw[:, :n]
+    return nxt, normalised[:, :n].numpy(), (raw[:, n] if dynamics.learn_reward else None)
 
 
 def error_by_field(model: MBPO, env_unwrapped, obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray) -> dict:
@@ -77,7 +76,7 @@ def error_by_field(model: MBPO, env_unwrapped, obs: np.ndarray, actions: np.ndar
     mean, std = ensemble.target_mean[:n].numpy(), ensemble.target_std[:n].numpy()
     target = (next_obs[:, idx] - obs[:, idx] - mean) / std
     no_change = (0.0 - mean) / std
-    pred_next, pred = predicted_next(model, obs, actions)
+    pred_next, pred, _ = predicted_next(dynamics, obs, actions)
     column = {int(i): k for k, i in enumerate(idx)}
     fields = {}
     for name, sl in layout.slices.items():
@@ -89,8 +88,9 @@ def error_by_field(model: MBPO, env_unwrapped, obs: np.ndarray, actions: np.ndar
             "no_change_mse": float(((no_change[cols] - target[:, cols]) ** 2).mean()),
         }
     block = layout.slice("object_position")
-    true_xyz = layout.to_physical(next_obs)[:, block] - layout.to_physical(obs)[:, block]
-    pred_xyz = layout.to_physical(pred_next)[:, block] - layout.to_physical(obs)[:, block]
+    start_xyz = layout.to_physical(obs)[:, block]
+    true_xyz = layout.to_physical(next_obs)[:, block] - start_xyz
+    pred_xyz = layout.to_physical(pred_next)[:, block] - start_xyz
     true_norm = np.linalg.norm(true_xyz, axis=1)
     err_norm = np.linalg.norm(pred_xyz - true_xyz, axis=1)
     moving = true_norm > MOVING_M
@@ -126,7 +126,7 @@ def fingertips_from_joints(task_env, obs: np.ndarray) -> np.ndarray:
         task_env.robot.reset(row[joints])
         row[tips] = task_env.robot.fingertip_positions().ravel()
     task_env.robot.reset()
-    return (physical * layout.scale + layout.offset).astype(np.float32)
+    return layout.to_observation(physical).astype(np.float32)
 
 
 def reward_term_errors(task_env, obs: np.ndarray, next_obs: np.ndarray, pred_next: np.ndarray) -> dict:

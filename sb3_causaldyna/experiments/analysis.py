@@ -102,9 +102,7 @@ def _one_step_mse(model: Any, obs: np.ndarray, actions: np.ndarray, next_obs: np
         o, a, o2 = (th.as_tensor(x, device=model.device) for x in (obs, actions, next_obs))
         idx = dynamics.dynamic_idx
         target = (o2[:, idx] - o[:, idx] - ensemble.target_mean[:n]) / ensemble.target_std[:n]
-        x = ensemble.normalize_inputs(th.cat([o, a], 1)).expand(ensemble.elites.numel(), -1, -1)
-        mean, _ = ensemble(x, ensemble.elites)
-        return float(((mean.mean(0)[:, :n] - target) ** 2).mean())
+        return float(((dynamics.elite_means(o, a).mean(0)[:, :n] - target) ** 2).mean())
 
 
 def model_error_by_property(out: str | Path, episodes: int = 3, seed: int = MODEL_ERROR_SEED) -> pd.DataFrame:

@@ -117,15 +117,21 @@ class DynamicsModel(nn.Module):
         return ElitePredictor(self, compute_dtype)
 
     @th.no_grad()
+    def elite_means(self, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
+        """Every elite's mean prediction, ``[n_elites, batch, n_dynamic (+1 reward)]``, in normalised
+        target units (``target_mean`` / ``target_std`` give the raw change and reward)."""
+        elites = self.ensemble.elites
+        x = self.ensemble.normalize_inputs(th.cat([obs, actions], 1)).expand(elites.numel(), -1, -1)
+        mean, _ = self.ensemble(x, elites)
+        return mean
+
+    @th.no_grad()
     def disagreement(self, obs: th.Tensor, actions: th.Tensor) -> float:
         """Mean (over samples and predicted entries) std of the elites' mean predictions, in
         normalised target units: the ensemble's epistemic uncertainty on these inputs."""
         if obs.shape[0] == 0:
             return float("nan")
-        elites = self.ensemble.elites
-        x = self.ensemble.normalize_inputs(th.cat([obs, actions], 1)).expand(elites.numel(), -1, -1)
-        mean, _ = self.ensemble(x, elites)
-        return float(mean.std(0).mean()) if elites.numel() > 1 else 0.0
+        return float(self.elite_means(obs, actions).std(0).mean()) if self.ensemble.elites.numel() > 1 else 0.0
 
 
 class ElitePredictor:
