@@ -264,12 +264,14 @@ def report(out: Path, env_id: str | None = None) -> str:
         steps = seeds[0][1]["timesteps"].to_numpy()[:n]
         values = np.stack([frame["mean_return"].to_numpy()[:n] for _, frame, _ in seeds])
         mean = values.mean(0)
-        std = values.std(0, ddof=1) if len(seeds) > 1 else np.zeros_like(mean)
         # each seed thin (an unfinished one as far as it got), the mean over seeds thick where all have reached
-        (line,) = ax.plot(steps, mean, linewidth=2, label=f"{algo} (mean of {len(seeds)} seeds)")
+        label = f"{algo} (1 seed)" if len(seeds) == 1 else f"{algo} (mean of {len(seeds)} seeds)"
+        (line,) = ax.plot(steps, mean, linewidth=2, label=label)
         for _, frame, _ in seeds:
             ax.plot(frame["timesteps"], frame["mean_return"], color=line.get_color(), linewidth=0.8, alpha=0.45)
-        lines.append(f"| {algo} | {len(seeds)} | {int(steps[-1])} | {mean[-1]:.1f} ± {std[-1]:.1f} |")
+        # the sample SD of one seed is undefined: say so rather than print a spread of 0
+        spread = f" ± {values[:, -1].std(ddof=1):.1f}" if len(seeds) > 1 else " (one seed: no SD)"
+        lines.append(f"| {algo} | {len(seeds)} | {int(steps[-1])} | {mean[-1]:.1f}{spread} |")
     header = " | ".join(f"first >= {t:,.0f}" for t in thresholds)
     lines += [
         "",

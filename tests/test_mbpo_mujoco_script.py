@@ -37,6 +37,7 @@ def test_a_short_run_writes_its_curve_and_record_and_a_rerun_skips_it(script, tm
     assert record["overrides"]["gradient_steps"] == 1 and record["wall_s"] > 0
     summary = (tmp_path / "summary.md").read_text()
     assert (tmp_path / "curves.png").is_file() and "| mbpo | 1 | 300 |" in summary
+    assert "(one seed: no SD) |" in summary and "± 0.0" not in summary
     # the per-run table: finished, its first crossing of the solved return (never, at 300 steps), the reference points
     assert "| mbpo | 0 | finished | 300 |" in summary and "| first >= 1,000 |" in summary
     assert f"| {curve['mean_return'].iloc[-1]:.1f} | never |" in summary and "MBPO paper, Fig. 2" in summary

@@ -328,3 +328,20 @@ def test_report_shows_the_curves_of_unfinished_cells_so_far(tmp_path):
     assert "| 1,000 | 0.250 | 0.125 | 1.500 |" in progress
     assert "![progress](progress.png)" in report and (out / "progress.png").is_file()
     assert "| sac |" not in section(report, "Results: mean ± sample SD over seeds (ddof=1)")
+    # the result of a running cell holds where its session started; how far it got comes from its curve
+    unfinished = section(report, "Unfinished cells")
+    assert (
+        "- sac/seed_0: running (as last recorded), its current session from step 1,000; evaluated to 1,000 of 5,000 steps"
+        in unfinished
+    )
+    # the count is of the planned grid (experiment.json's methods x seeds, and any cell beyond it), not of the cells started
+    assert "Cells finished: 6 of 7." in report
+    experiment = json.loads((out / "experiment.json").read_text())
+    (out / "experiment.json").write_text(json.dumps({**experiment, "algos": [*experiment["algos"], "sac"]}))
+    pd.DataFrame({"timesteps": [0, 1000, 2000], "fsr_train": [0.0, 0.25, 0.5], "fsr_test": [0.0, 0.1, 0.2]}).to_csv(
+        running / "learning_curve.csv", index=False
+    )
+    (running / "result.json").write_text(json.dumps({"status": "interrupted", "num_timesteps": 1500, "total_timesteps": 5000}))
+    report = build_report(out).read_text()
+    assert "Cells finished: 6 of 9 (7 started)." in report
+    assert "- sac/seed_0: interrupted at step 1,500; evaluated to 2,000 of 5,000 steps" in section(report, "Unfinished cells")

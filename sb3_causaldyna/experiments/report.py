@@ -78,6 +78,29 @@ def load_cells(out_dir: str | Path) -> list[dict[str, Any]]:
     return cells
 
 
+def _unfinished_line(cell: dict[str, Any]) -> str:
+    """One line on an unfinished cell: its status and how far it got.
+
+    ``num_timesteps`` of a running cell is where its current session started (the result is written when a
+    session starts and ends), so the progress comes from its learning curve; an interrupted cell's is the
+    checkpoint it resumes from.
+    """
+    result, curve = cell["result"], cell["curve"]
+    status, total = result.get("status"), result.get("total_timesteps")
+    evaluated = int(curve["timesteps"].iloc[-1]) if curve is not None and len(curve) else None
+    parts = [f"- {cell['algo']}/seed_{cell['seed']}: {status}"]
+    if status == "running":
+        parts.append(f" (as last recorded), its current session from step {int(result.get('num_timesteps', 0)):,}")
+    elif result.get("num_timesteps") is not None:
+        parts.append(f" at step {int(result['num_timesteps']):,}")
+    if evaluated is not None:
+        parts.append(f"; evaluated to {evaluated:,}")
+    parts.append(f" of {total:,} steps" if isinstance(total, int) else "")
+    if result.get("error"):
+        parts.append(f" -- {result['error']}")
+    return "".join(parts)
+
+
 def _g(value: float, digits: int = 2) -> str:
     """A number with ``digits`` significant decimals, compact (no trailing zeros), for axis ranges."""
     return f"{value:.{digits}g}" if abs(value) < 1 else f"{value:g}"
@@ -371,7 +394,11 @@ def build_report(out_dir: str | Path) -> Path:
         if task
         else f"{env_id}: {paper.NO_COUNTERPART} (it is this package's fast test env)."
     )
-    lines += ["", f"Cells finished: {len(done)} of {len(cells)}.", ""]
+    # the grid the runner was asked for (every invocation's methods x seeds) and any cell found beyond it
+    planned = {(a, int(s)) for a in experiment.get("algos", []) for s in experiment.get("seeds", [])}
+    planned |= {(c["algo"], c["seed"]) for c in cells}
+    started = f" ({len(cells)} started)" if len(cells) < len(planned) else ""
+    lines += ["", f"Cells finished: {len(done)} of {len(planned)}{started}.", ""]
 
     figures = []
     if done:
@@ -529,11 +556,7 @@ def build_report(out_dir: str | Path) -> Path:
     lines += progress_lines
     if unfinished:
         lines += ["## Unfinished cells", ""]
-        lines += [
-            f"- {c['algo']}/seed_{c['seed']}: {c['result'].get('status')} at {c['result'].get('num_timesteps')} of "
-            f"{c['result'].get('total_timesteps')} steps{(' -- ' + c['result']['error']) if c['result'].get('error') else ''}"
-            for c in unfinished
-        ]
+        lines += [_unfinished_line(c) for c in unfinished]
         lines.append("")
 
     lines += ["## Setup", ""]
