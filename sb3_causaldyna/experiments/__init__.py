@@ -5,7 +5,9 @@
 - :mod:`~sb3_causaldyna.experiments.cell` -- one (method, seed) cell: checkpoints, resume, records;
 - :mod:`~sb3_causaldyna.experiments.runner` -- ``causaldyna-experiment`` (``python -m sb3_causaldyna.experiments``): validation, local and Ray backends;
 - :mod:`~sb3_causaldyna.experiments.control` -- folder locks, stop requests (SIGINT / SIGTERM / stop file);
-- :mod:`~sb3_causaldyna.experiments.report` -- plots and ``report.md``; :mod:`~sb3_causaldyna.experiments.paper` -- the paper's numbers.
+- :mod:`~sb3_causaldyna.experiments.report` -- plots and ``report.md``; :mod:`~sb3_causaldyna.experiments.paper` -- the paper's numbers;
+- :mod:`~sb3_causaldyna.experiments.analysis` -- ``model-error`` and ``compare``; :mod:`~sb3_causaldyna.experiments.export` --
+  ``export``, an experiment's records copied out of its run folder.
 """
 
 from sb3_causaldyna.common.hyperparams import ALGORITHMS, get_algorithm_class, parse_overrides

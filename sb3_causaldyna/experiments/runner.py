@@ -8,6 +8,7 @@
     causaldyna-experiment report --out results/experiments/puck-ood
     causaldyna-experiment model-error --out results/experiments/puck-ood --episodes 3
     causaldyna-experiment compare --arm float32=DIR_A --arm bfloat16=DIR_B --out comparison.md
+    causaldyna-experiment export --out /work/runs/pushing-unbalanced --to results/experiments/pushing-unbalanced
 
 Env ids: the protocol picks the setting. With ``unbalanced``, a base id (``PuckMass-v0``) becomes
 its ``...Unbalanced-v0`` variant; an id that already names a setting is taken as given and must
@@ -64,6 +65,7 @@ from sb3_causaldyna.experiments.control import (
     stop_requested,
     stop_signal,
 )
+from sb3_causaldyna.experiments.export import export_experiment
 from sb3_causaldyna.experiments.records import available_cores, command_line, read_json, source_commit, write_json
 from sb3_causaldyna.experiments.report import build_report
 
@@ -781,6 +783,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="Markdown file to write (a .json is written beside it)")
     p.add_argument("--title", default="Comparison", help="heading of the table")
     p.add_argument("--method", default=None, help="the method compared, where a folder holds several (e.g. causaldyna)")
+    p = sub.add_parser(
+        "export",
+        help="copy an experiment's records (not its checkpoints or logs) into another folder and rebuild the report there",
+    )
+    p.add_argument("--out", "-f", "--log-folder", required=True, help="experiment folder (finished or running)")
+    p.add_argument("--to", required=True, help="new or empty folder, or an earlier export of the same experiment")
+    p.add_argument("--no-report", action="store_true", help="copy only")
     return parser
 
 
@@ -796,7 +805,13 @@ def _fail(message: str, exc: BaseException | None = None, prog: str = PROG) -> i
 
 
 def _analysis(args: argparse.Namespace) -> int:
-    """``model-error`` and ``compare``: print what they wrote (:mod:`sb3_causaldyna.experiments.analysis`)."""
+    """``export``, ``model-error`` and ``compare``: print what they wrote (:mod:`~sb3_causaldyna.experiments.export`, :mod:`~sb3_causaldyna.experiments.analysis`)."""
+    if args.protocol == "export":
+        summary = export_experiment(args.out, args.to, report=not args.no_report)
+        print(f"copied {summary.files} files of {summary.cells} cells from {args.out} to {args.to}")
+        if summary.report is not None:
+            print(f"report: {summary.report}")
+        return 0
     if args.protocol == "model-error":
         model_error_by_property(args.out, episodes=args.episodes, seed=args.seed)
         print(Path(args.out, f"{MODEL_ERROR_FILE}.md").read_text(), end="")
@@ -849,7 +864,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.protocol == "report":
             print(build_report(args.out))
             return 0
-        if args.protocol in ("model-error", "compare"):
+        if args.protocol in ("export", "model-error", "compare"):
             return _analysis(args)
         plan = prepare_experiment(
             args.protocol,

@@ -1,0 +1,116 @@
+"""``causaldyna-experiment export``: copy an experiment's records, not its checkpoints, into another folder.
+
+Long experiments run in a folder outside the repository (a fresh checkout must not remove their checkpoints),
+while their curves are committed as they grow. ``export`` copies what a report is built from -- the
+experiment's ``experiment.json``, each cell's ``config.json``, ``result.json``, ``learning_curve.csv`` and
+``sweep.csv``, and the folder's ``model-error`` tables -- and rebuilds the report in the copy. It leaves out
+the checkpoints (models, replay buffers: hundreds of MB per cell) and the SB3 logs, reads the source without
+taking its lock (every record is written atomically, so a running experiment can be exported at any time:
+each file copied is one complete version of it) and never deletes anything in the destination.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+from sb3_causaldyna.experiments.analysis import MODEL_ERROR_FILE
+from sb3_causaldyna.experiments.control import RunnerError
+from sb3_causaldyna.experiments.records import read_json
+from sb3_causaldyna.experiments.report import build_report
+
+#: Files of the experiment folder itself that are records.
+EXPERIMENT_RECORDS = ("experiment.json", f"{MODEL_ERROR_FILE}.csv", f"{MODEL_ERROR_FILE}.md")
+#: Files of a cell folder (``<method>/seed_<n>``) that are records.
+CELL_RECORDS = ("config.json", "result.json", "learning_curve.csv", "sweep.csv")
+
+
+@dataclass(frozen=True)
+class ExportSummary:
+    """What :func:`export_experiment` copied.
+
+    :param files: files copied.
+    :param cells: cell folders (``<method>/seed_<n>``) with at least one record copied.
+    :param report: the report written in the destination (``None`` with ``report=False``).
+    """
+
+    files: int
+    cells: int
+    report: Path | None
+
+
+def _experiment(folder: Path, flag: str) -> dict | None:
+    """The ``experiment.json`` of ``folder`` (``None`` when it has none).
+
+    :raises RunnerError: when it is unreadable.
+    """
+    try:
+        return read_json(folder / "experiment.json")
+    except ValueError as exc:
+        raise RunnerError(f"{flag} {folder}: experiment.json is unreadable ({exc})") from None
+
+
+def _check_destination(source: Path, destination: Path, record: dict) -> None:
+    """Refuse a destination inside the source (or the source inside it), a file, a run folder or another experiment's copy."""
+    src, dst = source.resolve(), destination.resolve()
+    if dst == src or src in dst.parents or dst in src.parents:
+        raise RunnerError(f"--to {destination} and --out {source} overlap: give a folder outside the experiment folder")
+    if destination.exists() and not destination.is_dir():
+        raise RunnerError(f"--to {destination} is a file, not a folder")
+    if not destination.is_dir() or not any(destination.iterdir()):
+        return
+    previous = _experiment(destination, "--to")
+    if previous is None:
+        raise RunnerError(
+            f"--to {destination} is neither empty nor an experiment folder (no experiment.json): give a new or empty folder, "
+            "or an earlier export of the same experiment"
+        )
+    for key in ("protocol", "env_id"):
+        if previous.get(key) != record.get(key):
+            raise RunnerError(
+                f"--to {destination} holds a {previous.get(key)!r} experiment ({key}), not the source's {record.get(key)!r}; "
+                "give another --to"
+            )
+    if any(destination.glob("*/seed_*/checkpoint")) or (destination / ".lock").exists():
+        # a folder a runner writes into: its records are the run's own, an export must not overwrite them
+        raise RunnerError(
+            f"--to {destination} is a folder an experiment runs in (it has checkpoints or a lock); give another --to"
+        )
+
+
+def _copy(src: Path, dst: Path) -> None:
+    """Copy one file atomically (a temporary file beside ``dst``, then ``os.replace``), keeping its modification time."""
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dst.with_name(dst.name + ".tmp")
+    shutil.copy2(src, tmp)
+    os.replace(tmp, dst)
+
+
+def export_experiment(source: str | os.PathLike, destination: str | os.PathLike, report: bool = True) -> ExportSummary:
+    """Copy the records of experiment folder ``source`` into ``destination`` and rebuild the report there.
+
+    :param source: an experiment folder (it holds ``experiment.json``), finished or running.
+    :param destination: a new or empty folder, or an earlier export of the same experiment (same protocol and env),
+        outside ``source``; files already there are overwritten by the source's versions, none is removed.
+    :param report: rebuild ``report.md`` and the plots in ``destination``.
+    :return: how many files and cells were copied, and the report's path.
+    :raises RunnerError: if ``source`` is not an experiment folder or ``destination`` is refused (the message says why);
+        nothing is written then.
+    """
+    source, destination = Path(source), Path(destination)
+    if not source.is_dir():
+        raise RunnerError(f"--out {source} is not a folder")
+    record = _experiment(source, "--out")
+    if record is None:
+        raise RunnerError(f"--out {source} is not an experiment folder (it has no experiment.json)")
+    _check_destination(source, destination, record)
+    files = [source / name for name in EXPERIMENT_RECORDS if (source / name).is_file()]
+    cells = sorted(c for c in source.glob("*/seed_*") if c.is_dir())
+    cell_files = [c / name for c in cells for name in CELL_RECORDS if (c / name).is_file()]
+    for path in files + cell_files:
+        _copy(path, destination / path.relative_to(source))
+    copied_cells = {path.parent for path in cell_files}
+    path = build_report(destination) if report else None
+    return ExportSummary(files=len(files) + len(cell_files), cells=len(copied_cells), report=path)

@@ -1,0 +1,122 @@
+"""``causaldyna-experiment export``: an experiment's records copied out of its run folder, the report rebuilt there."""
+
+from __future__ import annotations
+
+import json
+
+import pandas as pd
+import pytest
+from test_report import ood_cells, unbalanced_cells, write_folder
+
+from sb3_causaldyna.experiments import build_report
+from sb3_causaldyna.experiments.export import CELL_RECORDS, export_experiment
+from sb3_causaldyna.experiments.runner import main
+
+
+def run_folder(tmp_path):
+    """A finished OOD folder as a run leaves it: records, plus checkpoints, SB3 logs and a model-error table."""
+    out = write_folder(
+        tmp_path / "runs" / "exp", "ood", "PuckMass-v0", (0.015, 0.045), ood_cells(3, [0.9, 0.8, 0.7], [0.1, 0.2, 0.3])
+    )
+    for cell in out.glob("*/seed_*"):
+        (cell / "config.json").write_text(json.dumps({"algo": cell.parent.name}))
+        (cell / "checkpoint").mkdir()
+        (cell / "checkpoint" / "model.zip").write_bytes(b"\0" * 1000)
+        (cell / "logs" / "session_0").mkdir(parents=True)
+        (cell / "logs" / "session_0" / "progress.csv").write_text("time/total_timesteps\n1\n")
+    (out / "model_error_by_property.md").write_text("| value | error |\n")
+    return out
+
+
+def test_export_copies_the_records_only_and_rebuilds_the_same_report(tmp_path):
+    source = run_folder(tmp_path)
+    destination = tmp_path / "repo" / "results" / "exp"
+    summary = export_experiment(source, destination)
+    copied = sorted(p.relative_to(destination).as_posix() for p in destination.rglob("*") if p.is_file())
+    cells = [f"{algo}/seed_{seed}" for algo in ("causaldyna", "mbpo") for seed in range(3)]
+    records = sorted(f"{c}/{name}" for c in cells for name in CELL_RECORDS)
+    assert (summary.files, summary.cells) == (len(records) + 2, 6)
+    # no checkpoint, no log; the report and its plots are the destination's own
+    assert [p for p in copied if p not in records and p not in ("experiment.json", "model_error_by_property.md")] == [
+        "fsr_sweep.png",
+        "learning_curves.png",
+        "report.md",
+    ]
+    for name in records + ["experiment.json"]:
+        assert (destination / name).read_bytes() == (source / name).read_bytes(), name
+    assert not (source / "report.md").exists(), "export writes nothing into the source"
+    assert summary.report == destination / "report.md"
+    assert destination.joinpath("report.md").read_text() == build_report(source).read_text()
+
+
+def test_export_again_updates_the_copy_and_removes_nothing(tmp_path):
+    """The workflow of a long run: export as the curves grow, commit, export again."""
+    source = write_folder(tmp_path / "run", "unbalanced", "PuckMassUnbalanced-v0", (0.01, 0.05), unbalanced_cells([0.5], [0.4]))
+    running = source / "sac" / "seed_0"
+    running.mkdir(parents=True)
+    pd.DataFrame({"timesteps": [0, 1000], "fsr_train": [0.0, 0.25]}).to_csv(running / "learning_curve.csv", index=False)
+    (running / "result.json").write_text(json.dumps({"status": "running", "num_timesteps": 0, "total_timesteps": 3000}))
+    destination = tmp_path / "copy"
+    export_experiment(source, destination)
+    assert (
+        "- sac/seed_0: running (as last recorded), its current session from step 0; evaluated to 1,000 of 3,000 steps"
+        in (destination / "report.md").read_text()
+    )
+    (destination / "NOTES.md").write_text("kept\n")
+    pd.DataFrame({"timesteps": [0, 1000, 2000], "fsr_train": [0.0, 0.25, 0.5]}).to_csv(
+        running / "learning_curve.csv", index=False
+    )
+    export_experiment(source, destination)
+    assert len(pd.read_csv(destination / "sac" / "seed_0" / "learning_curve.csv")) == 3
+    assert "evaluated to 2,000 of 3,000 steps" in (destination / "report.md").read_text()
+    assert (destination / "NOTES.md").read_text() == "kept\n"
+
+
+@pytest.mark.parametrize(
+    "case, expected",
+    [
+        ("inside", "overlap: give a folder outside the experiment folder"),
+        ("source-inside", "overlap"),
+        ("other-experiment", "holds a 'unbalanced' experiment (protocol), not the source's 'ood'"),
+        ("foreign", "is neither empty nor an experiment folder"),
+        ("run-folder", "is a folder an experiment runs in"),
+        ("file", "is a file, not a folder"),
+        ("not-experiment", "is not an experiment folder (it has no experiment.json)"),
+    ],
+)
+def test_export_refuses_with_one_line_and_writes_nothing(tmp_path, capsys, case, expected):
+    source = run_folder(tmp_path)
+    destination = {
+        "inside": source / "copy",
+        "source-inside": source.parent,
+        "other-experiment": write_folder(
+            tmp_path / "other", "unbalanced", "PuckMassUnbalanced-v0", (0.01, 0.05), unbalanced_cells([0.5], [0.4])
+        ),
+        "foreign": tmp_path / "foreign",
+        "run-folder": tmp_path / "run-copy",
+        "file": tmp_path / "a-file",
+        "not-experiment": tmp_path / "fresh",
+    }[case]
+    if case == "foreign":
+        destination.mkdir()
+        (destination / "paper.txt").write_text("x")
+    if case == "run-folder":
+        export_experiment(source, destination, report=False)
+        (destination / "sac" / "seed_0" / "checkpoint").mkdir(parents=True)
+    if case == "file":
+        destination.write_text("x")
+    if case == "not-experiment":
+        (source / "experiment.json").unlink()
+    before = sorted(p for p in tmp_path.rglob("*"))
+    assert main(["export", "--out", str(source), "--to", str(destination)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and expected in err and "causaldyna-experiment: error:" in err
+    assert sorted(p for p in tmp_path.rglob("*")) == before
+
+
+def test_export_cli_prints_what_it_copied(tmp_path, capsys):
+    source = run_folder(tmp_path)
+    assert main(["export", "-f", str(source), "--to", str(tmp_path / "copy"), "--no-report"]) == 0
+    out = capsys.readouterr().out
+    assert f"copied 26 files of 6 cells from {source} to {tmp_path / 'copy'}" in out
+    assert "report:" not in out and not (tmp_path / "copy" / "report.md").exists()
