@@ -345,3 +345,44 @@ def test_report_shows_the_curves_of_unfinished_cells_so_far(tmp_path):
     report = build_report(out).read_text()
     assert "Cells finished: 6 of 9 (7 started)." in report
     assert "- sac/seed_0: interrupted at step 1,500; evaluated to 2,000 of 5,000 steps" in section(report, "Unfinished cells")
+
+
+def test_report_gives_the_evaluation_return_beside_fsr_and_says_when_the_headline_is_all_zeros(tmp_path):
+    """At a budget where no cell scores, FSR comparisons compare zeros; the return (a measure the paper does not
+    report, labelled so) is where progress shows."""
+    tails = [0.0, 0.0, 0.0]
+    out = write_folder(tmp_path / "exp", "unbalanced", "PushingMassUnbalanced-v0", (0.01, 0.05), unbalanced_cells(tails, tails))
+    assert "Evaluation return" not in build_report(out).read_text(), "curves without a return: no section"
+    returns = {
+        "causaldyna": [(1.0, 4.0, 7.0), (1.0, 5.0, 8.0), (1.0, 6.0, 9.0)],
+        "mbpo": [(1.0, 2.0, 3.0)] * 2 + [(1.0, 1.0, 2.0)],
+    }
+    for algo, per_seed in returns.items():
+        for seed, values in enumerate(per_seed):
+            path = out / algo / f"seed_{seed}" / "learning_curve.csv"
+            curve = pd.read_csv(path)
+            curve["return_train"] = values
+            curve["reward_goal_approach_train"] = [0.0, 0.5, values[2] / 10]
+            curve.to_csv(path, index=False)
+    report = build_report(out).read_text()
+    shows = section(report, "What this shows")
+    assert "tail FSR is 0 in every CausalDyna and MBPO cell: the test above compares zeros" in shows
+    assert (
+        "- Evaluation return at the last evaluation (not the paper's measure): no difference between CausalDyna and MBPO" in shows
+    )
+    part = section(report, "Evaluation return (not the paper's measure)")
+    # steps 1..1499 hold the step-0 evaluation, 1500..2999 the middle one, 3000 the last (N = 3000, piecewise constant)
+    means = {a: [(1499 * v[0] + 1500 * v[1] + v[2]) / 3000 for v in per_seed] for a, per_seed in returns.items()}
+    cd_mean = seed_statistics(means["causaldyna"])
+    assert f"| causaldyna | 3 | 1.000 -> 8.000 | 8.000 ± 1.000 | {cd_mean.format()} | 0.800 ± 0.100 |" in part
+    assert "goal approach reward, last" in part
+    comparison = stats.mannwhitneyu([7.0, 8.0, 9.0], [3.0, 3.0, 2.0], alternative="two-sided", method="exact")
+    assert f"U = 9.0, p = {comparison.pvalue:.3f} (smallest possible 0.100)" in part
+    assert "- mbpo/seed_2: 1.000 -> 2.000, mean" in part
+    # the headline sentence is not said where a cell scored
+    (out / "mbpo" / "seed_0" / "result.json").write_text(
+        json.dumps(
+            {**json.loads((out / "mbpo" / "seed_0" / "result.json").read_text()), "sweep_summary": {"head": 0.9, "tail": 0.1}}
+        )
+    )
+    assert "compares zeros" not in build_report(out).read_text()

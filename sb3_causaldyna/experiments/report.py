@@ -329,6 +329,98 @@ def _figures(
     return figures
 
 
+#: The learning curves' evaluation return on the training distribution, and the prefix and suffix of the
+#: reward terms they record beside it (``reward_<term>_train``, the TriFinger tasks' shaped reward).
+RETURN_COLUMN = "return_train"
+REWARD_TERM_PREFIX, REWARD_TERM_SUFFIX = "reward_", "_train"
+
+
+def return_table(done: list[dict[str, Any]]) -> pd.DataFrame | None:
+    """One row per finished cell: its evaluation return at the first and last evaluation, the mean over env
+    steps 1..N (the AUCRatio of the return curve, piecewise constant, N = the cell's budget) and each reward
+    term at the last evaluation; ``None`` unless every cell's curve records the return."""
+    from sb3_causaldyna.evaluation.metrics import auc_ratio
+
+    if not done or any(RETURN_COLUMN not in c["curve"] for c in done):
+        return None
+    terms = [
+        k
+        for k in done[0]["curve"].columns
+        if k.startswith(REWARD_TERM_PREFIX) and k.endswith(REWARD_TERM_SUFFIX) and all(k in c["curve"] for c in done)
+    ]
+    rows = []
+    for c in done:
+        curve = c["curve"].sort_values("timesteps")
+        returns = curve[RETURN_COLUMN].to_numpy(dtype=float)
+        row = {
+            "method": c["algo"],
+            "seed": c["seed"],
+            "return_first": returns[0],
+            "return_last": returns[-1],
+            "return_mean": auc_ratio(curve["timesteps"], returns, int(c["result"]["num_timesteps"])),
+        }
+        row.update({k: float(curve[k].iloc[-1]) for k in terms})
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def _term_title(column: str) -> str:
+    return column.removeprefix(REWARD_TERM_PREFIX).removesuffix(REWARD_TERM_SUFFIX).replace("_", " ") + " reward, last"
+
+
+def return_section(table: pd.DataFrame, methods: list[str]) -> tuple[list[str], dict[str, SeedComparison]]:
+    """The report's section on the evaluation return, a measure beside FSR that the paper does not report.
+
+    :return: the markdown lines and CausalDyna's comparisons with MBPO (last and mean return; empty without both).
+    """
+    titles = {"return_last": "return, last evaluation", "return_mean": "mean return over env steps 1..N"}
+    titles.update({k: _term_title(k) for k in table.columns if k.startswith(REWARD_TERM_PREFIX)})
+    keys = list(titles)
+    compared = "causaldyna" in methods and "mbpo" in methods
+    comparisons = (
+        {k: compare_seeds(_values(table, "causaldyna", k), _values(table, "mbpo", k)) for k in ("return_last", "return_mean")}
+        if compared
+        else {}
+    )
+    lines = [
+        "## Evaluation return (not the paper's measure)",
+        "",
+        "The env's reward summed over an evaluation episode, mean over the evaluation episodes on the training "
+        "distribution, from the learning curves (the reward terms: their sums over the episode, at the last "
+        "evaluation). It shows progress that FSR does not (reaching the object, moving it towards the goal); the paper "
+        "reports FSR only, so nothing in this section is the paper's claim. Mean ± sample SD over seeds (ddof=1).",
+        "",
+        "| method | n | return first -> last (means) | " + " | ".join(titles[k] for k in keys) + " |",
+        "|" + "---|" * (len(keys) + 3),
+    ]
+    for m in methods:
+        first, last = (seed_statistics(_values(table, m, k)).mean for k in ("return_first", "return_last"))
+        cells = [seed_statistics(_values(table, m, k)).format() for k in keys]
+        lines.append(f"| {m} | {int((table['method'] == m).sum())} | {first:.3f} -> {last:.3f} | " + " | ".join(cells) + " |")
+    lines.append("")
+    if comparisons and all(c.meaningful for c in comparisons.values()):
+        lines += [
+            "| measure | CausalDyna | MBPO | difference of means [95% CI, Welch] | relative to MBPO's mean | "
+            "Mann-Whitney U (CausalDyna), exact two-sided p | Welch's t, two-sided p |",
+            "|---|---|---|---|---|---|---|",
+            *(_comparison_row(titles[k], comp) for k, comp in comparisons.items()),
+            "",
+            "These rows are further measures on the cells compared above, on the training distribution: with several "
+            "measures tested on the same cells, one p below 0.05 among them is weaker evidence than it reads alone.",
+            "",
+        ]
+    lines += [
+        "Per seed (return first -> last, mean over env steps):",
+        "",
+        *(
+            f"- {r['method']}/seed_{r['seed']}: {r['return_first']:.3f} -> {r['return_last']:.3f}, mean {r['return_mean']:.3f}"
+            for _, r in table.iterrows()
+        ),
+        "",
+    ]
+    return lines, comparisons
+
+
 def progress_section(out_dir: Path, unfinished: list[dict[str, Any]], env_id: str) -> tuple[list[str], list[str]]:
     """Learning curves of the cells still running (long runs grow over days): a table of their
     evaluations and a figure ``progress.png``. Not part of the comparison: only finished cells are.
@@ -434,6 +526,20 @@ def build_report(out_dir: str | Path) -> Path:
                 f"- {', '.join(no_learning)}: the final learning-curve FSR ({CURVE_TITLES[view['learning']]}) is not above the "
                 "untrained policy's at the first evaluation: no learning is visible at this budget."
             )
+        if compared and all(v == 0 for m in ("causaldyna", "mbpo") for v in _values(table, m, headline)):
+            lines.append(
+                f"- {titles[headline]} is 0 in every CausalDyna and MBPO cell: the test above compares zeros, and nothing "
+                "about the paper's claim can be read from it at this budget."
+            )
+        returns = return_table(done)
+        return_lines, return_comparisons = return_section(returns, methods) if returns is not None else ([], {})
+        if "return_last" in return_comparisons:
+            lines.append(
+                "- "
+                + _verdict(
+                    "Evaluation return at the last evaluation (not the paper's measure)", return_comparisons["return_last"]
+                )
+            )
         lines.append(f"- {_budget_sentence(steps, paper_steps, paper_seeds, n_by_method)}")
         if task is None:
             lines.append(
@@ -502,6 +608,8 @@ def build_report(out_dir: str | Path) -> Path:
                 "over MBPO's mean; read it with the interval and the test beside it.",
                 "",
             ]
+
+        lines += return_lines
 
         # --- the paper beside ours ---
         lines += ["## The paper's numbers beside ours", ""]
