@@ -114,6 +114,20 @@ def test_export_refuses_with_one_line_and_writes_nothing(tmp_path, capsys, case,
     assert sorted(p for p in tmp_path.rglob("*")) == before
 
 
+def test_export_with_logs_adds_each_sessions_progress_csv(tmp_path):
+    source = run_folder(tmp_path)
+    (source / "mbpo" / "seed_0" / "logs" / "session_1").mkdir()
+    (source / "mbpo" / "seed_0" / "logs" / "session_1" / "progress.csv").write_text("time/total_timesteps\n2\n")
+    summary = export_experiment(source, tmp_path / "copy", report=False, with_logs=True)
+    logs = sorted(p.relative_to(tmp_path / "copy").as_posix() for p in (tmp_path / "copy").glob("*/seed_*/logs/*/*"))
+    assert logs == sorted(
+        [f"{a}/seed_{s}/logs/session_0/progress.csv" for a in ("causaldyna", "mbpo") for s in range(3)]
+        + ["mbpo/seed_0/logs/session_1/progress.csv"]
+    )
+    assert summary.files == 26 + 7
+    assert (tmp_path / "copy" / "mbpo" / "seed_0" / "logs" / "session_1" / "progress.csv").read_text().endswith("2\n")
+
+
 def test_export_cli_prints_what_it_copied(tmp_path, capsys):
     source = run_folder(tmp_path)
     assert main(["export", "-f", str(source), "--to", str(tmp_path / "copy"), "--no-report"]) == 0

@@ -4,9 +4,10 @@ Long experiments run in a folder outside the repository (a fresh checkout must n
 while their curves are committed as they grow. ``export`` copies what a report is built from -- the
 experiment's ``experiment.json``, each cell's ``config.json``, ``result.json``, ``learning_curve.csv`` and
 ``sweep.csv``, and the folder's ``model-error`` tables -- and rebuilds the report in the copy. It leaves out
-the checkpoints (models, replay buffers: hundreds of MB per cell) and the SB3 logs, reads the source without
-taking its lock (every record is written atomically, so a running experiment can be exported at any time:
-each file copied is one complete version of it) and never deletes anything in the destination.
+the checkpoints (models, replay buffers: hundreds of MB per cell) and, unless asked (``--with-logs``), the SB3
+logs. It reads the source without taking its lock (every record is written atomically, so a running experiment
+can be exported at any time: each record copied is one complete version of it; a log, appended line by line,
+may end one line short) and never deletes anything in the destination.
 """
 
 from __future__ import annotations
@@ -25,6 +26,8 @@ from sb3_causaldyna.experiments.report import build_report
 EXPERIMENT_RECORDS = ("experiment.json", f"{MODEL_ERROR_FILE}.csv", f"{MODEL_ERROR_FILE}.md")
 #: Files of a cell folder (``<method>/seed_<n>``) that are records.
 CELL_RECORDS = ("config.json", "result.json", "learning_curve.csv", "sweep.csv")
+#: The SB3 logger's CSV of each session of a cell (``--with-logs``): losses, entropy coefficient, model fits, training return.
+CELL_LOGS = "logs/session_*/progress.csv"
 
 
 @dataclass(frozen=True)
@@ -88,13 +91,17 @@ def _copy(src: Path, dst: Path) -> None:
     os.replace(tmp, dst)
 
 
-def export_experiment(source: str | os.PathLike, destination: str | os.PathLike, report: bool = True) -> ExportSummary:
+def export_experiment(
+    source: str | os.PathLike, destination: str | os.PathLike, report: bool = True, with_logs: bool = False
+) -> ExportSummary:
     """Copy the records of experiment folder ``source`` into ``destination`` and rebuild the report there.
 
     :param source: an experiment folder (it holds ``experiment.json``), finished or running.
     :param destination: a new or empty folder, or an earlier export of the same experiment (same protocol and env),
         outside ``source``; files already there are overwritten by the source's versions, none is removed.
     :param report: rebuild ``report.md`` and the plots in ``destination``.
+    :param with_logs: also copy each cell's SB3 ``progress.csv`` of every session (:data:`CELL_LOGS`; a few hundred kB
+        per cell), the training diagnostics that the records do not hold.
     :return: how many files and cells were copied, and the report's path.
     :raises RunnerError: if ``source`` is not an experiment folder or ``destination`` is refused (the message says why);
         nothing is written then.
@@ -109,8 +116,9 @@ def export_experiment(source: str | os.PathLike, destination: str | os.PathLike,
     files = [source / name for name in EXPERIMENT_RECORDS if (source / name).is_file()]
     cells = sorted(c for c in source.glob("*/seed_*") if c.is_dir())
     cell_files = [c / name for c in cells for name in CELL_RECORDS if (c / name).is_file()]
-    for path in files + cell_files:
+    logs = sorted(p for c in cells for p in c.glob(CELL_LOGS) if p.is_file()) if with_logs else []
+    for path in files + cell_files + logs:
         _copy(path, destination / path.relative_to(source))
     copied_cells = {path.parent for path in cell_files}
     path = build_report(destination) if report else None
-    return ExportSummary(files=len(files) + len(cell_files), cells=len(copied_cells), report=path)
+    return ExportSummary(files=len(files) + len(cell_files) + len(logs), cells=len(copied_cells), report=path)

@@ -790,6 +790,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", "-f", "--log-folder", required=True, help="experiment folder (finished or running)")
     p.add_argument("--to", required=True, help="new or empty folder, or an earlier export of the same experiment")
     p.add_argument("--no-report", action="store_true", help="copy only")
+    p.add_argument(
+        "--with-logs", action="store_true", help="also copy each cell's SB3 progress.csv (losses, model fits, training return)"
+    )
     return parser
 
 
@@ -807,7 +810,7 @@ def _fail(message: str, exc: BaseException | None = None, prog: str = PROG) -> i
 def _analysis(args: argparse.Namespace) -> int:
     """``export``, ``model-error`` and ``compare``: print what they wrote (:mod:`~sb3_causaldyna.experiments.export`, :mod:`~sb3_causaldyna.experiments.analysis`)."""
     if args.protocol == "export":
-        summary = export_experiment(args.out, args.to, report=not args.no_report)
+        summary = export_experiment(args.out, args.to, report=not args.no_report, with_logs=args.with_logs)
         print(f"copied {summary.files} files of {summary.cells} cells from {args.out} to {args.to}")
         if summary.report is not None:
             print(f"report: {summary.report}")
