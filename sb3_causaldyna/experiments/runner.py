@@ -785,7 +785,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--method", default=None, help="the method compared, where a folder holds several (e.g. causaldyna)")
     p = sub.add_parser(
         "export",
-        help="copy an experiment's records (not its checkpoints or logs) into another folder and rebuild the report there",
+        help="copy an experiment's records (not its checkpoints; its SB3 logs with --with-logs) into another folder and rebuild the report there",
     )
     p.add_argument("--out", "-f", "--log-folder", required=True, help="experiment folder (finished or running)")
     p.add_argument("--to", required=True, help="new or empty folder, or an earlier export of the same experiment")
