@@ -158,6 +158,14 @@ def _signed(x: float, digits: int = 3) -> str:
     return "n/a" if np.isnan(x) else f"{x:+.{digits}f}"
 
 
+#: The header of a CausalDyna-vs-MBPO table, whose rows :func:`_comparison_row` writes.
+COMPARISON_HEADER = (
+    "| measure | CausalDyna | MBPO | difference of means [95% CI, Welch] | relative to MBPO's mean | "
+    "Mann-Whitney U (CausalDyna), exact two-sided p | Welch's t, two-sided p |",
+    "|---|---|---|---|---|---|---|",
+)
+
+
 def _comparison_row(title: str, comp: SeedComparison) -> str:
     """A table row: both methods, the difference with its interval, the relative change, both tests."""
     interval = f"[{_signed(comp.ci_low)}, {_signed(comp.ci_high)}]"
@@ -400,9 +408,7 @@ def return_section(table: pd.DataFrame, methods: list[str]) -> tuple[list[str], 
     lines.append("")
     if comparisons and all(c.meaningful for c in comparisons.values()):
         lines += [
-            "| measure | CausalDyna | MBPO | difference of means [95% CI, Welch] | relative to MBPO's mean | "
-            "Mann-Whitney U (CausalDyna), exact two-sided p | Welch's t, two-sided p |",
-            "|---|---|---|---|---|---|---|",
+            *COMPARISON_HEADER,
             *(_comparison_row(titles[k], comp) for k, comp in comparisons.items()),
             "",
             "These rows are further measures on the cells compared above, on the training distribution: with several "
@@ -596,9 +602,7 @@ def build_report(out_dir: str | Path) -> Path:
             ]
         else:
             lines += [
-                "| measure | CausalDyna | MBPO | difference of means [95% CI, Welch] | relative to MBPO's mean | "
-                "Mann-Whitney U (CausalDyna), exact two-sided p | Welch's t, two-sided p |",
-                "|---|---|---|---|---|---|---|",
+                *COMPARISON_HEADER,
                 *(_comparison_row(titles[k], comp) for k, comp in comparisons.items()),
                 "",
                 f"The headline measure is {titles[headline]}, the paper's; the AUCRatio rows are "
