@@ -386,3 +386,24 @@ def test_report_gives_the_evaluation_return_beside_fsr_and_says_when_the_headlin
         )
     )
     assert "compares zeros" not in build_report(out).read_text()
+
+
+def test_learning_curve_steps_axis_is_labelled_in_k_and_m():
+    """At 150k steps the plain tick labels ran together ("100000120000140000")."""
+    assert [plots_module.steps_label(x) for x in (0, 500, 2500, 20000, 150000, 1_200_000)] == [
+        "0",
+        "500",
+        "2.5k",
+        "20k",
+        "150k",
+        "1.2M",
+    ]
+    import matplotlib.pyplot as plt
+
+    curves = pd.DataFrame({"timesteps": [0, 75000, 150000], "fsr_all": [0.0, 0.2, 0.4], "method": "mbpo", "seed": 0})
+    fig, ax = plt.subplots()
+    plots_module.draw_learning_curves(ax, curves, "fsr_all")
+    fig.canvas.draw()
+    labels = [t.get_text() for t in ax.get_xticklabels() if t.get_text()]
+    plt.close(fig)
+    assert "140k" in labels and all(len(label) <= 4 for label in labels), labels

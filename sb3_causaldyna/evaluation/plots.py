@@ -25,6 +25,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 from matplotlib.axes import Axes  # noqa: E402
+from matplotlib.ticker import FuncFormatter  # noqa: E402
 
 from sb3_causaldyna.evaluation.metrics import auc_ratio, seed_statistics  # noqa: E402
 
@@ -219,6 +220,16 @@ def plot_fsr_sweep(
     return _save(fig, out_path)
 
 
+def steps_label(steps: float) -> str:
+    """An env-step count for an axis: ``500``, ``2.5k``, ``150k``, ``1.2M`` (short, so neighbouring ticks never run
+    together, and one style from 1k on, so that an axis never mixes ``8,000`` with ``10k``)."""
+    if abs(steps) >= 1_000_000:
+        return f"{steps / 1_000_000:g}M"
+    if abs(steps) >= 1000:
+        return f"{steps / 1000:g}k"
+    return f"{steps:g}"
+
+
 def draw_learning_curves(
     ax: Axes,
     curves: pd.DataFrame,
@@ -247,6 +258,7 @@ def draw_learning_curves(
         ax.plot(mean.index, mean.values, "-", color=color, label=f"{method} (n={stats.n}, AUCRatio {auc_text})")
         ax.fill_between(mean.index, low.values, high.values, color=color, alpha=0.2)
     ax.set_xlabel("env steps")
+    ax.xaxis.set_major_formatter(FuncFormatter(lambda x, _: steps_label(x)))  # "100000120000" ran together at 150k
     _style_fsr_axes(ax, spread)
     _draw_note(ax, note)
     return aucs_by_method
