@@ -78,6 +78,7 @@ def test_export_again_updates_the_copy_and_removes_nothing(tmp_path):
         ("inside", "overlap: give a folder outside the experiment folder"),
         ("source-inside", "overlap"),
         ("other-experiment", "holds a 'unbalanced' experiment (protocol), not the source's 'ood'"),
+        ("other-run", "holds another 'ood' experiment on 'PuckMass-v0' (its first invocation differs"),
         ("foreign", "is neither empty nor an experiment folder"),
         ("run-folder", "is a folder an experiment runs in"),
         ("file", "is a file, not a folder"),
@@ -92,11 +93,16 @@ def test_export_refuses_with_one_line_and_writes_nothing(tmp_path, capsys, case,
         "other-experiment": write_folder(
             tmp_path / "other", "unbalanced", "PuckMassUnbalanced-v0", (0.01, 0.05), unbalanced_cells([0.5], [0.4])
         ),
+        "other-run": tmp_path / "other-run",
         "foreign": tmp_path / "foreign",
         "run-folder": tmp_path / "run-copy",
         "file": tmp_path / "a-file",
         "not-experiment": tmp_path / "fresh",
     }[case]
+    if case == "other-run":
+        other = json.loads((source / "experiment.json").read_text())
+        destination.mkdir()
+        (destination / "experiment.json").write_text(json.dumps({**other, "invocations": [{"command": "another run"}]}))
     if case == "foreign":
         destination.mkdir()
         (destination / "paper.txt").write_text("x")

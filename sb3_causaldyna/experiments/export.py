@@ -76,6 +76,12 @@ def _check_destination(source: Path, destination: Path, record: dict) -> None:
                 f"--to {destination} holds a {previous.get(key)!r} experiment ({key}), not the source's {record.get(key)!r}; "
                 "give another --to"
             )
+    if previous.get("invocations", [])[:1] != record.get("invocations", [])[:1]:
+        # same protocol and env, but another run of it (e.g. an earlier, smaller budget): mixing their cells would mislead
+        raise RunnerError(
+            f"--to {destination} holds another {record.get('protocol')!r} experiment on {record.get('env_id')!r} "
+            "(its first invocation differs from the source's); give another --to"
+        )
     if any(destination.glob("*/seed_*/checkpoint")) or (destination / ".lock").exists():
         # a folder a runner writes into: its records are the run's own, an export must not overwrite them
         raise RunnerError(

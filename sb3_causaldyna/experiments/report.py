@@ -24,6 +24,7 @@ from sb3_causaldyna.common.hyperparams import GROUP_LABELS
 from sb3_causaldyna.evaluation.metrics import (
     MIN_SEEDS_FOR_COMPARISON,
     SeedComparison,
+    auc_ratio,
     compare_seeds,
     seed_statistics,
     support_group_fsr,
@@ -347,8 +348,6 @@ def return_table(done: list[dict[str, Any]]) -> pd.DataFrame | None:
     """One row per finished cell: its evaluation return at the first and last evaluation, the mean over env
     steps 1..N (the AUCRatio of the return curve, piecewise constant, N = the cell's budget) and each reward
     term at the last evaluation; ``None`` unless every cell's curve records the return."""
-    from sb3_causaldyna.evaluation.metrics import auc_ratio
-
     if not done or any(RETURN_COLUMN not in c["curve"] for c in done):
         return None
     terms = [

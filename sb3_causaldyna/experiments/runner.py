@@ -8,7 +8,7 @@
     causaldyna-experiment report --out results/experiments/puck-ood
     causaldyna-experiment model-error --out results/experiments/puck-ood --episodes 3
     causaldyna-experiment compare --arm float32=DIR_A --arm bfloat16=DIR_B --out comparison.md
-    causaldyna-experiment export --out /work/runs/pushing-unbalanced --to results/experiments/pushing-unbalanced
+    causaldyna-experiment export --out /work/runs/pushing-unbalanced --to results/experiments/pushing-unbalanced-150k
 
 Env ids: the protocol picks the setting. With ``unbalanced``, a base id (``PuckMass-v0``) becomes
 its ``...Unbalanced-v0`` variant; an id that already names a setting is taken as given and must
