@@ -188,6 +188,23 @@ def test_out_never_writes_into_a_folder_it_did_not_make(tmp_path, capsys):
     assert snapshot(mine) == {"fsr_sweep.png": b"my plot", "report.md": b"my own report\n"}
 
 
+@pytest.mark.parametrize("case", ["file", "unreadable"])
+def test_out_that_is_a_file_or_holds_an_unreadable_record_is_refused(tmp_path, capsys, case):
+    out = tmp_path / "out"
+    if case == "file":
+        out.write_text("x")
+    else:
+        out.mkdir()
+        (out / "experiment.json").write_text('{"protocol": ')  # e.g. a copy cut short
+    before = snapshot(tmp_path)
+    args = ["ood", "--env", "PuckMass-v0", "--algos", "sac", "--seed", "0", "-n", "200", "-f", str(out), *EVAL_ARGS, *TINY_ARGS]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    expected = f"--out {out} is a file, not a folder" if case == "file" else f"--out {out}: experiment.json is unreadable ("
+    assert err.count("\n") == 1 and expected in err
+    assert snapshot(tmp_path) == before
+
+
 @pytest.mark.parametrize(
     "extra, message",
     [

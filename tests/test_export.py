@@ -83,6 +83,8 @@ def test_export_again_updates_the_copy_and_removes_nothing(tmp_path):
         ("run-folder", "is a folder an experiment runs in"),
         ("file", "is a file, not a folder"),
         ("not-experiment", "is not an experiment folder (it has no experiment.json)"),
+        ("unreadable-copy", "--to"),
+        ("unreadable-source", "--out"),
     ],
 )
 def test_export_refuses_with_one_line_and_writes_nothing(tmp_path, capsys, case, expected):
@@ -98,6 +100,8 @@ def test_export_refuses_with_one_line_and_writes_nothing(tmp_path, capsys, case,
         "run-folder": tmp_path / "run-copy",
         "file": tmp_path / "a-file",
         "not-experiment": tmp_path / "fresh",
+        "unreadable-copy": tmp_path / "half-written",
+        "unreadable-source": tmp_path / "fresh",
     }[case]
     if case == "other-run":
         other = json.loads((source / "experiment.json").read_text())
@@ -113,6 +117,13 @@ def test_export_refuses_with_one_line_and_writes_nothing(tmp_path, capsys, case,
         destination.write_text("x")
     if case == "not-experiment":
         (source / "experiment.json").unlink()
+    if case == "unreadable-copy":
+        destination.mkdir()
+        (destination / "experiment.json").write_text('{"protocol": ')
+    if case == "unreadable-source":
+        (source / "experiment.json").write_text('{"protocol": ')
+    if case.startswith("unreadable"):
+        expected += " " + str(destination if case == "unreadable-copy" else source) + ": experiment.json is unreadable ("
     before = sorted(p for p in tmp_path.rglob("*"))
     assert main(["export", "--out", str(source), "--to", str(destination)]) == 2
     err = capsys.readouterr().err

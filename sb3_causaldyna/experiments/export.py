@@ -19,7 +19,7 @@ from pathlib import Path
 
 from sb3_causaldyna.experiments.analysis import MODEL_ERROR_FILE
 from sb3_causaldyna.experiments.control import RunnerError
-from sb3_causaldyna.experiments.records import read_json
+from sb3_causaldyna.experiments.records import read_experiment_record
 from sb3_causaldyna.experiments.report import build_report
 
 #: Files of the experiment folder itself that are records.
@@ -44,27 +44,14 @@ class ExportSummary:
     report: Path | None
 
 
-def _experiment(folder: Path, flag: str) -> dict | None:
-    """The ``experiment.json`` of ``folder`` (``None`` when it has none).
-
-    :raises RunnerError: when it is unreadable.
-    """
-    try:
-        return read_json(folder / "experiment.json")
-    except ValueError as exc:
-        raise RunnerError(f"{flag} {folder}: experiment.json is unreadable ({exc})") from None
-
-
 def _check_destination(source: Path, destination: Path, record: dict) -> None:
     """Refuse a destination inside the source (or the source inside it), a file, a run folder or another experiment's copy."""
     src, dst = source.resolve(), destination.resolve()
     if dst == src or src in dst.parents or dst in src.parents:
         raise RunnerError(f"--to {destination} and --out {source} overlap: give a folder outside the experiment folder")
-    if destination.exists() and not destination.is_dir():
-        raise RunnerError(f"--to {destination} is a file, not a folder")
-    if not destination.is_dir() or not any(destination.iterdir()):
+    previous = read_experiment_record(destination, "--to")  # refuses a file
+    if previous is None and (not destination.is_dir() or not any(destination.iterdir())):
         return
-    previous = _experiment(destination, "--to")
     if previous is None:
         raise RunnerError(
             f"--to {destination} is neither empty nor an experiment folder (no experiment.json): give a new or empty folder, "
@@ -115,7 +102,7 @@ def export_experiment(
     source, destination = Path(source), Path(destination)
     if not source.is_dir():
         raise RunnerError(f"--out {source} is not a folder")
-    record = _experiment(source, "--out")
+    record = read_experiment_record(source, "--out")
     if record is None:
         raise RunnerError(f"--out {source} is not an experiment folder (it has no experiment.json)")
     _check_destination(source, destination, record)

@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from sb3_causaldyna.evaluation.callbacks import write_csv_atomic as write_csv  # noqa: F401  (one implementation)
+from sb3_causaldyna.experiments.control import RunnerError
 
 
 def software_versions() -> dict[str, str]:
@@ -131,3 +132,19 @@ def read_json(path: str | os.PathLike) -> dict[str, Any] | None:
         return None
     with open(path) as f:
         return json.load(f)
+
+
+def read_experiment_record(folder: str | os.PathLike, flag: str) -> dict[str, Any] | None:
+    """The ``experiment.json`` of an experiment folder; ``None`` when the folder or the file does not exist.
+
+    :param folder: the folder.
+    :param flag: the command-line option that named it (``--out``, ``--to``), for the messages.
+    :raises RunnerError: when ``folder`` is a file or its ``experiment.json`` is unreadable.
+    """
+    folder = Path(folder)
+    if folder.exists() and not folder.is_dir():
+        raise RunnerError(f"{flag} {folder} is a file, not a folder")
+    try:
+        return read_json(folder / "experiment.json")
+    except ValueError as exc:
+        raise RunnerError(f"{flag} {folder}: experiment.json is unreadable ({exc})") from None

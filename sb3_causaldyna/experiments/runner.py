@@ -66,7 +66,14 @@ from sb3_causaldyna.experiments.control import (
     stop_signal,
 )
 from sb3_causaldyna.experiments.export import export_experiment
-from sb3_causaldyna.experiments.records import available_cores, command_line, read_json, source_commit, write_json
+from sb3_causaldyna.experiments.records import (
+    available_cores,
+    command_line,
+    read_experiment_record,
+    read_json,
+    source_commit,
+    write_json,
+)
 from sb3_causaldyna.experiments.report import build_report
 
 PROG = "causaldyna-experiment"
@@ -281,12 +288,7 @@ def _existing_record(out: Path) -> dict[str, Any] | None:
 
     :raises RunnerError: for a folder that is not an experiment folder (the runner never writes into one).
     """
-    if out.exists() and not out.is_dir():
-        raise RunnerError(f"--out {out} is a file, not a folder")
-    try:
-        record = read_json(out / "experiment.json")
-    except ValueError as exc:
-        raise RunnerError(f"--out {out}: experiment.json is unreadable ({exc})") from None
+    record = read_experiment_record(out, "--out")
     if record is not None:
         return record
     foreign = sorted(p.name for p in out.iterdir() if p.name not in _RUNNER_FILES) if out.is_dir() else []
