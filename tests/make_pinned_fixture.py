@@ -1,11 +1,18 @@
 """Write tests/fixtures/pinned/: the fingerprints of the pinned runs and two saved models.
 
-Run it only with the code that the behaviour is pinned on (``python tests/make_pinned_fixture.py``);
-``tests/test_behaviour_pinned.py`` then checks later code against what it wrote.
+``python tests/make_pinned_fixture.py`` pins the behaviour: run it only with the code that the behaviour
+is pinned on; it writes ``behaviour.json`` and the saved models, and ``tests/test_behaviour_pinned.py``
+then checks later code against them.
+
+``python tests/make_pinned_fixture.py --add-platform`` records the same runs on another platform (exact
+float results differ across CPUs and libraries), into ``behaviour-<platform>.json``, loading the saved
+models that are there: run it with a commit whose tests pass on a platform pinned already, so that the
+new file holds the pinned behaviour as this platform computes it.
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 import subprocess
 import sys
@@ -15,20 +22,39 @@ sys.path.insert(0, str(Path(__file__).parent))
 import pinned_behaviour as pinned  # noqa: E402
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument(
+        "--add-platform",
+        action="store_true",
+        help="record this platform's values beside behaviour.json (the saved models are loaded, not rewritten)",
+    )
+    args = parser.parse_args(argv)
+    key = pinned.platform_key()
+    known = [path for path, fixture in pinned.fixtures().items() if fixture["platform"] == key]
+    if args.add_platform and known:
+        raise SystemExit(f"this platform is pinned already, in {known[0]}")
     pinned.FIXTURE_DIR.mkdir(parents=True, exist_ok=True)
     runs = {name: pinned.run(name) for name in pinned.RUNS}
-    for kind, source in pinned.SAVED_FROM.items():
-        pinned.trained(source).save(pinned.SAVED_MODELS[kind])
+    if not args.add_platform:
+        for kind, source in pinned.SAVED_FROM.items():
+            pinned.trained(source).save(pinned.SAVED_MODELS[kind])
     commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=False).stdout.strip()
     fixture = {
         "pinned_on_commit": commit,
-        "platform": pinned.platform_key(),
+        "platform": key,
         "runs": runs,
         "saved_models": {kind: pinned.loaded_fingerprint(kind) for kind in pinned.SAVED_FROM},
     }
-    pinned.FIXTURE.write_text(json.dumps(fixture, indent=1, sort_keys=True) + "\n")
-    print(f"wrote {pinned.FIXTURE} and {', '.join(str(p) for p in pinned.SAVED_MODELS.values())}")
+    path = pinned.platform_fixture_path(key) if args.add_platform else pinned.FIXTURE
+    if args.add_platform:
+        reference = json.loads(pinned.FIXTURE.read_text())
+        fixture["reference"] = (
+            f"{pinned.FIXTURE.name} (pinned on {reference['pinned_on_commit']}, platform {reference['platform']}); "
+            f"these are its runs as computed here by {commit}"
+        )
+    path.write_text(json.dumps(fixture, indent=1, sort_keys=True) + "\n")
+    print(f"wrote {path}" + ("" if args.add_platform else f" and {', '.join(str(p) for p in pinned.SAVED_MODELS.values())}"))
 
 
 if __name__ == "__main__":

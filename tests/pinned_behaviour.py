@@ -11,13 +11,18 @@ two envs, the fused SAC update and SB3's own (``fast_update=False``) on the real
 tensor, the real and the model buffer's contents, the model statistics (exact, as ``float.hex``)
 and the random generators' states. ``tests/make_pinned_fixture.py`` wrote them with the code the
 runs were pinned on; ``tests/test_behaviour_pinned.py`` checks that the code gives them again, bit
-for bit.
+for bit. Exact float results hold on one platform only (:func:`platform_key`): ``behaviour.json`` holds
+those of the platform the code was pinned on, ``behaviour-<platform>.json`` those of another platform,
+recorded there (``make_pinned_fixture.py --add-platform``) with a commit that gives ``behaviour.json``'s
+values on its platform.
 """
 
 from __future__ import annotations
 
 import hashlib
+import json
 import platform
+import re
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
@@ -31,6 +36,7 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.logger import configure
 
 from sb3_causaldyna import MBPO, CausalDyna
+from sb3_causaldyna.experiments.records import machine_description
 from sb3_causaldyna_envs import Choice
 
 FIXTURE_DIR = Path(__file__).parent / "fixtures" / "pinned"
@@ -57,13 +63,31 @@ TINY = dict(
 
 
 def platform_key() -> dict[str, str]:
-    """What an exact comparison needs to be meaningful: float results depend on the libraries and the CPU's kernels."""
+    """What an exact comparison needs to be meaningful: float results depend on the libraries and the CPU's kernels.
+
+    The CPU model is part of it: with the same torch, numpy and ``AVX512`` kernels, an AMD EPYC and an Intel Xeon
+    give different float results from the first SAC update (MKL and oneDNN choose their kernels by CPU, and
+    ``MKL_CBWR`` does not make them agree).
+    """
     return {
         "torch": th.__version__,
         "numpy": np.__version__,
         "cpu_capability": str(th.backends.cpu.get_cpu_capability()),
         "machine": platform.machine(),
+        "cpu_model": machine_description()["cpu_model"],
     }
+
+
+def fixtures() -> dict[Path, dict[str, Any]]:
+    """Every fixture file (:data:`FIXTURE` and the other platforms' ``behaviour-*.json``) with its content."""
+    paths = [FIXTURE, *sorted(FIXTURE_DIR.glob("behaviour-*.json"))]
+    return {path: json.loads(path.read_text()) for path in paths if path.is_file()}
+
+
+def platform_fixture_path(key: dict[str, str]) -> Path:
+    """Where :func:`fixtures` looks for the values of platform ``key`` other than :data:`FIXTURE`'s."""
+    slug = re.sub(r"[^a-z0-9]+", "-", f"{key['cpu_model']} {key['cpu_capability']} torch {key['torch']}".lower()).strip("-")
+    return FIXTURE_DIR / f"behaviour-{slug}.json"
 
 
 def _digest(t: Any) -> str:

@@ -3,13 +3,14 @@ and random states recorded with the code they were pinned on (``tests/make_pinne
 commit in the fixture), and the models that code saved load into the right class, with the same
 parameters and actions, and train on exactly as they did then.
 
-The comparison is exact, so it holds only on the platform that wrote the fixture (same torch and
-numpy, same CPU kernels); elsewhere the tests skip and say why.
+The comparison is exact, so it holds only on the platform that wrote a fixture (same torch and
+numpy, same CPU and kernels: :func:`pinned_behaviour.platform_key`). ``behaviour.json`` is the
+platform the code was pinned on; ``behaviour-<platform>.json`` another platform's values, recorded
+there with a commit that gives ``behaviour.json``'s on its own. On a platform with no fixture the
+tests skip and say why, and how to add one.
 """
 
 from __future__ import annotations
-
-import json
 
 import pinned_behaviour as pinned
 import pytest
@@ -17,14 +18,19 @@ import torch as th
 
 th.set_num_threads(1)
 
-FIXTURE = json.loads(pinned.FIXTURE.read_text())
+HERE = pinned.platform_key()
+FIXTURES = pinned.fixtures()
+FIXTURE = next((f for f in FIXTURES.values() if f["platform"] == HERE), None)
 
 
 @pytest.fixture(autouse=True)
 def same_platform():
-    here, there = pinned.platform_key(), FIXTURE["platform"]
-    if here != there:
-        pytest.skip(f"the fixture was pinned on {there}, this is {here}: exact float results differ across platforms")
+    if FIXTURE is None:
+        there = "; ".join(str(f["platform"]) for f in FIXTURES.values())
+        pytest.skip(
+            f"no fixture for this platform ({HERE}; pinned on: {there}): exact float results differ across platforms. "
+            "To pin this one, run `python tests/make_pinned_fixture.py --add-platform` with a commit that passes on a pinned platform"
+        )
 
 
 def differences(expected: dict, got: dict, prefix: str = "") -> list[str]:
