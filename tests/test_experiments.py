@@ -83,7 +83,8 @@ def test_runner_parallel_report_resume_and_skip(tmp_path):
             result = read(cell / "result.json")
             assert result["num_timesteps"] == 300 and result["wall_time_s"] > 0
             assert set(result["versions"]) >= {"python", "torch", "stable_baselines3", "sb3_causaldyna"}
-            assert result["machine"]["cpu_model"] and result["command"].startswith("run_experiment('ood', 'PuckMass-v0'")
+            assert result["machine"]["cpu_model"] == result["sessions"][0]["cpu_model"]
+            assert result["command"].startswith("run_experiment('ood', 'PuckMass-v0'")
             assert result["hyperparams"]["learning_starts"] == 100 and result["hyperparams"]["n_timesteps"] == 300
             assert ("counterfactual_ratio" in result["hyperparams"]) == (algo == "causaldyna")
             pids.add(result["sessions"][0]["pid"])

@@ -407,3 +407,23 @@ def test_learning_curve_steps_axis_is_labelled_in_k_and_m():
     labels = [t.get_text() for t in ax.get_xticklabels() if t.get_text()]
     plt.close(fig)
     assert "140k" in labels and all(len(label) <= 4 for label in labels), labels
+
+
+def test_report_names_the_cpu_models_and_which_cells_ran_on_each(tmp_path):
+    """Exact float results hold on one CPU model: a grid whose cells ran on two says which ran where."""
+    out = write_folder(tmp_path / "exp", "ood", "PuckMass-v0", (0.015, 0.045), ood_cells(3, [0.9, 0.8, 0.7], [0.1, 0.2, 0.3]))
+    assert "Machine: test (1 cores)." in section(build_report(out).read_text(), "Setup")
+    # an older record (no cpu_model per session) counts by its `machine`; a newer one by each session's
+    older = out / "mbpo" / "seed_2" / "result.json"
+    result = json.loads(older.read_text())
+    older.write_text(json.dumps({**result, "machine": {"cpu_model": "Intel(R) Xeon(R) Processor", "cpu_count": 2}}))
+    resumed = out / "causaldyna" / "seed_1" / "result.json"
+    result = json.loads(resumed.read_text())
+    sessions = [{"cpu_model": "Intel(R) Xeon(R) Processor"}, {"cpu_model": "AMD EPYC"}]
+    resumed.write_text(json.dumps({**result, "sessions": sessions, "machine": {"cpu_model": "AMD EPYC", "cpu_count": 2}}))
+    setup = section(build_report(out).read_text(), "Setup")
+    assert (
+        "Machines (1/2 cores): test (causaldyna/seed_0, causaldyna/seed_2, mbpo/seed_0, mbpo/seed_1); "
+        "Intel(R) Xeon(R) Processor (causaldyna/seed_1, mbpo/seed_2); AMD EPYC (causaldyna/seed_1). "
+        "Exact float results differ across CPU models" in setup
+    )

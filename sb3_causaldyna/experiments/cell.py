@@ -629,6 +629,8 @@ def _train_and_record(spec: CellSpec, result: dict[str, Any], verbose: int) -> d
             "from_timesteps": start_steps,
             "pid": os.getpid(),
             "host": platform.node(),
+            # Exact float results hold on one CPU model only: a cell resumed on another machine says so here.
+            "cpu_model": machine_description()["cpu_model"],
             # The code that ran this stretch (None outside a git checkout): a resumed cell may span commits.
             "commit": source_commit(),
             "resumed": resumed is not None,

@@ -14,6 +14,7 @@ seeds per method, where the report says that the comparison is not meaningful.
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -464,6 +465,32 @@ def progress_section(out_dir: Path, unfinished: list[dict[str, Any]], env_id: st
     return lines, [figure]
 
 
+def cell_cpu_models(result: Mapping[str, Any]) -> list[str]:
+    """The CPU models a cell ran on, in order: each session's ``cpu_model``; for records older than that field, the
+    finished cell's ``machine`` (its last session's)."""
+    models = [s["cpu_model"] for s in result.get("sessions", []) if s.get("cpu_model")]
+    if not models and result.get("machine", {}).get("cpu_model"):
+        models = [result["machine"]["cpu_model"]]
+    return list(dict.fromkeys(models))
+
+
+def machines_line(cells: Sequence[Mapping[str, Any]]) -> str:
+    """One sentence on the machines: the CPU model, or, where cells ran on several, which cells ran on which."""
+    by_model: dict[str, list[str]] = {}
+    for c in cells:
+        for model in cell_cpu_models(c["result"]):
+            by_model.setdefault(model, []).append(f"{c['algo']}/seed_{c['seed']}")
+    cores = sorted({c["result"]["machine"]["cpu_count"] for c in cells if "machine" in c["result"]})
+    cores_text = f" ({'/'.join(map(str, cores))} cores)" if cores else ""
+    if len(by_model) <= 1:
+        return f"Machine: {next(iter(by_model), 'not recorded')}{cores_text}."
+    return (
+        f"Machines{cores_text}: "
+        + "; ".join(f"{model} ({', '.join(names)})" for model, names in by_model.items())
+        + ". Exact float results differ across CPU models, so a cell is bit for bit reproducible only on the CPU it ran on."
+    )
+
+
 def build_report(out_dir: str | Path) -> Path:
     """Write the plots and ``report.md`` of an experiment folder; return the path of ``report.md``.
 
@@ -681,9 +708,7 @@ def build_report(out_dir: str | Path) -> Path:
     lines.append("")
     if done:
         first = done[0]["result"]
-        lines.append(
-            f"Versions: {first['versions']}. Machine: {first['machine']['cpu_model']} ({first['machine']['cpu_count']} cores)."
-        )
+        lines.append(f"Versions: {first['versions']}. {machines_line(cells)}")
         lines.append(
             "Wall time per cell (s): "
             + ", ".join(f"{c['algo']}/seed_{c['seed']} {c['result']['wall_time_s']:.0f}" for c in done)
