@@ -83,6 +83,7 @@ def test_export_again_updates_the_copy_and_removes_nothing(tmp_path):
         ("run-folder", "is a folder an experiment runs in"),
         ("file", "is a file, not a folder"),
         ("not-experiment", "is not an experiment folder (it has no experiment.json)"),
+        ("restarted-cell", "holds another start of mbpo/seed_1 (its first session started at another time"),
         ("unreadable-copy", "--to"),
         ("unreadable-source", "--out"),
     ],
@@ -100,6 +101,7 @@ def test_export_refuses_with_one_line_and_writes_nothing(tmp_path, capsys, case,
         "run-folder": tmp_path / "run-copy",
         "file": tmp_path / "a-file",
         "not-experiment": tmp_path / "fresh",
+        "restarted-cell": tmp_path / "earlier-export",
         "unreadable-copy": tmp_path / "half-written",
         "unreadable-source": tmp_path / "fresh",
     }[case]
@@ -117,6 +119,13 @@ def test_export_refuses_with_one_line_and_writes_nothing(tmp_path, capsys, case,
         destination.write_text("x")
     if case == "not-experiment":
         (source / "experiment.json").unlink()
+    if case == "restarted-cell":
+        # the cell was restarted from step 0 in a rebuilt run folder after the copy was made
+        for folder, started in ((source, "2026-12-19T18:40:00"), (destination, "2026-12-15T21:14:56")):
+            if folder == destination:
+                export_experiment(source, destination, report=False)
+            result = folder / "mbpo" / "seed_1" / "result.json"
+            result.write_text(json.dumps({**json.loads(result.read_text()), "sessions": [{"started": started}]}))
     if case == "unreadable-copy":
         destination.mkdir()
         (destination / "experiment.json").write_text('{"protocol": ')
@@ -151,3 +160,17 @@ def test_export_cli_prints_what_it_copied(tmp_path, capsys):
     out = capsys.readouterr().out
     assert f"copied 26 files of 6 cells from {source} to {tmp_path / 'copy'}" in out
     assert "report:" not in out and not (tmp_path / "copy" / "report.md").exists()
+
+
+def test_export_accepts_a_copy_of_the_same_start_of_each_cell(tmp_path):
+    """A resumed cell keeps its first session: a copy made before the resume is updated, not refused."""
+    source = run_folder(tmp_path)
+    result_path = source / "mbpo" / "seed_1" / "result.json"
+    result = json.loads(result_path.read_text())
+    first = {"started": "2026-12-19T18:40:00", "from_timesteps": 0}
+    result_path.write_text(json.dumps({**result, "sessions": [first]}))
+    destination = tmp_path / "copy"
+    export_experiment(source, destination, report=False)
+    result_path.write_text(json.dumps({**result, "sessions": [first, {"started": "2026-12-20T09:00:00", "from_timesteps": 61}]}))
+    export_experiment(source, destination, report=False)
+    assert len(json.loads((destination / "mbpo" / "seed_1" / "result.json").read_text())["sessions"]) == 2

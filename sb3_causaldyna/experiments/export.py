@@ -19,7 +19,7 @@ from pathlib import Path
 
 from sb3_causaldyna.experiments.analysis import MODEL_ERROR_FILE
 from sb3_causaldyna.experiments.control import RunnerError
-from sb3_causaldyna.experiments.records import read_experiment_record
+from sb3_causaldyna.experiments.records import read_experiment_record, read_json
 from sb3_causaldyna.experiments.report import build_report
 
 #: Files of the experiment folder itself that are records.
@@ -69,11 +69,35 @@ def _check_destination(source: Path, destination: Path, record: dict) -> None:
             f"--to {destination} holds another {record.get('protocol')!r} experiment on {record.get('env_id')!r} "
             "(its first invocation differs from the source's); give another --to"
         )
+    starts = {name: (_first_session(source / name), _first_session(destination / name)) for name in _cell_names(source)}
+    restarted = [name for name, (here, there) in starts.items() if here and there and here != there]
+    if restarted:
+        # the copy holds another start of these cells (e.g. one lost with its machine and restarted from step 0):
+        # overwriting some of its files and keeping the others (a sweep, later sessions' logs) would mix two runs
+        raise RunnerError(
+            f"--to {destination} holds another start of {', '.join(restarted)} (its first session started at another time "
+            "than the source's): remove those cell folders from --to (a committed copy stays in git history) or give another --to"
+        )
     if any(destination.glob("*/seed_*/checkpoint")) or (destination / ".lock").exists():
         # a folder a runner writes into: its records are the run's own, an export must not overwrite them
         raise RunnerError(
             f"--to {destination} is a folder an experiment runs in (it has checkpoints or a lock); give another --to"
         )
+
+
+def _cell_names(folder: Path) -> list[str]:
+    """The cell folders (``<method>/seed_<n>``) of an experiment folder, as relative POSIX paths."""
+    return sorted(c.relative_to(folder).as_posix() for c in folder.glob("*/seed_*") if c.is_dir())
+
+
+def _first_session(cell: Path) -> str | None:
+    """When the first session of a cell started (``result.json``); ``None`` when that is not recorded or readable."""
+    try:
+        result = read_json(cell / "result.json")
+    except ValueError:
+        return None
+    sessions = (result or {}).get("sessions") or [{}]
+    return sessions[0].get("started")
 
 
 def _copy(src: Path, dst: Path) -> None:
@@ -107,7 +131,7 @@ def export_experiment(
         raise RunnerError(f"--out {source} is not an experiment folder (it has no experiment.json)")
     _check_destination(source, destination, record)
     files = [source / name for name in EXPERIMENT_RECORDS if (source / name).is_file()]
-    cells = sorted(c for c in source.glob("*/seed_*") if c.is_dir())
+    cells = [source / name for name in _cell_names(source)]
     cell_files = [c / name for c in cells for name in CELL_RECORDS if (c / name).is_file()]
     logs = sorted(p for c in cells for p in c.glob(CELL_LOGS) if p.is_file()) if with_logs else []
     for path in files + cell_files + logs:
