@@ -427,3 +427,8 @@ def test_report_names_the_cpu_models_and_which_cells_ran_on_each(tmp_path):
         "Intel(R) Xeon(R) Processor (causaldyna/seed_1, mbpo/seed_2); AMD EPYC (causaldyna/seed_1). "
         "Exact float results differ across CPU models" in setup
     )
+    running = out / "sac" / "seed_0"
+    running.mkdir(parents=True)
+    pd.DataFrame({"timesteps": [0], "fsr_train": [0.0], "fsr_test": [0.0]}).to_csv(running / "learning_curve.csv", index=False)
+    (running / "result.json").write_text(json.dumps({"status": "running", "num_timesteps": 0, "total_timesteps": 3000}))
+    assert "Not recorded (yet) for sac/seed_0." in section(build_report(out).read_text(), "Setup")

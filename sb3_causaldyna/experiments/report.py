@@ -477,17 +477,25 @@ def cell_cpu_models(result: Mapping[str, Any]) -> list[str]:
 def machines_line(cells: Sequence[Mapping[str, Any]]) -> str:
     """One sentence on the machines: the CPU model, or, where cells ran on several, which cells ran on which."""
     by_model: dict[str, list[str]] = {}
+    unknown = []
     for c in cells:
-        for model in cell_cpu_models(c["result"]):
-            by_model.setdefault(model, []).append(f"{c['algo']}/seed_{c['seed']}")
+        name = f"{c['algo']}/seed_{c['seed']}"
+        models = cell_cpu_models(c["result"])
+        for model in models:
+            by_model.setdefault(model, []).append(name)
+        if not models:
+            unknown.append(name)
     cores = sorted({c["result"]["machine"]["cpu_count"] for c in cells if "machine" in c["result"]})
     cores_text = f" ({'/'.join(map(str, cores))} cores)" if cores else ""
+    # unfinished cells of code older than the per-session record name no CPU until they finish
+    missing = f" Not recorded (yet) for {', '.join(unknown)}." if unknown and by_model else ""
     if len(by_model) <= 1:
-        return f"Machine: {next(iter(by_model), 'not recorded')}{cores_text}."
+        return f"Machine: {next(iter(by_model), 'not recorded')}{cores_text}.{missing}"
     return (
         f"Machines{cores_text}: "
         + "; ".join(f"{model} ({', '.join(names)})" for model, names in by_model.items())
         + ". Exact float results differ across CPU models, so a cell is bit for bit reproducible only on the CPU it ran on."
+        + missing
     )
 
 
