@@ -31,30 +31,33 @@ def main(argv: list[str] | None = None) -> None:
     )
     args = parser.parse_args(argv)
     key = pinned.platform_key()
-    known = [path for path, fixture in pinned.fixtures().items() if fixture["platform"] == key]
-    if args.add_platform and known:
-        raise SystemExit(f"this platform is pinned already, in {known[0]}")
-    pinned.FIXTURE_DIR.mkdir(parents=True, exist_ok=True)
-    runs = {name: pinned.run(name) for name in pinned.RUNS}
-    if not args.add_platform:
-        for kind, source in pinned.SAVED_FROM.items():
-            pinned.trained(source).save(pinned.SAVED_MODELS[kind])
     commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=False).stdout.strip()
-    fixture = {
-        "pinned_on_commit": commit,
-        "platform": key,
-        "runs": runs,
-        "saved_models": {kind: pinned.loaded_fingerprint(kind) for kind in pinned.SAVED_FROM},
-    }
-    path = pinned.platform_fixture_path(key) if args.add_platform else pinned.FIXTURE
+    fixture: dict = {"pinned_on_commit": commit, "platform": key}
     if args.add_platform:
+        known = [path for path, other in pinned.fixtures().items() if other["platform"] == key]
+        if known:
+            raise SystemExit(f"this platform is pinned already, in {known[0]}")
+        path = pinned.platform_fixture_path(key)
+        if path.exists():
+            # The file name holds only part of the key: never overwrite another platform's values.
+            raise SystemExit(f"{path} holds another platform's values; rename one of the two files first")
         reference = json.loads(pinned.FIXTURE.read_text())
         fixture["reference"] = (
             f"{pinned.FIXTURE.name} (pinned on {reference['pinned_on_commit']}, platform {reference['platform']}); "
             f"these are its runs as computed here by {commit}"
         )
+        written = str(path)
+    else:
+        path = pinned.FIXTURE
+        written = f"{path} and {', '.join(str(p) for p in pinned.SAVED_MODELS.values())}"
+    pinned.FIXTURE_DIR.mkdir(parents=True, exist_ok=True)
+    fixture["runs"] = {name: pinned.run(name) for name in pinned.RUNS}
+    if not args.add_platform:
+        for kind, source in pinned.SAVED_FROM.items():
+            pinned.trained(source).save(pinned.SAVED_MODELS[kind])
+    fixture["saved_models"] = {kind: pinned.loaded_fingerprint(kind) for kind in pinned.SAVED_FROM}
     path.write_text(json.dumps(fixture, indent=1, sort_keys=True) + "\n")
-    print(f"wrote {path}" + ("" if args.add_platform else f" and {', '.join(str(p) for p in pinned.SAVED_MODELS.values())}"))
+    print(f"wrote {written}")
 
 
 if __name__ == "__main__":
