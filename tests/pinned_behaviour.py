@@ -14,7 +14,7 @@ runs were pinned on; ``tests/test_behaviour_pinned.py`` checks that the code giv
 for bit. Exact float results hold on one platform only (:func:`platform_key`): ``behaviour.json`` holds
 those of the platform the code was pinned on, ``behaviour-<platform>.json`` those of another platform,
 recorded there (``make_pinned_fixture.py --add-platform``) with a commit that gives ``behaviour.json``'s
-values on its platform.
+values on its platform; ``compare_pinned_code.py`` checks such a file against the pinned commit's own code.
 """
 
 from __future__ import annotations
@@ -88,6 +88,18 @@ def platform_fixture_path(key: dict[str, str]) -> Path:
     """Where :func:`fixtures` looks for the values of platform ``key`` other than :data:`FIXTURE`'s."""
     slug = re.sub(r"[^a-z0-9]+", "-", f"{key['cpu_model']} {key['cpu_capability']} torch {key['torch']}".lower()).strip("-")
     return FIXTURE_DIR / f"behaviour-{slug}.json"
+
+
+def differences(expected: dict, got: dict, prefix: str = "") -> list[str]:
+    """Every leaf of two nested fingerprints that differs, as ``key.path: pinned A, now B``."""
+    out = []
+    for key in sorted(set(expected) | set(got)):
+        a, b = expected.get(key, "<missing>"), got.get(key, "<missing>")
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += differences(a, b, f"{prefix}{key}.")
+        elif a != b:
+            out.append(f"{prefix}{key}: pinned {a!r}, now {b!r}")
+    return out
 
 
 def _digest(t: Any) -> str:

@@ -33,24 +33,13 @@ def same_platform():
         )
 
 
-def differences(expected: dict, got: dict, prefix: str = "") -> list[str]:
-    out = []
-    for key in sorted(set(expected) | set(got)):
-        a, b = expected.get(key, "<missing>"), got.get(key, "<missing>")
-        if isinstance(a, dict) and isinstance(b, dict):
-            out += differences(a, b, f"{prefix}{key}.")
-        elif a != b:
-            out.append(f"{prefix}{key}: pinned {a!r}, now {b!r}")
-    return out
-
-
 @pytest.mark.parametrize("name", sorted(pinned.RUNS))
 def test_seeded_run_is_bit_identical_to_the_pinned_one(name):
-    diff = differences(FIXTURE["runs"][name], pinned.run(name))
+    diff = pinned.differences(FIXTURE["runs"][name], pinned.run(name))
     assert not diff, f"{len(diff)} differences, e.g.:\n" + "\n".join(diff[:20])
 
 
 @pytest.mark.parametrize("kind", sorted(pinned.SAVED_MODELS))
 def test_models_saved_by_the_pinned_code_load_and_train_on_identically(kind):
-    diff = differences(FIXTURE["saved_models"][kind], pinned.loaded_fingerprint(kind))
+    diff = pinned.differences(FIXTURE["saved_models"][kind], pinned.loaded_fingerprint(kind))
     assert not diff, f"{len(diff)} differences, e.g.:\n" + "\n".join(diff[:20])

@@ -1,10 +1,12 @@
-"""``tests/make_pinned_fixture.py --add-platform`` never overwrites a fixture: not this platform's, and not
-another platform's whose file name is the same (the name holds only part of the platform key)."""
+"""The fixture scripts: ``tests/make_pinned_fixture.py --add-platform`` never overwrites a fixture (not this
+platform's, and not another platform's whose file name is the same: the name holds only part of the platform key);
+``tests/compare_pinned_code.py`` refuses a folder that holds no package."""
 
 from __future__ import annotations
 
 import json
 
+import compare_pinned_code
 import make_pinned_fixture
 import pinned_behaviour as pinned
 import pytest
@@ -46,3 +48,9 @@ def test_add_platform_refuses_to_overwrite_another_platforms_file_of_the_same_na
     with pytest.raises(SystemExit, match="another platform's values"):
         make_pinned_fixture.main(["--add-platform"])
     assert json.loads(path.read_text()) == {"platform": other}
+
+
+def test_compare_pinned_code_refuses_a_folder_without_the_package(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        compare_pinned_code.main([str(tmp_path)])
+    assert f"checkout='{tmp_path}' holds no sb3_causaldyna package" in capsys.readouterr().err
