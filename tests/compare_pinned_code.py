@@ -36,9 +36,10 @@ def main(argv: list[str] | None = None) -> int:
     if checkout not in package.parents:
         raise SystemExit(f"sb3_causaldyna was imported from {package}, not from {checkout}")
     key = pinned.platform_key()
-    path, fixture = next(((p, f) for p, f in pinned.fixtures().items() if f["platform"] == key), (None, None))
-    if fixture is None:
+    found = pinned.fixture_for(key)
+    if found is None:
         raise SystemExit(f"no fixture for this platform ({key})")
+    path, fixture = found
     print(f"package code of {checkout}; fixture {path.name} (recorded by {fixture['pinned_on_commit']})")
     differing = 0
     for name in sorted(pinned.RUNS):

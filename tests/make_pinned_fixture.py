@@ -34,7 +34,7 @@ def main(argv: list[str] | None = None) -> None:
     commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=False).stdout.strip()
     fixture: dict = {"pinned_on_commit": commit, "platform": key}
     if args.add_platform:
-        known = [path for path, other in pinned.fixtures().items() if other["platform"] == key]
+        known = pinned.fixture_for(key)
         if known:
             raise SystemExit(f"this platform is pinned already, in {known[0]}")
         path = pinned.platform_fixture_path(key)

@@ -84,6 +84,11 @@ def fixtures() -> dict[Path, dict[str, Any]]:
     return {path: json.loads(path.read_text()) for path in paths if path.is_file()}
 
 
+def fixture_for(key: dict[str, str]) -> tuple[Path, dict[str, Any]] | None:
+    """The fixture file recorded on platform ``key`` and its content, or ``None`` if that platform is not pinned."""
+    return next(((path, fixture) for path, fixture in fixtures().items() if fixture["platform"] == key), None)
+
+
 def platform_fixture_path(key: dict[str, str]) -> Path:
     """Where :func:`fixtures` looks for the values of platform ``key`` other than :data:`FIXTURE`'s."""
     slug = re.sub(r"[^a-z0-9]+", "-", f"{key['cpu_model']} {key['cpu_capability']} torch {key['torch']}".lower()).strip("-")

@@ -20,7 +20,7 @@ th.set_num_threads(1)
 
 HERE = pinned.platform_key()
 FIXTURES = pinned.fixtures()
-FIXTURE = next((f for f in FIXTURES.values() if f["platform"] == HERE), None)
+FIXTURE = (pinned.fixture_for(HERE) or (None, None))[1]
 
 
 @pytest.fixture(autouse=True)
