@@ -251,6 +251,22 @@ def test_report_below_three_seeds_says_not_meaningful_and_claims_no_percentage(t
     assert "| causaldyna | 2 |" in report and "no paper counterpart" in report
 
 
+def test_report_says_n_once_and_lists_a_resumed_command_once_with_its_sessions(tmp_path):
+    out = write_folder(tmp_path / "exp", "unbalanced", "PushingMassUnbalanced-v0", (0.01, 0.05), unbalanced_cells([0.4], [0.2]))
+    experiment = json.loads((out / "experiment.json").read_text())
+    run, other = "causaldyna-experiment unbalanced --out X", "causaldyna-experiment unbalanced --out X --n-jobs 1"
+    starts = ["2026-12-19T21:32:00", "2026-12-20T00:34:16", "2026-12-20T03:00:00"]
+    experiment["invocations"] = [{"command": c, "started": t} for c, t in zip((run, other, run), starts, strict=True)]
+    (out / "experiment.json").write_text(json.dumps(experiment))
+    report = build_report(out).read_text()
+    beside = section(report, "The paper's numbers beside ours")
+    assert "| tail FSR | causaldyna | 0.400 (no SD: n=1) |" in beside and "(n=1) (n=1)" not in report
+    commands = report.split("Commands run in this folder", 1)[1]
+    assert commands.count(f"    {run}\n") == 1 and commands.count(f"    {other}\n") == 1
+    assert "(2 times, 2026-12-19T21:32:00 to 2026-12-20T03:00:00)" in commands
+    assert "(started 2026-12-20T00:34:16)" in commands
+
+
 def test_report_unbalanced_draws_the_paper_on_the_bars_and_curves(tmp_path, captured_figures):
     cd, mbpo = [0.7, 0.75, 0.8], [0.3, 0.72, 0.5]
     out = write_folder(tmp_path / "exp", "unbalanced", "PickingMassUnbalanced-v0", (0.002, 0.05), unbalanced_cells(cd, mbpo))

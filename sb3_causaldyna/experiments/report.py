@@ -668,7 +668,8 @@ def build_report(out_dir: str | Path) -> Path:
             for key in (k for k in (*measures, *auc_keys) if k in PAPER_METRICS or k == auc_keys[0]):
                 metric = PAPER_METRICS.get(key, "auc_ratio")
                 for m in methods:
-                    ours = f"{stats[(m, key)].format()} (n={stats[(m, key)].n})"
+                    ours = stats[(m, key)].format()
+                    ours += f" (n={stats[(m, key)].n})" if stats[(m, key)].n != 1 else ""  # n=1 says so already
                     lines.append(
                         f"| {titles[key]} | {m} | {ours} | not in the text (figures only) | {paper.paper_value(protocol, env_id, metric, m)} |"
                     )
@@ -723,7 +724,13 @@ def build_report(out_dir: str | Path) -> Path:
             + "."
         )
         lines.append("")
-    lines += ["Commands run in this folder:", ""] + [f"    {inv['command']}" for inv in experiment.get("invocations", [])] + [""]
+    lines += ["Commands run in this folder (a resume repeats the command):", ""]
+    starts: dict[str, list[str]] = {}
+    for inv in experiment.get("invocations", []):
+        starts.setdefault(inv["command"], []).append(str(inv.get("started", "?")))
+    for command, times in starts.items():
+        when = f"started {times[0]}" if len(times) == 1 else f"{len(times)} times, {times[0]} to {times[-1]}"
+        lines += [f"    {command}", "", f"  ({when})", ""]
     report = out_dir / "report.md"
     report.write_text("\n".join(lines))
     return report
