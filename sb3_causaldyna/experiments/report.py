@@ -668,8 +668,8 @@ def build_report(out_dir: str | Path) -> Path:
             for key in (k for k in (*measures, *auc_keys) if k in PAPER_METRICS or k == auc_keys[0]):
                 metric = PAPER_METRICS.get(key, "auc_ratio")
                 for m in methods:
-                    ours = stats[(m, key)].format()
-                    ours += f" (n={stats[(m, key)].n})" if stats[(m, key)].n != 1 else ""  # n=1 says so already
+                    st = stats[(m, key)]
+                    ours = st.format() if st.n == 1 else f"{st.format()} (n={st.n})"  # format() names n=1 itself
                     lines.append(
                         f"| {titles[key]} | {m} | {ours} | not in the text (figures only) | {paper.paper_value(protocol, env_id, metric, m)} |"
                     )
