@@ -6,6 +6,7 @@ import itertools
 import json
 import math
 import re
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -361,6 +362,10 @@ def test_report_shows_the_curves_of_unfinished_cells_so_far(tmp_path):
     report = build_report(out).read_text()
     assert "Cells finished: 6 of 9 (7 started)." in report
     assert "- sac/seed_0: interrupted at step 1,500; evaluated to 2,000 of 5,000 steps" in section(report, "Unfinished cells")
+    # once no cell is unfinished, the progress figure of an earlier report goes with its section
+    shutil.rmtree(running)
+    report = build_report(out).read_text()
+    assert "Progress of unfinished cells" not in report and not (out / "progress.png").exists()
 
 
 def test_report_gives_the_evaluation_return_beside_fsr_and_says_when_the_headline_is_all_zeros(tmp_path):

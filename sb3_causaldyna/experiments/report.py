@@ -438,6 +438,8 @@ def progress_section(out_dir: Path, unfinished: list[dict[str, Any]], env_id: st
     # AUCRatio (in the legend) needs at least one evaluation after step 0
     growing = [c for c in unfinished if c["curve"] is not None and len(c["curve"]) and c["curve"]["timesteps"].max() > 0]
     if not growing:
+        # the last cells have finished: a figure left from an earlier report would show curves it no longer lists
+        (out_dir / "progress.png").unlink(missing_ok=True)
         return [], []
     lines = ["## Progress of unfinished cells", ""]
     lines.append("Their evaluations so far (not compared: a comparison needs finished cells with equal budgets).")
