@@ -437,9 +437,10 @@ def progress_section(out_dir: Path, unfinished: list[dict[str, Any]], env_id: st
 
     # AUCRatio (in the legend) needs at least one evaluation after step 0
     growing = [c for c in unfinished if c["curve"] is not None and len(c["curve"]) and c["curve"]["timesteps"].max() > 0]
+    figure_path = out_dir / "progress.png"
     if not growing:
         # the last cells have finished: a figure left from an earlier report would show curves it no longer lists
-        (out_dir / "progress.png").unlink(missing_ok=True)
+        figure_path.unlink(missing_ok=True)
         return [], []
     lines = ["## Progress of unfinished cells", ""]
     lines.append("Their evaluations so far (not compared: a comparison needs finished cells with equal budgets).")
@@ -459,7 +460,7 @@ def progress_section(out_dir: Path, unfinished: list[dict[str, Any]], env_id: st
     panels = [k for k in curves.columns if k.startswith("fsr_")]
     figure = plot_learning_curves(
         curves,
-        out_dir / "progress.png",
+        figure_path,
         panels,
         titles=CURVE_TITLES,
         suptitle=f"{env_id}: unfinished cells so far",
