@@ -25,6 +25,11 @@ from typing import Any
 
 import numpy as np
 
+#: The transforms a layout may declare for a property as the world model's input feature
+#: (``property_features``): the model sees ``f(physical value)`` instead of the observed entry.
+#: ``"inverse"`` suits a mass, through which a force acts as ``F / m``; ``"log"`` a scale.
+PROPERTY_FEATURES: tuple[str, ...] = ("identity", "inverse", "log")
+
 
 def parse_clock(spec: object, where: str) -> tuple[float, float | None]:
     """Check a clock's ``(step, end)``: a finite non-zero change per step, and a finite end value or ``None``.
@@ -66,6 +71,7 @@ class ObservationLayout:
     properties: tuple[str, ...] = ()
     bounds: tuple[tuple[str, tuple[tuple[float, ...], tuple[float, ...]]], ...] = ()
     clocks: tuple[tuple[str, tuple[float, float | None]], ...] = ()
+    property_features: tuple[tuple[str, str], ...] = ()
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "fields", tuple((str(n), int(s)) for n, s in self.fields))
@@ -90,6 +96,14 @@ class ObservationLayout:
                 raise ValueError(f"clocks: {n!r} must be a field of size 1 that is not constant")
             clocks.append((str(n), parse_clock(spec, f"clocks[{n!r}]")))
         object.__setattr__(self, "clocks", tuple(clocks))
+        features = []
+        for n, kind in dict(self.property_features).items():
+            if n not in self.properties:
+                raise ValueError(f"property_features: {n!r} is not a property; properties are {list(self.properties)}")
+            if kind not in PROPERTY_FEATURES:
+                raise ValueError(f"property_features[{n!r}]={kind!r}: allowed are {list(PROPERTY_FEATURES)}")
+            features.append((str(n), str(kind)))
+        object.__setattr__(self, "property_features", tuple(features))
 
     def _check_bounds(self, bounds) -> tuple[tuple[str, tuple[tuple[float, ...], tuple[float, ...]]], ...]:
         """Bounds as a hashable ``((name, (lows, highs)), ...)`` with one finite ``low < high`` per entry."""
@@ -114,6 +128,7 @@ class ObservationLayout:
         properties: Iterable[str] = (),
         bounds: Mapping[str, tuple[Any, Any]] | None = None,
         clocks: Mapping[str, tuple[float, float | None]] | None = None,
+        property_features: Mapping[str, str] | None = None,
     ) -> ObservationLayout:
         """Build a layout; properties are added to the constant set automatically."""
         properties = tuple(properties)
@@ -123,6 +138,7 @@ class ObservationLayout:
             properties,
             tuple((bounds or {}).items()),
             tuple(dict(clocks or {}).items()),
+            tuple(dict(property_features or {}).items()),
         )
 
     def with_bounds(self, bounds: Mapping[str, tuple[Any, Any]] | None) -> ObservationLayout:
@@ -163,6 +179,10 @@ class ObservationLayout:
     def property_indices(self) -> dict[str, int]:
         """``property name -> observation index``."""
         return {n: self.index(n) for n in self.properties}
+
+    def property_feature(self, name: str) -> str:
+        """The declared input-feature transform of property ``name`` (``"identity"`` if none is declared)."""
+        return dict(self.property_features).get(name, "identity")
 
     @property
     def clock_indices(self) -> dict[int, tuple[float, float | None]]:

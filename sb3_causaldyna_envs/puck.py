@@ -48,6 +48,8 @@ class PuckMassEnv(PropertyEnv):
         properties=["mass"],
         # time_left falls by dt per step; the episode is truncated when it reaches 0.
         clocks={"time_left": (-dt, 0.0)},
+        # The mass acts through F / m: a world model fed 1 / m has a linear dependence to learn.
+        property_features={"mass": "inverse"},
     )
     default_properties: ClassVar[dict[str, float]] = {"mass": 1.0}
     presets: ClassVar[dict[str, PropertyPreset]] = {

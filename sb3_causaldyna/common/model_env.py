@@ -19,6 +19,9 @@ from sb3_causaldyna.common.dynamics.model import ElitePredictor
 from sb3_causaldyna.common.termination import TerminationFn
 from sb3_causaldyna.common.transition_functions import TransitionFn
 
+#: ``reward_from`` of :class:`ModelEnv`: what a model transition's reward and termination are computed on.
+REWARD_FROM: tuple[str, ...] = ("sample", "mean")
+
 
 class ModelStep(NamedTuple):
     """The valid transitions of one model step (rows of the input batch whose prediction is kept)."""
@@ -52,6 +55,11 @@ class ModelEnv:
         transitions; ``None``: no transition terminates.
     :param clocks: observation index -> ``(step, end)`` of the clock entries; a transition whose next
         state has a clock at (within half a step of) or past its ``end`` is truncated.
+    :param reward_from: ``"sample"``: the reward and the termination of a transition are computed on
+        its sampled next state (the paper's, MBPO's); ``"mean"``: on the elite's mean prediction, while
+        the stored next state stays sampled, so the model's noise does not enter the reward (a dense
+        reward of distances turns every sampled position error into reward noise).
+    :param deterministic: the next state is the elite's mean prediction (no Gaussian draw at all).
     """
 
     def __init__(
@@ -61,10 +69,16 @@ class ModelEnv:
         reward_fn: TransitionFn | None,
         termination_fn: TerminationFn | None = None,
         clocks: Mapping[int, tuple[float, float | None]] | None = None,
+        reward_from: str = "sample",
+        deterministic: bool = False,
     ):
         if reward_fn is None and not predictor.learn_reward:
             raise ValueError("reward_fn=None: the dynamics model predicts no reward, so a reward function is needed")
+        if reward_from not in REWARD_FROM:
+            raise ValueError(f"reward_from={reward_from!r}: allowed are {list(REWARD_FROM)}")
         self.predictor, self.reward_fn, self.termination_fn = predictor, reward_fn, termination_fn
+        # With deterministic steps the sample is the mean: nothing to tell apart.
+        self.reward_on_mean, self.deterministic = reward_from == "mean" and not deterministic, bool(deterministic)
         device = predictor.head_weight.device
         self._action_low = th.as_tensor(action_space.low, device=device)
         self._action_high = th.as_tensor(action_space.high, device=device)
@@ -105,18 +119,24 @@ class ModelEnv:
         :param obs: ``[n, obs_dim]`` states.
         :param actions: ``[n, action_dim]`` actions in the policy's [-1, 1] scale.
         """
-        next_obs, rewards, valid = self.predictor.step(obs, actions)
+        if self.reward_on_mean:
+            next_obs, rewards, valid, judged, mean_rewards = self.predictor.step_with_mean(obs, actions)
+            rewards = mean_rewards
+        else:
+            next_obs, rewards, valid = self.predictor.step(obs, actions, deterministic=self.deterministic)
+            judged = next_obs
         env_actions = self.env_actions(actions)
         if rewards is None:
-            rewards = self.reward_fn(obs, env_actions, next_obs)
+            rewards = self.reward_fn(obs, env_actions, judged)
         keep = valid & th.isfinite(rewards)
         kept = None
         if not bool(keep.all()):
             obs, actions, env_actions, next_obs, rewards = (t[keep] for t in (obs, actions, env_actions, next_obs, rewards))
+            judged = judged[keep] if self.reward_on_mean else next_obs
             kept = keep
-        terminated = self.terminated(obs, env_actions, next_obs)
+        terminated = self.terminated(obs, env_actions, judged)
         truncated = self.clock_ended(next_obs) & ~terminated
         return ModelStep(obs, actions, next_obs, rewards, terminated, truncated, kept)
 
 
-__all__ = ["ModelEnv", "ModelStep"]
+__all__ = ["REWARD_FROM", "ModelEnv", "ModelStep"]

@@ -12,12 +12,12 @@ are carried forward by their known step; everything else is predicted.
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from sb3_causaldyna.common.counterfactual import CounterfactualSpace
-from sb3_causaldyna_envs.layout import ObservationLayout, parse_clock
+from sb3_causaldyna_envs.layout import PROPERTY_FEATURES, ObservationLayout, parse_clock
 from sb3_causaldyna_envs.properties import DistributionLike, PropertyDistribution, as_distribution
 
 #: ``counterfactual_space="env"``: M is the env's test distributions.
@@ -34,12 +34,22 @@ class ObservationRoles:
     :param constant_mask: True for the entries constant within an episode (properties included).
     :param clocks: observation index -> ``(step, end)`` of the clock entries, in observation units.
     :param counterfactual_space: ``M`` (``None``: none asked for, or none known).
+    :param property_features: observation index -> ``(kind, scale, offset)`` of every property: the
+        transform the world model applies to its physical value (``"identity"`` where none is asked
+        for) and the map ``observed = physical * scale + offset``; see
+        :class:`~sb3_causaldyna.common.dynamics.features.InputFeatures`.
     """
 
     property_indices: dict[str, int]
     constant_mask: np.ndarray
     clocks: dict[int, tuple[float, float | None]]
     counterfactual_space: CounterfactualSpace | None = None
+    property_features: dict[int, tuple[str, float, float]] = field(default_factory=dict)
+
+    @property
+    def input_features(self) -> dict[int, tuple[str, float, float]]:
+        """The properties whose transform is not the identity."""
+        return {i: f for i, f in self.property_features.items() if f[0] != "identity"}
 
 
 def resolve_observation_roles(
@@ -50,6 +60,7 @@ def resolve_observation_roles(
     clock_indices: Mapping[int, tuple[float, float | None]] | None = None,
     counterfactual_space: str | Mapping[str, DistributionLike] | None = None,
     test_distributions: Mapping[str, PropertyDistribution] | None = None,
+    property_features: str | Mapping[str, str] | None = None,
 ) -> ObservationRoles:
     """Resolve the roles of the observation entries against what the env declares.
 
@@ -66,6 +77,9 @@ def resolve_observation_roles(
         every refit), ``None`` (no intervention: MBPO) or an explicit ``name -> distribution`` mapping
         (physical units).
     :param test_distributions: the env's test distributions (``None`` if it declares none).
+    :param property_features: the world model's input feature of each property: ``"env"`` (what the
+        layout declares; none without a layout), ``None`` (the observed values as they are) or a mapping
+        property name -> one of :data:`~sb3_causaldyna_envs.layout.PROPERTY_FEATURES`.
     :raises ValueError: naming the parameter, the value and what is allowed.
     """
     full_layout = layout if layout is not None and layout.size == obs_dim else None
@@ -86,7 +100,40 @@ def resolve_observation_roles(
         raise ValueError(
             "constant_indices: every observation entry is constant or a clock; nothing is left for the model to predict"
         )
-    return ObservationRoles(indices, mask, clocks, space)
+    features = _input_features(property_features, indices, full_layout)
+    return ObservationRoles(indices, mask, clocks, space, features)
+
+
+def _input_features(
+    spec: str | Mapping[str, str] | None, indices: Mapping[str, int], layout: ObservationLayout | None
+) -> dict[int, tuple[str, float, float]]:
+    """``property_features`` resolved to ``observation index -> (kind, scale, offset)`` of every property."""
+    if spec is None:
+        kinds = {}
+    elif isinstance(spec, str):
+        if spec != FROM_ENV:
+            raise ValueError(
+                f"model_property_features={spec!r}: allowed are {FROM_ENV!r} (the env layout's property_features), None "
+                f"or a mapping property name -> one of {list(PROPERTY_FEATURES)}"
+            )
+        kinds = {n: layout.property_feature(n) for n in indices} if layout is not None else {}
+    elif isinstance(spec, Mapping):
+        kinds = {str(n): k for n, k in spec.items()}
+        for name, kind in kinds.items():
+            if name not in indices:
+                raise ValueError(
+                    f"model_property_features names {name!r}, which is not a known property; known are {sorted(indices)}"
+                )
+            if kind not in PROPERTY_FEATURES:
+                raise ValueError(f"model_property_features[{name!r}]={kind!r}: allowed are {list(PROPERTY_FEATURES)}")
+    else:
+        raise ValueError(f"model_property_features={spec!r}: expected {FROM_ENV!r}, None or a mapping property name -> transform")
+    out = {}
+    for name in indices:
+        kind, i = kinds.get(name, "identity"), indices[name]
+        scale, offset = (float(layout.scale[i]), float(layout.offset[i])) if layout is not None else (1.0, 0.0)
+        out[i] = (kind, scale, offset)
+    return out
 
 
 def _property_indices(

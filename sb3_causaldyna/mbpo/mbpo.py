@@ -29,7 +29,7 @@ from sb3_causaldyna.common.dynamics.model import DynamicsModel
 from sb3_causaldyna.common.dynamics.trainer import FitResult
 from sb3_causaldyna.common.fused_sac import fast_path_supported, fused_sac_train, set_optimizer_impl
 from sb3_causaldyna.common.model_buffer import ModelReplayBuffer
-from sb3_causaldyna.common.model_env import ModelEnv
+from sb3_causaldyna.common.model_env import REWARD_FROM, ModelEnv
 from sb3_causaldyna.common.observation_roles import ObservationRoles, resolve_observation_roles
 from sb3_causaldyna.common.precision import PRECISIONS, autocast, float32_layers, sac_output_layers
 from sb3_causaldyna.common.real_buffer import real_terminal_count, real_transitions
@@ -37,6 +37,9 @@ from sb3_causaldyna.common.rollouts import RolloutStep, branched_rollouts
 from sb3_causaldyna.common.squashed_gaussian import actor_sample
 from sb3_causaldyna.common.termination import TerminationFn
 from sb3_causaldyna.common.transition_functions import REWARD_METHOD, TransitionFn, env_transition_fn, resolve_termination_fn
+
+#: ``model_property_structure``: properties as network inputs, or a prediction affine in their features.
+PROPERTY_STRUCTURES = ("input", "linear")
 
 #: Env steps per epoch of a rollout-length schedule (MBPO's epoch).
 ROLLOUT_SCHEDULE_EPOCH = 1000
@@ -136,6 +139,24 @@ class MBPO(SAC):
     :param model_retain_refits: the model buffer keeps the rollouts of this many refits (FIFO);
         1 (default): it is emptied at every refit, as the CausalDyna paper does; MBPO keeps one epoch
         of 1000 env steps, ``1000 // model_train_freq`` refits.
+    :param model_property_features: what the model sees of each property: ``None`` (default: its
+        observed value, the paper's model), ``"env"`` (the transform the env layout declares, e.g.
+        ``1 / m`` for a mass, see ``ObservationLayout.property_features``) or a mapping property
+        name -> ``"identity"``, ``"inverse"`` or ``"log"`` of its physical value. The observation, the
+        buffers and the counterfactual intervention are unchanged: only the ensemble's input is.
+    :param model_property_structure: how the properties enter the model: ``"input"`` (default: as
+        inputs of the network, through ``model_property_features``) or ``"linear"``: the prediction is
+        affine in each property's feature, ``f(s', a) + sum_p phi_p(m_p) g_p(s', a)``, the network
+        seeing the other entries ``s'`` only; with ``model_property_features="env"`` (``phi = 1 / m``
+        for a mass) a force acting as ``F / m`` is exactly representable and extrapolates to unseen masses.
+    :param model_reward_from: ``"sample"`` (default, the paper's and MBPO's): a model transition's
+        reward and termination are computed on its sampled next state; ``"mean"``: on the elite's mean
+        prediction, while the stored next state stays sampled (model noise stays out of the reward).
+    :param model_deterministic_rollouts: rollouts step the elites' mean predictions, with no Gaussian
+        draw (default ``False``).
+    :param model_reinit_freq: every this many refits the ensemble starts afresh (new weights, a new
+        optimiser state) and is fit to convergence with the first fit's settings; ``None`` (default):
+        always warm-started.
     :param fast_update: run the SAC updates with :func:`~sb3_causaldyna.common.fused_sac.fused_sac_train`
         (same result as SB3's ``SAC.train`` within float tolerance, checked by
         ``tests/test_fast_update.py``: critic weight gradients skipped in the actor backward, batches
@@ -187,6 +208,11 @@ class MBPO(SAC):
         model_max_seconds: float | None = None,
         model_prefit_baseline: bool = False,
         model_retain_refits: int = 1,
+        model_property_features: str | Mapping[str, str] | None = None,
+        model_property_structure: str = "input",
+        model_reward_from: str = "sample",
+        model_deterministic_rollouts: bool = False,
+        model_reinit_freq: int | None = None,
         fast_update: bool = True,
         precision: str = "float32",
         _init_setup_model: bool = True,
@@ -222,6 +248,19 @@ class MBPO(SAC):
             check_int("model_holdout_eval_size", model_holdout_eval_size, 1)
         if not isinstance(model_prefit_baseline, bool):
             raise ValueError(f"model_prefit_baseline={model_prefit_baseline!r} must be True or False")
+        if model_property_structure not in PROPERTY_STRUCTURES:
+            raise ValueError(f"model_property_structure={model_property_structure!r}: allowed are {list(PROPERTY_STRUCTURES)}")
+        if model_reward_from not in REWARD_FROM:
+            raise ValueError(f"model_reward_from={model_reward_from!r}: allowed are {list(REWARD_FROM)}")
+        if not isinstance(model_deterministic_rollouts, bool):
+            raise ValueError(f"model_deterministic_rollouts={model_deterministic_rollouts!r} must be True or False")
+        if model_reinit_freq is not None:
+            check_int("model_reinit_freq", model_reinit_freq, 1)
+        if not (model_property_features is None or isinstance(model_property_features, (str, Mapping))):
+            raise ValueError(
+                f"model_property_features={model_property_features!r}: expected 'env', None or a mapping property "
+                "name -> 'identity' | 'inverse' | 'log'"
+            )
         if termination_fn is not None and not callable(termination_fn):
             raise ValueError(
                 f"termination_fn={termination_fn!r} must be a callable (obs, action, next_obs) -> bool tensor, or None"
@@ -273,6 +312,17 @@ class MBPO(SAC):
         self.model_max_seconds = model_max_seconds
         self.model_prefit_baseline = bool(model_prefit_baseline)
         self.model_retain_refits = int(model_retain_refits)
+        self.model_property_features = (
+            dict(model_property_features) if isinstance(model_property_features, Mapping) else model_property_features
+        )
+        self.model_property_structure = model_property_structure
+        self.model_reward_from = model_reward_from
+        self.model_deterministic_rollouts = model_deterministic_rollouts
+        self.model_reinit_freq = None if model_reinit_freq is None else int(model_reinit_freq)
+        #: observation index -> (kind, scale, offset) of the properties the model sees transformed.
+        self.input_features: dict[int, tuple[str, float, float]] = {}
+        #: the same of the properties the model's prediction is affine in (``model_property_structure="linear"``).
+        self.linear_features: dict[int, tuple[str, float, float]] = {}
         self.fast_update = bool(fast_update)
         self.precision = precision
         # Resolved from the env in _setup_model (and restored from the zip on load).
@@ -346,6 +396,8 @@ class MBPO(SAC):
             self._adopt_env_metadata()
         # Saved through JSON by SB3, which turns the integer keys into strings.
         self.clocks = _clock_map(self.clocks)
+        self.input_features = _feature_map(self.input_features)
+        self.linear_features = _feature_map(self.linear_features)
         obs_dim, act_dim = self.observation_space.shape[0], self.action_space.shape[0]
         self.dynamics_model = DynamicsModel(
             obs_dim,
@@ -357,6 +409,8 @@ class MBPO(SAC):
             net_arch=self.model_net_arch,
             activation_fn=self.model_activation_fn,
             clock_steps={i: step for i, (step, _) in self.clocks.items()},
+            input_features=self.input_features,
+            linear_features=self.linear_features,
         ).to(self.device)
         # The fused Adam kernel: the same update rule as the default one, much cheaper per step on
         # the CPU for the ensemble's [members, in, out] tensors.
@@ -398,6 +452,7 @@ class MBPO(SAC):
             property_indices=self.property_indices_spec,
             constant_indices=self.constant_indices_spec,
             clock_indices=self.clock_indices_spec,
+            property_features=self.model_property_features,
             **counterfactual,
         )
 
@@ -429,6 +484,8 @@ class MBPO(SAC):
         saved_mask = np.asarray(self.constant_mask, dtype=bool)
         saved_env_reward, n_rollouts = self.use_env_reward, self.n_rollouts
         saved_clocks = _clock_map(self.clocks)
+        # (Files saved before input features existed hold none: their ensemble saw the raw values.)
+        saved_features = _feature_map(self.input_features), _feature_map(self.linear_features)
         self._resolve_env_metadata()
         # The run's N_f is the one its last refit set (a rollout-length schedule changes it).
         self.n_rollouts = n_rollouts
@@ -454,12 +511,21 @@ class MBPO(SAC):
             self.constant_mask, self.clocks = saved_mask, saved_clocks
         elif clocks != saved_clocks:
             notes.append(f"this env's clocks {clocks} replace the saved {saved_clocks}")
+        if (_feature_map(self.input_features), _feature_map(self.linear_features)) != saved_features:
+            notes.append(
+                f"the saved ensemble keeps its property features (input, linear) {saved_features}; this env gives "
+                f"{(self.input_features, self.linear_features)}"
+            )
+            self.input_features, self.linear_features = saved_features
         if notes:
             warnings.warn(f"{name}.load(): {'; '.join(notes)}", stacklevel=5)
 
     def _set_observation_roles(self, roles: ObservationRoles) -> None:
         self.constant_mask = roles.constant_mask
         self.clocks = roles.clocks
+        linear = self.model_property_structure == "linear"
+        self.input_features = {} if linear else roles.input_features
+        self.linear_features = dict(roles.property_features) if linear else {}
         self.use_env_reward = self.env is not None and self._env_attr(REWARD_METHOD) is not None
         k = self._rollout_length_at(0)
         self.n_rollouts = self._default_n_rollouts(k) if self.n_rollouts_spec is None else int(self.n_rollouts_spec)
@@ -600,6 +666,12 @@ class MBPO(SAC):
     def fit_model(self, obs: th.Tensor, actions: th.Tensor, next_obs: th.Tensor, rewards: th.Tensor) -> FitResult:
         """Fit the ensemble on real transitions: to convergence the first time (and the first time
         after ``load()``), with the warm-refit caps after that."""
+        reinit_freq = self.model_reinit_freq
+        if reinit_freq is not None and self.n_model_fits > 0 and self.n_model_fits % reinit_freq == 0:
+            # A fresh ensemble, fit to convergence as the first: no drift carried over from old data.
+            self.dynamics_model.ensemble.reset_parameters()
+            self.model_optimizer.state.clear()
+            self._first_fit_pending = True
         first = self._first_fit_pending
         fit = self.dynamics_model.fit(
             obs, actions, next_obs, rewards, self.model_optimizer, self._model_rng, **self.model_fit_kwargs(first)
@@ -724,7 +796,13 @@ class MBPO(SAC):
             # The CausalDyna paper's model buffer: emptied at every refit.
             self.model_buffer.reset()
         model_env = ModelEnv(
-            self.dynamics_model.predictor(self.compute_dtype), self.action_space, self._reward_fn, self._termination, self.clocks
+            self.dynamics_model.predictor(self.compute_dtype),
+            self.action_space,
+            self._reward_fn,
+            self._termination,
+            self.clocks,
+            reward_from=self.model_reward_from,
+            deterministic=self.model_deterministic_rollouts,
         )
         counts = branched_rollouts(
             model_env, self._rollout_actions, start, k, self._store_rollout_step, n_cf, self.rollout_chunk_size
@@ -837,6 +915,11 @@ class MBPO(SAC):
 def _clock_map(clocks: Mapping[Any, Any]) -> dict[int, tuple[float, float | None]]:
     """Clocks as ``index -> (step, end)`` (saved through JSON by SB3: string keys, lists)."""
     return {int(i): (float(step), None if end is None else float(end)) for i, (step, end) in clocks.items()}
+
+
+def _feature_map(features: Mapping[Any, Any]) -> dict[int, tuple[str, float, float]]:
+    """Input features as ``index -> (kind, scale, offset)`` (saved through JSON by SB3: string keys, lists)."""
+    return {int(i): (str(kind), float(scale), float(offset)) for i, (kind, scale, offset) in features.items()}
 
 
 def _no_counterfactuals(saved: Mapping[str, Any]) -> bool:

@@ -159,6 +159,8 @@ class TriFingerTaskEnv(PropertyEnv):
         ],
         constant=["object_size", "goal_position", "goal_orientation"],
         properties=["mass", "friction"],
+        # The block's mass enters its acceleration as F / m (friction as a coefficient, linearly).
+        property_features={"mass": "inverse"},
     )
     #: Block mass 0.02 kg (CausalWorld's pushing/picking value); friction 1.0 x 0.5 as CausalWorld.
     default_properties: ClassVar[dict[str, float]] = {"mass": 0.02, "friction": 0.5}

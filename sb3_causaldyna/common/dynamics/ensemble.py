@@ -35,9 +35,15 @@ class EnsembleLinear(nn.Module):
         super().__init__()
         self.weight = nn.Parameter(th.empty(n_members, in_features, out_features))
         self.bias = nn.Parameter(th.zeros(n_members, 1, out_features))
+        self.reset_parameters()
+
+    @th.no_grad()
+    def reset_parameters(self) -> None:
+        """Fresh weights (from torch's global generator) and zero biases."""
         # Truncated normal with std 1/(2 sqrt(fan_in)), as the MBPO/PETS models use.
-        std = 1.0 / (2.0 * math.sqrt(in_features))
+        std = 1.0 / (2.0 * math.sqrt(self.weight.shape[1]))
         nn.init.trunc_normal_(self.weight, std=std, a=-2 * std, b=2 * std)
+        self.bias.zero_()
 
     def forward(self, x: th.Tensor, members: th.Tensor | None = None) -> th.Tensor:
         """:param x: ``[n, batch, in]`` where ``n`` is the number of members used.
@@ -60,6 +66,10 @@ class ProbabilisticEnsemble(nn.Module):
     :param net_arch: hidden layer widths.
     :param activation_fn: activation class (Swish / SiLU by default, as the paper).
     :param n_elites: how many members are kept as elites after a fit (all by default).
+    :param n_linear: the last ``n_linear`` input columns are not fed to the network: the mean is
+        affine in them, ``mean = f(x') + sum_p x_p g_p(x')`` with ``x'`` the other columns (a
+        property-linear model: the prediction's dependence on such a property is linear, so it
+        extrapolates linearly beyond the values seen; the log-variance depends on ``x'`` only).
     """
 
     def __init__(
@@ -70,13 +80,20 @@ class ProbabilisticEnsemble(nn.Module):
         net_arch: Sequence[int] = (200, 200, 200),
         activation_fn: type[nn.Module] = nn.SiLU,
         n_elites: int | None = None,
+        n_linear: int = 0,
     ):
         super().__init__()
         self.input_dim, self.output_dim, self.n_members = int(input_dim), int(output_dim), int(n_members)
-        widths = [self.input_dim, *[int(w) for w in net_arch]]
+        self.n_linear = int(n_linear)
+        if not 0 <= self.n_linear < self.input_dim:
+            raise ValueError(f"n_linear={n_linear!r} must be in [0, input_dim={input_dim})")
+        #: Width of the network's input (the columns before the linear ones).
+        self.net_input_dim = self.input_dim - self.n_linear
+        widths = [self.net_input_dim, *[int(w) for w in net_arch]]
         self.hidden = nn.ModuleList(EnsembleLinear(n_members, a, b) for a, b in zip(widths[:-1], widths[1:], strict=True))
         self.activation = activation_fn()
-        self.head = EnsembleLinear(n_members, widths[-1], 2 * self.output_dim)
+        # Mean, log-variance, then one coefficient vector g_p per linear column.
+        self.head = EnsembleLinear(n_members, widths[-1], (2 + self.n_linear) * self.output_dim)
         self.max_logvar = nn.Parameter(th.full((n_members, 1, self.output_dim), 0.5))
         self.min_logvar = nn.Parameter(th.full((n_members, 1, self.output_dim), -10.0))
         self.n_elites = self.n_members if n_elites is None else int(n_elites)
@@ -89,6 +106,16 @@ class ProbabilisticEnsemble(nn.Module):
         self.register_buffer("target_mean", th.zeros(self.output_dim))
         self.register_buffer("target_std", th.ones(self.output_dim))
         self.register_buffer("holdout_error", th.zeros(self.n_members))
+
+    @th.no_grad()
+    def reset_parameters(self) -> None:
+        """A fresh ensemble: new weights (torch's global generator), the initial log-variance bounds
+        and holdout errors; the normalisers are set again by the next fit."""
+        for layer in (*self.hidden, self.head):
+            layer.reset_parameters()
+        self.max_logvar.fill_(0.5)
+        self.min_logvar.fill_(-10.0)
+        self.holdout_error.zero_()
 
     @property
     def elites(self) -> th.Tensor:
@@ -107,7 +134,7 @@ class ProbabilisticEnsemble(nn.Module):
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def _features(self, x: th.Tensor, members: th.Tensor | None = None) -> th.Tensor:
-        h = x
+        h = x[..., : self.net_input_dim] if self.n_linear else x
         for layer in self.hidden:
             h = self.activation(layer(h, members))
         return h
@@ -117,10 +144,19 @@ class ProbabilisticEnsemble(nn.Module):
         h = self._features(x, members)
         # The output layer in float32 even under autocast (see sb3_causaldyna.common.precision).
         out = float32_forward(h, lambda v: self.head(v, members))
-        mean, raw_logvar = out[..., : self.output_dim], out[..., self.output_dim :]
+        o = self.output_dim
+        mean, raw_logvar = self.linear_mean(out[..., :o], out[..., 2 * o :], x), out[..., o : 2 * o]
         max_lv = self.max_logvar if members is None else self.max_logvar[members]
         min_lv = self.min_logvar if members is None else self.min_logvar[members]
         return mean, soft_bound_logvar(raw_logvar, min_lv, max_lv)
+
+    def linear_mean(self, mean: th.Tensor, coefficients: th.Tensor, x: th.Tensor) -> th.Tensor:
+        """``mean + sum_p x_p g_p``: the network's mean plus each linear column of ``x`` times its
+        coefficients (``coefficients``: ``[..., n_linear * output_dim]``); ``mean`` when there are none."""
+        if not self.n_linear:
+            return mean
+        g = coefficients.unflatten(-1, (self.n_linear, self.output_dim))
+        return mean + (x[..., self.net_input_dim :].unsqueeze(-1).to(g.dtype) * g).sum(-2)
 
     def set_normalizers(self, inputs: th.Tensor, targets: th.Tensor) -> None:
         """Standardise inputs and targets by the statistics of ``inputs``/``targets`` (``[N, dim]``).
@@ -156,10 +192,16 @@ class ProbabilisticEnsemble(nn.Module):
         evaluation, run after every epoch of a fit, a fraction of a full forward pass.
         """
         total = th.zeros(self.n_members, device=x.device)
-        # Only the mean half of the output layer: the log-variance is not needed here.
-        weight, bias = self.head.weight[..., : self.output_dim], self.head.bias[..., : self.output_dim]
+        # Only the mean part of the output layer (and the linear coefficients): no log-variance here.
+        o = self.output_dim
+        if self.n_linear:
+            keep = th.cat([th.arange(o), th.arange(2 * o, (2 + self.n_linear) * o)]).to(x.device)
+            weight, bias = self.head.weight.index_select(-1, keep), self.head.bias.index_select(-1, keep)
+        else:
+            weight, bias = self.head.weight[..., :o], self.head.bias[..., :o]
         for start in range(0, x.shape[0], chunk):
-            h = self._features(x[start : start + chunk].expand(self.n_members, -1, -1))
-            mean = float32_forward(h, lambda v: th.baddbmm(bias, v, weight))
+            xc = x[start : start + chunk].expand(self.n_members, -1, -1)
+            out = float32_forward(self._features(xc), lambda v: th.baddbmm(bias, v, weight))
+            mean = self.linear_mean(out[..., :o], out[..., o:], xc)
             total += ((mean - y[start : start + chunk]) ** 2).mean(-1).sum(-1)
         return total / max(x.shape[0], 1)

@@ -18,6 +18,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from sb3_causaldyna.common.dynamics.ensemble import ProbabilisticEnsemble, soft_bound_logvar
+from sb3_causaldyna.common.dynamics.features import InputFeatures
 from sb3_causaldyna.common.dynamics.trainer import FitResult, fit_ensemble
 
 
@@ -37,6 +38,15 @@ class DynamicsModel(nn.Module):
         range seen in the training data marks the prediction as invalid.
     :param clock_steps: observation index -> change per step of the clock entries (carried forward
         exactly, never predicted); they must not be constant entries.
+    :param input_features: observation index -> ``(kind, scale, offset)``: the ensemble sees the
+        entry as ``kind`` of its physical value ``(observed - offset) / scale`` (see
+        :class:`~sb3_causaldyna.common.dynamics.features.InputFeatures`), e.g. ``1 / m`` for a mass;
+        the observation itself is unchanged. Only constant entries (properties) may have one.
+    :param linear_features: observation index -> ``(kind, scale, offset)`` of the entries (properties)
+        the prediction is *affine* in: they are not inputs of the network; the mean is
+        ``f(s', a) + sum_p phi_p g_p(s', a)`` with ``phi_p`` the entry's feature (``kind`` of its
+        physical value, e.g. ``1 / m``) and ``s'`` the other entries. A force acting as ``F / m`` is then
+        exactly representable, and the response to an unseen mass extrapolates linearly in ``1 / m``.
     """
 
     def __init__(
@@ -51,6 +61,8 @@ class DynamicsModel(nn.Module):
         activation_fn: type[nn.Module] = nn.SiLU,
         out_of_range_margin: float = 1.0,
         clock_steps: Mapping[int, float] | None = None,
+        input_features: Mapping[int, tuple[str, float, float]] | None = None,
+        linear_features: Mapping[int, tuple[str, float, float]] | None = None,
     ):
         super().__init__()
         constant_mask = np.asarray(constant_mask, dtype=bool)
@@ -60,6 +72,21 @@ class DynamicsModel(nn.Module):
         clocks = dict(sorted((int(i), float(v)) for i, v in (clock_steps or {}).items()))
         if any(constant_mask[i] for i in clocks):
             raise ValueError(f"clock_steps={clocks!r}: a clock cannot also be a constant entry")
+        self.input_features = InputFeatures(input_features)
+        if any(not constant_mask[i] for i in self.input_features.spec):
+            raise ValueError(
+                f"input_features={dict(input_features or {})!r}: only constant entries (properties) can have an input feature"
+            )
+        linear = dict(sorted((int(i), spec) for i, spec in (linear_features or {}).items()))
+        if any(not constant_mask[i] or i in self.input_features.spec for i in linear):
+            raise ValueError(
+                f"linear_features={linear!r}: only constant entries (properties) without an input feature can enter linearly"
+            )
+        # phi of the linear entries (identities included: an observed value is affine in the physical one).
+        self.linear_features = InputFeatures(linear)
+        keep = np.setdiff1d(np.arange(self.obs_dim), list(linear))
+        self.register_buffer("net_obs_idx", th.as_tensor(keep, dtype=th.long), persistent=False)
+        self.register_buffer("linear_idx", th.as_tensor(list(linear), dtype=th.long), persistent=False)
         predicted = ~constant_mask
         predicted[list(clocks)] = False
         # Index buffers follow from the constructor's arguments: not persistent, so the state dict
@@ -69,7 +96,13 @@ class DynamicsModel(nn.Module):
         self.register_buffer("clock_step", th.as_tensor(list(clocks.values()), dtype=th.float32), persistent=False)
         self.n_dynamic = int(self.dynamic_idx.numel())
         self.ensemble = ProbabilisticEnsemble(
-            self.obs_dim + self.action_dim, self.n_dynamic + int(self.learn_reward), n_members, net_arch, activation_fn, n_elites
+            self.obs_dim + self.action_dim,
+            self.n_dynamic + int(self.learn_reward),
+            n_members,
+            net_arch,
+            activation_fn,
+            n_elites,
+            n_linear=len(linear),
         )
         self.register_buffer("obs_low", th.full((self.n_dynamic,), -float("inf")))
         self.register_buffer("obs_high", th.full((self.n_dynamic,), float("inf")))
@@ -109,8 +142,16 @@ class DynamicsModel(nn.Module):
         span = (dyn.max(0).values - dyn.min(0).values).clamp_min(1e-6)
         self.obs_low.copy_(dyn.min(0).values - self.out_of_range_margin * span)
         self.obs_high.copy_(dyn.max(0).values + self.out_of_range_margin * span)
-        inputs = th.cat([obs, actions], 1)
+        inputs = self.model_inputs(obs, actions)
         return fit_ensemble(self.ensemble, optimizer, inputs, self.targets(obs, next_obs, rewards), rng, self.n_elites, **kwargs)
+
+    def model_inputs(self, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
+        """The ensemble's raw (not yet normalised) input ``[obs with its input features ; actions]``, or
+        for a property-linear model ``[the other entries ; actions ; the linear entries' features]``."""
+        if not self.linear_idx.numel():
+            return th.cat([self.input_features(obs), actions], 1)
+        phi = self.linear_features(obs)[:, self.linear_idx]
+        return th.cat([self.input_features(obs)[:, self.net_obs_idx], actions, phi], 1)
 
     def predictor(self, compute_dtype: th.dtype | None = None) -> ElitePredictor:
         """The current elites prepared for many sampling steps (see :class:`ElitePredictor`)."""
@@ -121,7 +162,7 @@ class DynamicsModel(nn.Module):
         """Every elite's mean prediction, ``[n_elites, batch, n_dynamic (+1 reward)]``, in normalised
         target units (``target_mean`` / ``target_std`` give the raw change and reward)."""
         elites = self.ensemble.elites
-        x = self.ensemble.normalize_inputs(th.cat([obs, actions], 1)).expand(elites.numel(), -1, -1)
+        x = self.ensemble.normalize_inputs(self.model_inputs(obs, actions)).expand(elites.numel(), -1, -1)
         mean, _ = self.ensemble(x, elites)
         return mean
 
@@ -157,17 +198,25 @@ class ElitePredictor:
         self.obs_low, self.obs_high = model.obs_low, model.obs_high
         self.activation = ens.activation
         out = ens.output_dim
+        d = self.net_input_dim = ens.net_input_dim
         with th.no_grad():
-            inv_std = 1.0 / ens.input_std
+            inv_std = 1.0 / ens.input_std[:d]
             w0, b0 = ens.hidden[0].weight[elites], ens.hidden[0].bias[elites]
-            self.layers = [(w0 * inv_std[:, None], b0 - ((ens.input_mean * inv_std) @ w0).unsqueeze(1))]
+            self.layers = [(w0 * inv_std[:, None], b0 - ((ens.input_mean[:d] * inv_std) @ w0).unsqueeze(1))]
             self.layers += [(layer.weight[elites], layer.bias[elites]) for layer in ens.hidden[1:]]
             if compute_dtype is not None:
                 self.layers = [(w.to(compute_dtype), b.to(compute_dtype)) for w, b in self.layers]
             wh, bh = ens.head.weight[elites], ens.head.bias[elites]
             t_std, t_mean = ens.target_std, ens.target_mean
-            self.head_weight = th.cat([wh[..., :out] * t_std, wh[..., out:]], -1)
-            self.head_bias = th.cat([bh[..., :out] * t_std + t_mean, bh[..., out:]], -1)
+            self.head_weight = th.cat([wh[..., :out] * t_std, wh[..., out : 2 * out]], -1)
+            self.head_bias = th.cat([bh[..., :out] * t_std + t_mean, bh[..., out : 2 * out]], -1)
+            # A property-linear ensemble: its coefficients g_p in raw target units, and the
+            # normalisation of the linear columns (applied at every step: they skip the first layer).
+            self.n_linear = ens.n_linear
+            if self.n_linear:
+                scale = t_std.repeat(self.n_linear)
+                self.linear_weight, self.linear_bias = wh[..., 2 * out :] * scale, bh[..., 2 * out :] * scale
+                self.linear_mean, self.linear_std = ens.input_mean[d:], ens.input_std[d:]
             self.max_logvar, self.min_logvar = ens.max_logvar[elites], ens.min_logvar[elites]
             self.log_target_std = th.log(t_std)
         self.out_dim = out
@@ -185,30 +234,55 @@ class ElitePredictor:
             none; ``valid`` is False where the prediction is non-finite or further than
             ``out_of_range_margin`` data ranges outside the training data.
         """
+        return self._predict(obs, actions, deterministic)[:3]
+
+    def step_with_mean(
+        self, obs: th.Tensor, actions: th.Tensor
+    ) -> tuple[th.Tensor, th.Tensor | None, th.Tensor, th.Tensor, th.Tensor | None]:
+        """:meth:`step` (the same Gaussian draw), and also the mean prediction the draw is taken
+        around: ``(next_obs, reward, valid, mean_next_obs, mean_reward)`` (rewards ``None`` when the
+        model predicts none). Rollouts that judge a transition on the mean (``model_reward_from="mean"``)
+        store the sampled state and score it on the mean."""
+        return self._predict(obs, actions, False, with_mean=True)
+
+    def _predict(self, obs: th.Tensor, actions: th.Tensor, deterministic: bool, with_mean: bool = False) -> tuple:
         n, m = obs.shape[0], self.n_members
         per = -(-n // m)
-        x = th.cat([obs, actions], 1)
+        x = self.model.model_inputs(obs, actions)
         if per * m != n:
             x = th.cat([x, x.new_zeros(per * m - n, x.shape[1])])
-        h = x.view(m, per, -1)
+        x = x.view(m, per, -1)
+        h = x[..., : self.net_input_dim] if self.n_linear else x
         if self.compute_dtype is not None:
             h = h.to(self.compute_dtype)
         for weight, bias in self.layers:
             h = _activation_inplace(self.activation, th.baddbmm(bias, h, weight))
-        out = th.baddbmm(self.head_bias, h.float(), self.head_weight)
+        h = h.float()
+        out = th.baddbmm(self.head_bias, h, self.head_weight)
         mean, raw_logvar = out[..., : self.out_dim], out[..., self.out_dim :]
+        if self.n_linear:
+            phi = (x[..., self.net_input_dim :] - self.linear_mean) / self.linear_std
+            g = th.baddbmm(self.linear_bias, h, self.linear_weight).unflatten(-1, (self.n_linear, self.out_dim))
+            mean = mean + (phi.unsqueeze(-1) * g).sum(-2)
         logvar = soft_bound_logvar(raw_logvar, self.min_logvar, self.max_logvar)
+        centre = mean
         if not deterministic:
             mean = mean + th.randn_like(mean).mul_(th.exp(0.5 * logvar + self.log_target_std))
         draw = mean.reshape(per * m, -1)[:n]
-        dyn = obs[:, self.dynamic_idx] + draw[:, : self.n_dynamic]
+        next_obs, reward = self._next_state(obs, draw)
+        dyn = next_obs[:, self.dynamic_idx]
         valid = th.isfinite(draw).all(1) & ((dyn >= self.obs_low) & (dyn <= self.obs_high)).all(1)
+        if not with_mean:
+            return next_obs, reward, valid
+        return (next_obs, reward, valid, *self._next_state(obs, centre.reshape(per * m, -1)[:n]))
+
+    def _next_state(self, obs: th.Tensor, out: th.Tensor) -> tuple[th.Tensor, th.Tensor | None]:
+        """The next state (and reward, or ``None``) that de-normalised outputs ``out`` ``[n, out_dim]`` give."""
         next_obs = obs.clone()
-        next_obs[:, self.dynamic_idx] = dyn
+        next_obs[:, self.dynamic_idx] = obs[:, self.dynamic_idx] + out[:, : self.n_dynamic]
         if self.model.clock_idx.numel():
             next_obs[:, self.model.clock_idx] = self.model.step_clocks(obs)
-        reward = draw[:, self.n_dynamic] if self.learn_reward else None
-        return next_obs, reward, valid
+        return next_obs, (out[:, self.n_dynamic] if self.learn_reward else None)
 
 
 def _check_finite_rows(**data: th.Tensor) -> None:
