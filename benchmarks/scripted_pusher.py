@@ -55,8 +55,12 @@ LIFT_HEIGHT: float = 0.12
 STANDOFF: float = 0.02
 #: Lateral offset of each pushing tip from the push line through the block centre (m).
 SPREAD: float = 0.018
-#: Largest distance the push target leads the current contact point (m).
+#: Largest distance the push target leads the current contact point (m), and the lead per metre still
+#: to go: below 1, the block comes to the goal without overshooting it, the tips lagging their targets.
 PUSH_LEAD: float = 0.02
+LEAD_GAIN: float = 0.7
+#: How far the tips back off (m) from the block once it is on the goal.
+RETREAT: float = 0.015
 #: Block-goal distance (m) at which the push ends and the tips are lifted off the block.
 GOAL_DISTANCE: float = 0.003
 #: The push also ends after HOLD_STEPS steps running within HOLD_DISTANCE (m) of the goal: the tips lag
@@ -95,11 +99,18 @@ MAX_WAIT: int = 10
 PARK_HEIGHT: float = 0.15
 #: Block-goal distance (m) below which the push direction is kept fixed.
 FREEZE_DISTANCE: float = 0.008
-#: Gain of the correction of the block's turn: 0 pushes square to the push line, 1 would follow a turned face.
-YAW_GAIN: float = 1.0
+#: Gain of the restoring turn of a block turned from square to the push line (see ``_share_push``).
+YAW_GAIN: float = 2.0
+LATERAL_GAIN: float = 1.0
 #: Damped-least-squares iterations and damping.
 IK_ITERATIONS: int = 8
 IK_DAMPING: float = 0.01
+#: Joint bounds of the inverse kinematics (rad): the action bounds, with each lower joint kept on the rest
+#: pose's side of straight (-pi/4 there). A finger stretched at its reach limit can otherwise be pushed
+#: through straight onto the mirrored knee branch, from which the warm-started solution never returns and
+#: where the fingers tangle with each other.
+IK_LOW = JOINT_TARGET_LOW.copy()
+IK_HIGH = np.where(np.arange(9) % 3 == 2, -0.05, JOINT_TARGET_HIGH)
 #: Rest positions of the three fingertips (m), ``[3, 3]``.
 _REST_TIPS = fingertip_positions(REST_POSE).reshape(3, 3)
 
@@ -115,10 +126,10 @@ def joint_targets(q: np.ndarray, targets: np.ndarray, iterations: int = IK_ITERA
     :param iterations: Gauss-Newton iterations.
     :param damping: damping ``lambda`` (m) of ``dq = J^T (J J^T + lambda^2 I)^-1 e``; keeps steps bounded near
         singular (stretched) configurations and for unreachable targets.
-    :return: ``[9]`` joint positions (rad) within the action bounds.
+    :return: ``[9]`` joint positions (rad) within the action bounds, on the rest pose's knee branch.
     """
     eps = 1e-6
-    q = np.clip(np.asarray(q, dtype=np.float64), JOINT_TARGET_LOW, JOINT_TARGET_HIGH)
+    q = np.clip(np.asarray(q, dtype=np.float64), IK_LOW, IK_HIGH)
     perturbations = eps * np.concatenate([np.zeros((1, 9)), np.tile(np.eye(3), (1, 3))])
     eye = np.eye(3)
     for _ in range(iterations):
@@ -130,7 +141,7 @@ def joint_targets(q: np.ndarray, targets: np.ndarray, iterations: int = IK_ITERA
         jac = ((tips[1:] - tips[0]) / eps).reshape(3, 3, 3).transpose(1, 2, 0)  # [finger, xyz, joint]
         jjt = jac @ jac.transpose(0, 2, 1) + damping**2 * eye
         dq = np.einsum("fxj,fx->fj", jac, np.linalg.solve(jjt, error[..., None])[..., 0])
-        q = np.clip(q + dq.reshape(9), JOINT_TARGET_LOW, JOINT_TARGET_HIGH)
+        q = np.clip(q + dq.reshape(9), IK_LOW, IK_HIGH)
     return q
 
 
@@ -203,10 +214,29 @@ class ScriptedPusher:
             self.phase, self.pushers = "lift", None
         self.direction = direction
 
+    @staticmethod
+    def _share_push(sides: np.ndarray, total: float, phi: float) -> np.ndarray:
+        """Depths (m) beyond the face at which the two pushing tips aim, summing to ``total``.
+
+        A tip at lateral offset ``s`` pushing with a force proportional to its depth ``p`` turns the block by
+        ``-p s``; the depths make the sum ``sum(p s)`` that of a restoring turn ``YAW_GAIN * phi``.
+
+        :param sides: ``[2]`` lateral offsets of the tips from the block centre (m), ``+normal`` side first.
+        :param total: sum of the two depths (m).
+        :param phi: the face's angle to the push line (rad).
+        """
+        spread = sides[0] - sides[1]
+        if spread < 0.01:  # the tips are (nearly) at one point: nothing to share
+            return np.full(2, total / 2)
+        torque = YAW_GAIN * phi * total * SPREAD
+        first = float(np.clip((torque - total * sides[1]) / spread, 0.0, total))
+        return np.array([first, total - first])
+
     def _start_hold(self) -> None:
-        """End the push: the pushing tips go straight up from where they are."""
+        """End the push: the pushing tips back off and go up from where they are (going straight up from
+        their reference, a few mm inside the block, would drag the block along)."""
         self.phase, self._wait = "hold", 0
-        self._hold_xy = self.reference[list(self.pushers), :2].copy()
+        self._hold_xy = self.filtered[list(self.pushers), :2] - RETREAT * self.direction
 
     @staticmethod
     def _face_angle(orientation: np.ndarray, d: np.ndarray) -> float:
@@ -274,13 +304,19 @@ class ScriptedPusher:
         if self.phase == "push":
             # The contact point with the block on the goal, at most PUSH_LEAD beyond the current one: a
             # proportional push that stops on the goal.
-            lead = float(np.clip(offset @ d, 0.0, PUSH_LEAD))
-            # A turned block (face at angle phi to the push line) has its back face at -half / cos(phi) -
-            # s tan(phi) along the line at lateral offset s; the tip on the trailing side is aimed further in
-            # than the face, so that the pair turns the face back square to the push.
-            tan_phi = math.tan(self._face_angle(orientation, d))
-            along = -half / math.sqrt(1.0 / (1.0 + tan_phi**2)) - TIP_RADIUS + lead + YAW_GAIN * sides * tan_phi
-            targets[pushers, :2] = block[:2] + np.outer(sides, n) + np.outer(along, d)
+            lead = float(np.clip(LEAD_GAIN * (offset @ d), 0.0, PUSH_LEAD))
+            # The tips stick to the block's face (friction 0.5), so where they push on it is what it is: aim
+            # them at the face where they are, and share the push between them so that the torque about the
+            # block's centre turns the face back square to the push line (none when it is square), rather than
+            # turning the block away from a pair that has slid off its centre.
+            phi = self._face_angle(orientation, d)
+            tan_phi = math.tan(phi)
+            on_face = np.clip(rel @ n, -half + TIP_RADIUS / 2, half - TIP_RADIUS / 2)
+            depth = self._share_push(on_face, 2.0 * lead, phi)
+            # The back face of a block turned by phi lies at -half / cos(phi) - s tan(phi) along the line.
+            along = -half * math.sqrt(1.0 + tan_phi**2) - on_face * tan_phi - TIP_RADIUS + depth
+            lateral = on_face + LATERAL_GAIN * (sides - on_face)
+            targets[pushers, :2] = block[:2] + np.outer(lateral, n) + np.outer(along, d)
             targets[pushers, 2] = PUSH_HEIGHT
         elif self.phase == "descend":
             targets[pushers] = np.column_stack([standby, [PUSH_HEIGHT] * 2])

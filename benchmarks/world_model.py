@@ -59,6 +59,7 @@ class ModelOption:
     :param first_fit: keyword arguments of the first fit (and of each re-initialised fit).
     :param property_features: ``model_property_features`` (``None`` or ``"env"``).
     :param property_structure: ``model_property_structure`` (``"input"`` or ``"linear"``).
+    :param derived: ``model_derived_entries="env"`` (the TriFinger fingertips from the joints).
     :param reinit_freq: refits between fresh re-initialisations (``None``: never).
     :param note: what the option is, for the table.
     """
@@ -68,6 +69,7 @@ class ModelOption:
     first_fit: dict[str, Any] = field(default_factory=lambda: dict(epoch_size=4000, max_epochs=300, patience=5))
     property_features: str | None = None
     property_structure: str = "input"
+    derived: bool = False
     reinit_freq: int | None = None
     note: str = ""
 
@@ -82,6 +84,7 @@ FIXED_200 = dict(epoch_size=2560, max_epochs=20, patience=20)
 
 def options() -> list[ModelOption]:
     """The options compared (see the module docstring)."""
+    linear = dict(property_features="env", property_structure="linear")
     return [
         ModelOption("today", TODAY, note="warm refit: <= 6 epochs of 4000 samples, patience 2 (the default)"),
         ModelOption("mbpo_rule", MBPO_RULE, note="full epochs, patience 5 (MBPO's official rule)"),
@@ -90,18 +93,37 @@ def options() -> list[ModelOption]:
         ModelOption("today_inv_m", TODAY, property_features="env", note="today's, 1/m input feature"),
         ModelOption("mbpo_rule_inv_m", MBPO_RULE, property_features="env", note="MBPO's rule, 1/m input feature"),
         ModelOption("fixed_200_inv_m", FIXED_200, property_features="env", note="200 minibatches, 1/m input feature"),
-        ModelOption("today_linear", TODAY, property_features="env", property_structure="linear", note="today's, affine in 1/m"),
+        ModelOption("today_linear", TODAY, **linear, note="today's, affine in 1/m"),
+        ModelOption("mbpo_rule_linear", MBPO_RULE, **linear, note="MBPO's rule, affine in 1/m"),
+        ModelOption("fixed_200_linear", FIXED_200, **linear, note="200 minibatches, affine in 1/m"),
+        ModelOption("today_derived", TODAY, derived=True, note="today's, fingertips from the joints (TriFinger)"),
+        ModelOption("fixed_200_derived", FIXED_200, derived=True, note="200 minibatches, fingertips from the joints"),
         ModelOption(
-            "mbpo_rule_linear", MBPO_RULE, property_features="env", property_structure="linear", note="MBPO's rule, affine in 1/m"
-        ),
-        ModelOption(
-            "fixed_200_linear",
+            "fixed_200_derived_linear",
             FIXED_200,
-            property_features="env",
-            property_structure="linear",
-            note="200 minibatches, affine in 1/m",
+            derived=True,
+            **linear,
+            note="200 minibatches, fingertips from joints, affine in 1/m",
         ),
     ]
+
+
+#: The options run per task by default (the puck has no derived entries; the TriFinger model is costly).
+DEFAULT_OPTIONS = {
+    "puck": [
+        "today",
+        "mbpo_rule",
+        "fixed_200",
+        "today_reinit10",
+        "today_inv_m",
+        "mbpo_rule_inv_m",
+        "fixed_200_inv_m",
+        "today_linear",
+        "mbpo_rule_linear",
+        "fixed_200_linear",
+    ],
+    "pushing": ["today", "today_derived", "fixed_200", "fixed_200_derived", "fixed_200_derived_linear"],
+}
 
 
 # ------------------------------------------------------------------------------------------ tasks
@@ -189,7 +211,7 @@ def _puck_probe(env: gym.Env, model: DynamicsModel) -> dict[str, Any]:
         obs[0, sl["goal_position"]] = (0.5, 0.0)
         obs[0, sl["mass"]] = mass
         act = np.array([[1.0, 0.0]], dtype=np.float32)
-        means = _elite_next(model, obs, act)  # [elites, 1, obs_dim]
+        means = _elite_next(model, obs, act, env)  # [elites, 1, obs_dim]
         dv = means[:, 0, sl["puck_velocity"].start] - obs[0, sl["puck_velocity"].start]
         truth = u.dt * u.max_force / mass
         out[f"m={mass:g}"] = {
@@ -246,7 +268,7 @@ def _pushing_probe(env: gym.Env, model: DynamicsModel) -> dict[str, Any]:
         pos = sl["object_position"]
         true_d = u.observation_layout.to_physical(nxt)[:, pos] - u.observation_layout.to_physical(obs)[:, pos]
         moving = np.linalg.norm(true_d[:, :2], axis=1) > 1e-3
-        pred = _elite_next(model, obs, act).mean(0)
+        pred = _elite_next(model, obs, act, env).mean(0)
         pred_d = u.observation_layout.to_physical(pred)[:, pos] - u.observation_layout.to_physical(obs)[:, pos]
         out[f"m={mass:g}"] = {
             "steps_moving": int(moving.sum()),
@@ -273,8 +295,11 @@ def tasks() -> dict[str, Task]:
             7,
             (200, 200, 200),
             3e-4,
-            30_000,
+            20_000,
             5000,
+            # Refits every 1000 transitions, not 250: a 7 x 3 x 200 ensemble refit 60 times per option
+            # would take this benchmark past an hour on one core; the regimes are compared all the same.
+            refit_every=1000,
         ),
     }
 
@@ -283,7 +308,12 @@ def tasks() -> dict[str, Task]:
 def _build(env: gym.Env, task: Task, option: ModelOption) -> DynamicsModel:
     u = env.unwrapped
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
-    roles = resolve_observation_roles(obs_dim, u.observation_layout, property_features=option.property_features)
+    roles = resolve_observation_roles(
+        obs_dim,
+        u.observation_layout,
+        property_features=option.property_features,
+        derived_entries="env" if option.derived else None,
+    )
     return DynamicsModel(
         obs_dim,
         act_dim,
@@ -295,11 +325,19 @@ def _build(env: gym.Env, task: Task, option: ModelOption) -> DynamicsModel:
         clock_steps={i: step for i, (step, _) in roles.clocks.items()},
         input_features=roles.input_features if option.property_structure == "input" else None,
         linear_features=roles.property_features if option.property_structure == "linear" else None,
+        derived_indices=roles.derived,
     )
 
 
+def _derive(model: DynamicsModel, env: gym.Env | None) -> Callable[[th.Tensor], th.Tensor] | None:
+    """The env's ``compute_derived_entries`` in torch, for a model with derived entries."""
+    if not model.derived_idx.numel():
+        return None
+    return lambda obs: th.as_tensor(env.unwrapped.compute_derived_entries(obs.numpy()))
+
+
 @th.no_grad()
-def _elite_next(model: DynamicsModel, obs: np.ndarray, actions: np.ndarray) -> np.ndarray:
+def _elite_next(model: DynamicsModel, obs: np.ndarray, actions: np.ndarray, env: gym.Env | None = None) -> np.ndarray:
     """Each elite's mean next observation, ``[elites, n, obs_dim]``."""
     o, a = th.as_tensor(obs), th.as_tensor(actions)
     ens = model.ensemble
@@ -308,15 +346,19 @@ def _elite_next(model: DynamicsModel, obs: np.ndarray, actions: np.ndarray) -> n
     nxt[..., model.dynamic_idx] = o[:, model.dynamic_idx] + means[..., : model.n_dynamic]
     if model.clock_idx.numel():
         nxt[..., model.clock_idx] = model.step_clocks(o)
+    if model.derived_idx.numel():
+        flat = nxt.reshape(-1, nxt.shape[-1])
+        flat[:, model.derived_idx] = _derive(model, env)(flat)[:, model.derived_idx]
+        nxt = flat.reshape(nxt.shape)
     return nxt.numpy()
 
 
 @th.no_grad()
-def _sampled_next(model: DynamicsModel, obs: np.ndarray, actions: np.ndarray, seed: int) -> np.ndarray:
+def _sampled_next(model: DynamicsModel, obs: np.ndarray, actions: np.ndarray, seed: int, env: gym.Env) -> np.ndarray:
     """One rollout-style draw per row: a random elite, its Gaussian sample."""
     th.manual_seed(seed)
     perm = th.randperm(obs.shape[0])
-    nxt, _, _ = model.predictor().step(th.as_tensor(obs)[perm], th.as_tensor(actions)[perm])
+    nxt, _, _ = model.predictor(derive=_derive(model, env)).step(th.as_tensor(obs)[perm], th.as_tensor(actions)[perm])
     out = th.empty_like(nxt)
     out[perm] = nxt
     return out.numpy()
@@ -364,7 +406,7 @@ def _fit_sequence(
 def _field_errors(env: gym.Env, model: DynamicsModel, test: dict[str, np.ndarray]) -> dict[str, float]:
     """One-step error of the elite-mean prediction per field, over the field's true change variance."""
     layout = env.unwrapped.observation_layout
-    pred = _elite_next(model, test["obs"], test["actions"]).mean(0)
+    pred = _elite_next(model, test["obs"], test["actions"], env).mean(0)
     true_d, pred_d = test["next_obs"] - test["obs"], pred - test["obs"]
     dynamic = set(model.dynamic_idx.tolist())
     out = {}
@@ -385,7 +427,7 @@ def _open_loop(env: gym.Env, model: DynamicsModel, test: dict[str, np.ndarray], 
     starts = [i for i in range(0, len(ep) - horizon, horizon) if ep[i] == ep[i + horizon - 1]]
     state = test["obs"][starts]
     for k in range(horizon):
-        state = _elite_next(model, state, test["actions"][[s + k for s in starts]]).mean(0)
+        state = _elite_next(model, state, test["actions"][[s + k for s in starts]], env).mean(0)
     truth = test["next_obs"][[s + horizon - 1 for s in starts]]
     change = truth - test["obs"][starts]
     dynamic = set(model.dynamic_idx.tolist())
@@ -402,7 +444,7 @@ def _reward_errors(env: gym.Env, task: Task, model: DynamicsModel, test: dict[st
     obs, act = test["obs"], test["actions"]
     true_terms = task.terms(env, obs, act, test["next_obs"])
     out = {}
-    for kind, nxt in (("sample", _sampled_next(model, obs, act, seed)), ("mean", _elite_next(model, obs, act).mean(0))):
+    for kind, nxt in (("sample", _sampled_next(model, obs, act, seed, env)), ("mean", _elite_next(model, obs, act, env).mean(0))):
         terms = task.terms(env, obs, act, nxt)
         for name, truth in true_terms.items():
             pred = terms[name]
@@ -443,6 +485,7 @@ def run_task(task: Task, opts: Sequence[ModelOption], seed: int) -> dict[str, An
         "env_id": task.env_id,
         "env_kwargs": task.env_kwargs,
         "train_steps": task.train_steps,
+        "refit_every": task.refit_every,
         "test_steps": len(test["obs"]),
         "collect_seconds": collect_s,
         "n_members": task.n_members,
@@ -496,7 +539,7 @@ def render(result: dict[str, Any]) -> str:
     for task in result["tasks"].values():
         opts = task["options"]
         lines += [
-            f"## {task['env_id']} ({task['train_steps']} training transitions, refit every 250; {task['test_steps']} test transitions)",
+            f"## {task['env_id']} ({task['train_steps']} training transitions, refit every {task['refit_every']}; {task['test_steps']} test transitions)",
             "",
             f"Model: {task['n_members']} members ({task['n_elites']} elites) of {task['net_arch']}.",
             "",
@@ -601,7 +644,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=Path("results/benchmarks/world_model"))
     args = parser.parse_args(argv)
     sys.path.insert(0, str(Path(__file__).parent))
-    opts = [o for o in options() if args.options is None or o.name in args.options]
+    chosen = {name: args.options or DEFAULT_OPTIONS[name] for name in args.envs}
     start = time.perf_counter()
     result: dict[str, Any] = {
         "command": shlex.join(["python", *sys.argv]),
@@ -615,9 +658,8 @@ def main(argv: list[str] | None = None) -> int:
         task = tasks()[name]
         if args.train_steps:
             task.train_steps = args.train_steps
-        result["tasks"][name] = run_task(task, opts, args.seed)
-    cost_opts = [o for o in opts if o.property_features is None and o.reinit_freq is None]
-    cost_opts += [o for o in opts if o.name == "today_linear"]
+        result["tasks"][name] = run_task(task, [o for o in options() if o.name in chosen[name]], args.seed)
+    cost_opts = [o for o in options() if o.name in ("today", "mbpo_rule", "fixed_200", "fixed_200_linear")]
     result["refit_cost"] = refit_cost(args.refit_sizes, cost_opts, args.seed) if args.refit_sizes else {}
     result["wall_seconds"] = time.perf_counter() - start
     args.out.parent.mkdir(parents=True, exist_ok=True)

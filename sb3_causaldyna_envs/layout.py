@@ -64,6 +64,14 @@ class ObservationLayout:
         the episode is truncated (``None``: never). E.g. a time left of ``T`` s at ``dt`` s per step
         is ``(-dt, 0.0)``. Neither constant nor a property. Stored as pairs, so the layout stays
         hashable.
+    :param property_features: property name -> the transform of its physical value that a world
+        model takes as input (one of :data:`PROPERTY_FEATURES`; undeclared properties:
+        ``"identity"``). The observation itself is unchanged: this is a hint to models, e.g. a mass
+        enters the dynamics as ``1 / m``. Stored as pairs.
+    :param derived: fields whose value is an exact function of the other time-varying entries of the
+        same observation (e.g. fingertip positions of the joint positions, by forward kinematics). A
+        world model need not predict them: the env's ``compute_derived_entries(obs)`` recomputes them
+        from a predicted observation. Neither constant nor a clock.
     """
 
     fields: tuple[tuple[str, int], ...]
@@ -72,6 +80,7 @@ class ObservationLayout:
     bounds: tuple[tuple[str, tuple[tuple[float, ...], tuple[float, ...]]], ...] = ()
     clocks: tuple[tuple[str, tuple[float, float | None]], ...] = ()
     property_features: tuple[tuple[str, str], ...] = ()
+    derived: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "fields", tuple((str(n), int(s)) for n, s in self.fields))
@@ -104,6 +113,11 @@ class ObservationLayout:
                 raise ValueError(f"property_features[{n!r}]={kind!r}: allowed are {list(PROPERTY_FEATURES)}")
             features.append((str(n), str(kind)))
         object.__setattr__(self, "property_features", tuple(features))
+        object.__setattr__(self, "derived", tuple(str(n) for n in self.derived))
+        clock_names = {n for n, _ in self.clocks}
+        for n in self.derived:
+            if n not in sizes or n in self.constant or n in clock_names:
+                raise ValueError(f"derived: {n!r} must be a field that is neither constant nor a clock; fields are {names}")
 
     def _check_bounds(self, bounds) -> tuple[tuple[str, tuple[tuple[float, ...], tuple[float, ...]]], ...]:
         """Bounds as a hashable ``((name, (lows, highs)), ...)`` with one finite ``low < high`` per entry."""
@@ -129,6 +143,7 @@ class ObservationLayout:
         bounds: Mapping[str, tuple[Any, Any]] | None = None,
         clocks: Mapping[str, tuple[float, float | None]] | None = None,
         property_features: Mapping[str, str] | None = None,
+        derived: Iterable[str] = (),
     ) -> ObservationLayout:
         """Build a layout; properties are added to the constant set automatically."""
         properties = tuple(properties)
@@ -139,6 +154,7 @@ class ObservationLayout:
             tuple((bounds or {}).items()),
             tuple(dict(clocks or {}).items()),
             tuple(dict(property_features or {}).items()),
+            tuple(derived),
         )
 
     def with_bounds(self, bounds: Mapping[str, tuple[Any, Any]] | None) -> ObservationLayout:
@@ -188,6 +204,11 @@ class ObservationLayout:
     def clock_indices(self) -> dict[int, tuple[float, float | None]]:
         """``observation index -> (step, end)`` of every clock."""
         return {self.index(n): spec for n, spec in self.clocks}
+
+    @property
+    def derived_indices(self) -> list[int]:
+        """Observation indices of the derived fields, in order."""
+        return [i for n in self.derived for i in range(self.slice(n).start, self.slice(n).stop)]
 
     @property
     def constant_mask(self) -> np.ndarray:

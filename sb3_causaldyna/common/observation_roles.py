@@ -38,6 +38,8 @@ class ObservationRoles:
         transform the world model applies to its physical value (``"identity"`` where none is asked
         for) and the map ``observed = physical * scale + offset``; see
         :class:`~sb3_causaldyna.common.dynamics.features.InputFeatures`.
+    :param derived: observation indices of the layout's derived entries the world model recomputes
+        instead of predicting (empty unless asked for).
     """
 
     property_indices: dict[str, int]
@@ -45,6 +47,7 @@ class ObservationRoles:
     clocks: dict[int, tuple[float, float | None]]
     counterfactual_space: CounterfactualSpace | None = None
     property_features: dict[int, tuple[str, float, float]] = field(default_factory=dict)
+    derived: list[int] = field(default_factory=list)
 
     @property
     def input_features(self) -> dict[int, tuple[str, float, float]]:
@@ -61,6 +64,7 @@ def resolve_observation_roles(
     counterfactual_space: str | Mapping[str, DistributionLike] | None = None,
     test_distributions: Mapping[str, PropertyDistribution] | None = None,
     property_features: str | Mapping[str, str] | None = None,
+    derived_entries: str | None = None,
 ) -> ObservationRoles:
     """Resolve the roles of the observation entries against what the env declares.
 
@@ -80,6 +84,8 @@ def resolve_observation_roles(
     :param property_features: the world model's input feature of each property: ``"env"`` (what the
         layout declares; none without a layout), ``None`` (the observed values as they are) or a mapping
         property name -> one of :data:`~sb3_causaldyna_envs.layout.PROPERTY_FEATURES`.
+    :param derived_entries: ``"env"``: the layout's derived entries are recomputed, not predicted
+        (none without a layout of ``obs_dim`` entries); ``None``: every time-varying entry is predicted.
     :raises ValueError: naming the parameter, the value and what is allowed.
     """
     full_layout = layout if layout is not None and layout.size == obs_dim else None
@@ -101,7 +107,14 @@ def resolve_observation_roles(
             "constant_indices: every observation entry is constant or a clock; nothing is left for the model to predict"
         )
     features = _input_features(property_features, indices, full_layout)
-    return ObservationRoles(indices, mask, clocks, space, features)
+    if derived_entries not in (None, FROM_ENV):
+        raise ValueError(
+            f"model_derived_entries={derived_entries!r}: allowed are {FROM_ENV!r} (the env layout's derived entries) or None"
+        )
+    derived = (
+        [i for i in full_layout.derived_indices if not mask[i] and i not in clocks] if derived_entries and full_layout else []
+    )
+    return ObservationRoles(indices, mask, clocks, space, features, derived)
 
 
 def _input_features(

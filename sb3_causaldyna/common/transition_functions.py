@@ -25,6 +25,8 @@ TransitionFn = Callable[[th.Tensor, th.Tensor, th.Tensor], th.Tensor]
 #: The env methods model transitions read (numpy, vectorised over a batch).
 REWARD_METHOD = "compute_transition_reward"
 TERMINATION_METHOD = "compute_termination"
+#: ``compute_derived_entries(obs) -> obs``: the observation with the layout's derived entries recomputed.
+DERIVED_METHOD = "compute_derived_entries"
 
 
 def env_transition_fn(env: VecEnv, name: str, dtype: th.dtype) -> TransitionFn:
@@ -34,16 +36,7 @@ def env_transition_fn(env: VecEnv, name: str, dtype: th.dtype) -> TransitionFn:
     With a ``DummyVecEnv`` (also under ``VecNormalize`` and other wrappers) it is the first env's own
     bound method, taken once; other VecEnvs go through ``env_method``.
     """
-    venv = env
-    while isinstance(venv, VecEnvWrapper):
-        venv = venv.venv
-    if isinstance(venv, DummyVecEnv):
-        method = venv.envs[0].get_wrapper_attr(name)
-    else:
-
-        def method(*args: np.ndarray) -> np.ndarray:
-            return env.env_method(name, *args, indices=[0])[0]
-
+    method = _env_method(env, name)
     np_dtype = th.empty(0, dtype=dtype).numpy().dtype
 
     def fn(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
@@ -51,6 +44,31 @@ def env_transition_fn(env: VecEnv, name: str, dtype: th.dtype) -> TransitionFn:
         return th.as_tensor(np.asarray(out, dtype=np_dtype), device=obs.device)
 
     return fn
+
+
+def env_derive_fn(env: VecEnv) -> Callable[[th.Tensor], th.Tensor]:
+    """The env's ``compute_derived_entries(obs) -> obs`` (numpy) as a torch function (float32, on the input's device)."""
+    method = _env_method(env, DERIVED_METHOD)
+
+    def fn(obs: th.Tensor) -> th.Tensor:
+        return th.as_tensor(np.asarray(method(obs.cpu().numpy()), dtype=np.float32), device=obs.device)
+
+    return fn
+
+
+def _env_method(env: VecEnv, name: str) -> Callable[..., Any]:
+    """The first env's method ``name``: its own bound method under a ``DummyVecEnv`` (also behind
+    wrappers such as ``VecNormalize``), taken once; through ``env_method`` for other VecEnvs."""
+    venv = env
+    while isinstance(venv, VecEnvWrapper):
+        venv = venv.venv
+    if isinstance(venv, DummyVecEnv):
+        return venv.envs[0].get_wrapper_attr(name)
+
+    def method(*args: np.ndarray) -> np.ndarray:
+        return env.env_method(name, *args, indices=[0])[0]
+
+    return method
 
 
 def resolve_termination_fn(
@@ -72,4 +90,12 @@ def resolve_termination_fn(
     return mujoco_termination_fn(getattr(spec, "id", None), env_attr)
 
 
-__all__ = ["REWARD_METHOD", "TERMINATION_METHOD", "TransitionFn", "env_transition_fn", "resolve_termination_fn"]
+__all__ = [
+    "DERIVED_METHOD",
+    "REWARD_METHOD",
+    "TERMINATION_METHOD",
+    "TransitionFn",
+    "env_derive_fn",
+    "env_transition_fn",
+    "resolve_termination_fn",
+]

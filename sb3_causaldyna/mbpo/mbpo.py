@@ -11,7 +11,7 @@ import pathlib
 import time
 import warnings
 import zipfile
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
@@ -36,7 +36,14 @@ from sb3_causaldyna.common.real_buffer import real_terminal_count, real_transiti
 from sb3_causaldyna.common.rollouts import RolloutStep, branched_rollouts
 from sb3_causaldyna.common.squashed_gaussian import actor_sample
 from sb3_causaldyna.common.termination import TerminationFn
-from sb3_causaldyna.common.transition_functions import REWARD_METHOD, TransitionFn, env_transition_fn, resolve_termination_fn
+from sb3_causaldyna.common.transition_functions import (
+    DERIVED_METHOD,
+    REWARD_METHOD,
+    TransitionFn,
+    env_derive_fn,
+    env_transition_fn,
+    resolve_termination_fn,
+)
 
 #: ``model_property_structure``: properties as network inputs, or a prediction affine in their features.
 PROPERTY_STRUCTURES = ("input", "linear")
@@ -149,6 +156,10 @@ class MBPO(SAC):
         affine in each property's feature, ``f(s', a) + sum_p phi_p(m_p) g_p(s', a)``, the network
         seeing the other entries ``s'`` only; with ``model_property_features="env"`` (``phi = 1 / m``
         for a mass) a force acting as ``F / m`` is exactly representable and extrapolates to unseen masses.
+    :param model_derived_entries: ``"env"``: the entries the env layout declares derived (the
+        TriFinger fingertips, the forward kinematics of the joints) are not predicted but recomputed
+        from each predicted state by the env's ``compute_derived_entries``; ``None`` (default, the
+        paper's model): every time-varying entry is predicted.
     :param model_reward_from: ``"sample"`` (default, the paper's and MBPO's): a model transition's
         reward and termination are computed on its sampled next state; ``"mean"``: on the elite's mean
         prediction, while the stored next state stays sampled (model noise stays out of the reward).
@@ -210,6 +221,7 @@ class MBPO(SAC):
         model_retain_refits: int = 1,
         model_property_features: str | Mapping[str, str] | None = None,
         model_property_structure: str = "input",
+        model_derived_entries: str | None = None,
         model_reward_from: str = "sample",
         model_deterministic_rollouts: bool = False,
         model_reinit_freq: int | None = None,
@@ -250,6 +262,8 @@ class MBPO(SAC):
             raise ValueError(f"model_prefit_baseline={model_prefit_baseline!r} must be True or False")
         if model_property_structure not in PROPERTY_STRUCTURES:
             raise ValueError(f"model_property_structure={model_property_structure!r}: allowed are {list(PROPERTY_STRUCTURES)}")
+        if model_derived_entries not in (None, "env"):
+            raise ValueError(f"model_derived_entries={model_derived_entries!r}: allowed are 'env' or None")
         if model_reward_from not in REWARD_FROM:
             raise ValueError(f"model_reward_from={model_reward_from!r}: allowed are {list(REWARD_FROM)}")
         if not isinstance(model_deterministic_rollouts, bool):
@@ -316,6 +330,9 @@ class MBPO(SAC):
             dict(model_property_features) if isinstance(model_property_features, Mapping) else model_property_features
         )
         self.model_property_structure = model_property_structure
+        self.model_derived_entries = model_derived_entries
+        #: observation indices the model recomputes (the env's derived entries) instead of predicting.
+        self.derived_indices: list[int] = []
         self.model_reward_from = model_reward_from
         self.model_deterministic_rollouts = model_deterministic_rollouts
         self.model_reinit_freq = None if model_reinit_freq is None else int(model_reinit_freq)
@@ -411,6 +428,7 @@ class MBPO(SAC):
             clock_steps={i: step for i, (step, _) in self.clocks.items()},
             input_features=self.input_features,
             linear_features=self.linear_features,
+            derived_indices=self.derived_indices,
         ).to(self.device)
         # The fused Adam kernel: the same update rule as the default one, much cheaper per step on
         # the CPU for the ensemble's [members, in, out] tensors.
@@ -432,6 +450,7 @@ class MBPO(SAC):
         # The model buffer is never saved: regenerate it at the next train() (also after load()).
         self._model_buffer_stale = True
         self._reward_fn: TransitionFn | None = None
+        self._derive_fn: Callable[[th.Tensor], th.Tensor] | None = None
         self._termination: TerminationFn | None = None
 
     def _env_attr(self, name: str) -> Any:
@@ -453,6 +472,7 @@ class MBPO(SAC):
             constant_indices=self.constant_indices_spec,
             clock_indices=self.clock_indices_spec,
             property_features=self.model_property_features,
+            derived_entries=self.model_derived_entries,
             **counterfactual,
         )
 
@@ -486,6 +506,7 @@ class MBPO(SAC):
         saved_clocks = _clock_map(self.clocks)
         # (Files saved before input features existed hold none: their ensemble saw the raw values.)
         saved_features = _feature_map(self.input_features), _feature_map(self.linear_features)
+        saved_derived = [int(i) for i in self.derived_indices]
         self._resolve_env_metadata()
         # The run's N_f is the one its last refit set (a rollout-length schedule changes it).
         self.n_rollouts = n_rollouts
@@ -517,6 +538,11 @@ class MBPO(SAC):
                 f"{(self.input_features, self.linear_features)}"
             )
             self.input_features, self.linear_features = saved_features
+        if self.derived_indices != saved_derived:
+            notes.append(
+                f"the saved ensemble keeps its derived entries {saved_derived}; this env declares {self.derived_indices}"
+            )
+            self.derived_indices = saved_derived
         if notes:
             warnings.warn(f"{name}.load(): {'; '.join(notes)}", stacklevel=5)
 
@@ -526,6 +552,12 @@ class MBPO(SAC):
         linear = self.model_property_structure == "linear"
         self.input_features = {} if linear else roles.input_features
         self.linear_features = dict(roles.property_features) if linear else {}
+        self.derived_indices = list(roles.derived)
+        if self.derived_indices and self._env_attr(DERIVED_METHOD) is None:
+            raise ValueError(
+                f"model_derived_entries={self.model_derived_entries!r}: the env declares derived entries "
+                f"{self.derived_indices} but no {DERIVED_METHOD}(obs) to recompute them"
+            )
         self.use_env_reward = self.env is not None and self._env_attr(REWARD_METHOD) is not None
         k = self._rollout_length_at(0)
         self.n_rollouts = self._default_n_rollouts(k) if self.n_rollouts_spec is None else int(self.n_rollouts_spec)
@@ -732,6 +764,7 @@ class MBPO(SAC):
         """Resolve the reward and termination functions of model transitions (once per refit), as
         torch callables; warn once if the real data has terminal transitions and none is known."""
         self._reward_fn = env_transition_fn(self.env, REWARD_METHOD, th.float32) if self.use_env_reward else None
+        self._derive_fn = env_derive_fn(self.env) if self.derived_indices else None
         self._termination = resolve_termination_fn(self.termination_fn, self.env, self._env_attr)
         if self._termination is None and not self._warned_no_termination:
             n_terminal = real_terminal_count(self.replay_buffer)
@@ -796,7 +829,7 @@ class MBPO(SAC):
             # The CausalDyna paper's model buffer: emptied at every refit.
             self.model_buffer.reset()
         model_env = ModelEnv(
-            self.dynamics_model.predictor(self.compute_dtype),
+            self.dynamics_model.predictor(self.compute_dtype, self._derive_fn),
             self.action_space,
             self._reward_fn,
             self._termination,
@@ -826,6 +859,7 @@ class MBPO(SAC):
             "model_optimizer",
             "_reward_fn",
             "_termination",
+            "_derive_fn",
         ]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:

@@ -27,6 +27,7 @@ from sb3_causaldyna_envs.base import PropertyEnv, PropertyPreset, episode_end_in
 from sb3_causaldyna_envs.layout import ObservationLayout
 from sb3_causaldyna_envs.properties import Choice, DistributionLike, Uniform
 from sb3_causaldyna_envs.trifinger import rewards
+from sb3_causaldyna_envs.trifinger.kinematics import fingertip_positions
 from sb3_causaldyna_envs.trifinger.robot import TriFingerRobot, denormalise_action
 from sb3_causaldyna_envs.trifinger.scene import Arena
 
@@ -161,6 +162,8 @@ class TriFingerTaskEnv(PropertyEnv):
         properties=["mass", "friction"],
         # The block's mass enters its acceleration as F / m (friction as a coefficient, linearly).
         property_features={"mass": "inverse"},
+        # The tips are the forward kinematics of the joints (exact against PyBullet, see kinematics.py).
+        derived=["fingertip_positions"],
     )
     #: Block mass 0.02 kg (CausalWorld's pushing/picking value); friction 1.0 x 0.5 as CausalWorld.
     default_properties: ClassVar[dict[str, float]] = {"mass": 0.02, "friction": 0.5}
@@ -330,6 +333,17 @@ class TriFingerTaskEnv(PropertyEnv):
             self.dt,
             success,
         )
+
+    def compute_derived_entries(self, obs: np.ndarray) -> np.ndarray:
+        """``obs`` ``[batch, 53]`` (observed units) with the fingertip positions recomputed from its joint
+        positions by the robot's forward kinematics (the layout's ``derived`` entries), float32."""
+        layout = self.observation_layout
+        obs = np.array(obs, dtype=np.float32, copy=True)
+        joints, tips = self._sl["joint_positions"], self._sl["fingertip_positions"]
+        physical = layout.to_physical(obs)
+        physical[:, tips] = fingertip_positions(physical[:, joints])
+        obs[:, tips] = layout.to_observation(physical)[:, tips]
+        return obs
 
     def compute_transition_reward(
         self, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray, *, success: np.ndarray | None = None

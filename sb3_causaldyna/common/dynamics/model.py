@@ -10,7 +10,7 @@ inputs too, and carried forward exactly (``next = obs + step``), never predicted
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 
 import numpy as np
 import torch as th
@@ -42,6 +42,9 @@ class DynamicsModel(nn.Module):
         entry as ``kind`` of its physical value ``(observed - offset) / scale`` (see
         :class:`~sb3_causaldyna.common.dynamics.features.InputFeatures`), e.g. ``1 / m`` for a mass;
         the observation itself is unchanged. Only constant entries (properties) may have one.
+    :param derived_indices: observation entries computed exactly from the other entries of the
+        predicted next state (e.g. fingertips from joints): not predicted; a rollout's predictor
+        recomputes them with its ``derive`` function.
     :param linear_features: observation index -> ``(kind, scale, offset)`` of the entries (properties)
         the prediction is *affine* in: they are not inputs of the network; the mean is
         ``f(s', a) + sum_p phi_p g_p(s', a)`` with ``phi_p`` the entry's feature (``kind`` of its
@@ -63,6 +66,7 @@ class DynamicsModel(nn.Module):
         clock_steps: Mapping[int, float] | None = None,
         input_features: Mapping[int, tuple[str, float, float]] | None = None,
         linear_features: Mapping[int, tuple[str, float, float]] | None = None,
+        derived_indices: Sequence[int] = (),
     ):
         super().__init__()
         constant_mask = np.asarray(constant_mask, dtype=bool)
@@ -87,8 +91,13 @@ class DynamicsModel(nn.Module):
         keep = np.setdiff1d(np.arange(self.obs_dim), list(linear))
         self.register_buffer("net_obs_idx", th.as_tensor(keep, dtype=th.long), persistent=False)
         self.register_buffer("linear_idx", th.as_tensor(list(linear), dtype=th.long), persistent=False)
+        derived = sorted(int(i) for i in derived_indices)
+        if any(constant_mask[i] or i in clocks for i in derived):
+            raise ValueError(f"derived_indices={derived!r}: a derived entry cannot be a constant entry or a clock")
+        self.register_buffer("derived_idx", th.as_tensor(derived, dtype=th.long), persistent=False)
         predicted = ~constant_mask
         predicted[list(clocks)] = False
+        predicted[derived] = False
         # Index buffers follow from the constructor's arguments: not persistent, so the state dict
         # holds float tensors only (SB3's set_parameters contract).
         self.register_buffer("dynamic_idx", th.as_tensor(np.flatnonzero(predicted), dtype=th.long), persistent=False)
@@ -153,9 +162,11 @@ class DynamicsModel(nn.Module):
         phi = self.linear_features(obs)[:, self.linear_idx]
         return th.cat([self.input_features(obs)[:, self.net_obs_idx], actions, phi], 1)
 
-    def predictor(self, compute_dtype: th.dtype | None = None) -> ElitePredictor:
+    def predictor(
+        self, compute_dtype: th.dtype | None = None, derive: Callable[[th.Tensor], th.Tensor] | None = None
+    ) -> ElitePredictor:
         """The current elites prepared for many sampling steps (see :class:`ElitePredictor`)."""
-        return ElitePredictor(self, compute_dtype)
+        return ElitePredictor(self, compute_dtype, derive)
 
     @th.no_grad()
     def elite_means(self, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
@@ -187,9 +198,19 @@ class ElitePredictor:
     :param model: the fitted dynamics model.
     :param compute_dtype: run the hidden layers in this dtype (e.g. ``torch.bfloat16``; reduced
         precision); the output layer, the draw and the state stay float32. ``None``: float32.
+    :param derive: ``derive(next_obs) -> next_obs`` with the model's derived entries recomputed (the
+        env's ``compute_derived_entries``); needed when the model has derived entries.
     """
 
-    def __init__(self, model: DynamicsModel, compute_dtype: th.dtype | None = None):
+    def __init__(
+        self, model: DynamicsModel, compute_dtype: th.dtype | None = None, derive: Callable[[th.Tensor], th.Tensor] | None = None
+    ):
+        if model.derived_idx.numel() and derive is None:
+            raise ValueError(
+                f"derive=None: the model does not predict its derived entries {model.derived_idx.tolist()}, so a "
+                "function recomputing them from the predicted state is needed"
+            )
+        self.derive = derive if model.derived_idx.numel() else None
         ens = model.ensemble
         elites = ens.elites
         self.n_members = int(elites.numel())
@@ -282,6 +303,8 @@ class ElitePredictor:
         next_obs[:, self.dynamic_idx] = obs[:, self.dynamic_idx] + out[:, : self.n_dynamic]
         if self.model.clock_idx.numel():
             next_obs[:, self.model.clock_idx] = self.model.step_clocks(obs)
+        if self.derive is not None:
+            next_obs[:, self.model.derived_idx] = self.derive(next_obs)[:, self.model.derived_idx]
         return next_obs, (out[:, self.n_dynamic] if self.learn_reward else None)
 
 
