@@ -1,32 +1,43 @@
 """A scripted TriFinger pusher: task-relevant trajectories of ``PushingMass-v0`` for world-model benchmarks.
 
 Random or untrained policies hardly ever touch the block, so data collected with them says little
-about the contact dynamics a world model needs on this task. :class:`ScriptedPusher` moves the block
+about the contact dynamics a world model needs on this task. :class:`ScriptedPusher` pushes the block
 onto the goal at every mass of the ``ood`` preset (train U[0.015, 0.045] kg, test up to 0.1 kg), and
 :func:`collect` records its transitions, optionally with Gaussian action noise for state coverage.
 
-Strategy (a state machine on block and fingertip positions, re-planned at every env step):
+Strategy: a state machine on the block and (filtered) fingertip positions, re-planned every env step
+at the default 25 Hz (``skip_frame=10``; the speeds and step counts below assume it):
 
-1. the two fingers mounted furthest from the goal side *push*, the third is *parked* above its rest
-   position, out of the block's path;
-2. ``lift``: the pushing tips go to points behind the block (opposite the goal), side by side, at
-   a height above the block, so that they never sweep through it on the way;
-3. ``descend``: they go down behind the block to about block-centre height;
-4. ``push``: they aim at where their contact points would be with the block on the goal, at most
-   ``PUSH_LEAD`` beyond where they are now; the block-goal direction is recomputed every step, so a
-   block that drifts sideways is steered back. A tip that ends up beside, in front of or on top of
-   the block sends the machine back to ``lift``.
+1. the finger on the goal's side of the arena is *parked* above its rest position, out of the
+   block's path; the other two *push*, side by side (``SPREAD``);
+2. ``lift``: the pushing tips rise (straight up first) and go to standby points behind the block,
+   opposite the goal, above the block's top;
+3. ``descend``: they go down there to a little below block-centre height;
+4. ``push``: they aim at the block's back face, at most ``PUSH_LEAD`` deep, towards the goal, in the
+   block-goal direction recomputed every step; the depth is shared between the two tips so that the
+   torque on the block turns its face square to the push (a pair slid off the block's centre would
+   otherwise turn it away). Tips that are over, beside or on top of the block for a few steps send
+   the machine back to ``lift``;
+5. ``hold``: on the goal (or as near as the push gets), the tips back off and rise, so that they do
+   not nudge the block any further.
 
 Fingertip targets become joint targets by damped least squares on the exact forward kinematics
-(:mod:`sb3_causaldyna_envs.trifinger.kinematics`), warm-started from the current joint positions.
-The tips follow a reference that moves toward the targets at a bounded speed (``MOVE_STEP``,
-``PUSH_STEP``): the joint PD reaches a new target in about 0.2 s, and a tip arriving that fast throws
-the block rather than pushing it. Gravity sag of the PD is only 2-3 mm, so it is not compensated.
+(:mod:`sb3_causaldyna_envs.trifinger.kinematics`), warm-started from the current joint positions and
+kept on the rest pose's knee branch. The tips follow a reference that moves toward the targets at a
+bounded speed (``MOVE_STEP``, ``PUSH_STEP``): the joint PD reaches a new target in about 0.2 s, and a
+tip arriving that fast throws the block rather than pushing it. An integral term removes the tips'
+mean offset from the reference in free motion (gravity sag, and the bias of the clipped PD torques
+under action noise).
+
+Action noise (``action_noise``, std on the normalised action) makes the weak, torque-limited joint PD
+jitter: about 2.5 cm per step (std of each tip coordinate) at 0.1, i.e. tip speeds of ~0.5 m/s, which
+kick a light block away at any contact. The machine's tolerances grow with the noise (``TIP_JITTER``),
+but at 0.1 the block ends on the goal in only about half of the episodes (see ``main``'s output).
 
 Usage::
 
     python benchmarks/scripted_pusher.py                  # masses 0.015 0.03 0.045 0.1, 3 episodes each
-    python benchmarks/scripted_pusher.py --episodes 10 --noise 0 0.1 0.2
+    python benchmarks/scripted_pusher.py --episodes 10 --noise 0 0.05 0.1
 """
 
 from __future__ import annotations
@@ -41,7 +52,7 @@ import gymnasium as gym
 import numpy as np
 
 import sb3_causaldyna_envs  # noqa: F401  (registers the task ids)
-from sb3_causaldyna_envs.trifinger.kinematics import _MOUNT_TRANSLATIONS, fingertip_positions
+from sb3_causaldyna_envs.trifinger.kinematics import fingertip_positions
 from sb3_causaldyna_envs.trifinger.robot import JOINT_TARGET_HIGH, JOINT_TARGET_LOW, REST_POSE, TIP_RADIUS
 
 #: Height of the pushing tips (tip-sphere centres) while pushing (m): a little below the block centre
@@ -101,7 +112,6 @@ PARK_HEIGHT: float = 0.15
 FREEZE_DISTANCE: float = 0.008
 #: Gain of the restoring turn of a block turned from square to the push line (see ``_share_push``).
 YAW_GAIN: float = 2.0
-LATERAL_GAIN: float = 1.0
 #: Damped-least-squares iterations and damping.
 IK_ITERATIONS: int = 8
 IK_DAMPING: float = 0.01
@@ -150,8 +160,6 @@ def normalise_joint_targets(q: np.ndarray) -> np.ndarray:
     return np.clip(2.0 * (q - JOINT_TARGET_LOW) / (JOINT_TARGET_HIGH - JOINT_TARGET_LOW) - 1.0, -1.0, 1.0)
 
 
-
-
 class ScriptedPusher:
     """Pushes the block of a TriFinger pushing task onto its goal with two fingertips.
 
@@ -189,14 +197,15 @@ class ScriptedPusher:
 
     # ------------------------------------------------------------------------------------------
     def _choose_fingers(self, direction: np.ndarray) -> None:
-        """Park the finger mounted furthest towards the goal; the other two push, ordered +normal side first."""
-        mounts = _MOUNT_TRANSLATIONS[:, :2]
-        order = np.argsort(mounts @ direction)
+        """Park the finger whose side of the arena (that of its rest tip) is furthest towards the goal; the other
+        two push, ordered +normal side first."""
+        rest = _REST_TIPS[:, :2]
+        order = np.argsort(rest @ direction)
         self.parked = int(order[-1])
         normal = np.array([-direction[1], direction[0]])
         a, b = (int(i) for i in order[:2])
-        # The finger mounted further along +normal takes the +normal side, so their links do not cross.
-        self.pushers = (a, b) if mounts[a] @ normal >= mounts[b] @ normal else (b, a)
+        # The finger from further along +normal takes the +normal side, so that their links do not cross.
+        self.pushers = (a, b) if rest[a] @ normal >= rest[b] @ normal else (b, a)
 
     def _update_direction(self, offset: np.ndarray, distance: float) -> None:
         """The push direction from block to goal, kept fixed near the goal (where it is ill-defined)."""
@@ -266,9 +275,11 @@ class ScriptedPusher:
         tips, ref = self.filtered[pushers], self.reference[pushers]
         rel = tips[:, :2] - block[:2]
         side_error = np.abs(rel @ n - sides)
-        # A tip past the block's back face (over it or beside it), sideways off the push line or up onto the
-        # block; on filtered tips and for LOST_STEPS steps running, since single noisy steps often look so.
-        off_line = np.any(rel @ d > -half + 0.5 * margin) or np.any(side_error > LOST_SIDE + margin)
+        # A tip past the block's back face (over it or beside it), sideways off the push line near the face
+        # (further back it is still on its way in, and steered to its place as it comes), or up onto the block;
+        # on filtered tips and for LOST_STEPS steps running, since single noisy steps often look so.
+        near_face = rel @ d > -contact - STANDOFF
+        off_line = np.any(rel @ d > -half + 0.5 * margin) or np.any(near_face & (side_error > LOST_SIDE + margin))
         lost = off_line or (self.phase == "push" and np.any(tips[:, 2] > LOST_HEIGHT))
         self._lost_steps = self._lost_steps + 1 if lost else 0
         tolerance = TIP_TOLERANCE + margin
@@ -289,14 +300,18 @@ class ScriptedPusher:
                 self.phase, self._wait = "push", 0
         elif self.phase == "push":
             self._wait = self._wait + 1 if distance < HOLD_DISTANCE else 0
-            if distance < GOAL_DISTANCE or self._wait > HOLD_STEPS or (self._lost_steps >= LOST_STEPS and distance < NEAR_DISTANCE):
+            if (
+                distance < GOAL_DISTANCE
+                or self._wait > HOLD_STEPS
+                or (self._lost_steps >= LOST_STEPS and distance < NEAR_DISTANCE)
+            ):
                 # On the goal, or as near as the push gets it: lift the tips off, or their jitter under action
                 # noise would keep nudging the block.
                 self._start_hold()
             elif self._lost_steps >= LOST_STEPS:
                 self.phase = "lift"
-        elif self.phase == "hold" and distance > NEAR_DISTANCE:
-            self.phase = "lift"  # knocked off the goal after all
+        elif self.phase == "hold" and distance > NEAR_DISTANCE + 0.01:
+            self.phase = "lift"  # knocked off the goal after all (1 cm of hysteresis against dithering)
         if self.phase == "lift":
             self._lost_steps = 0
 
@@ -305,18 +320,19 @@ class ScriptedPusher:
             # The contact point with the block on the goal, at most PUSH_LEAD beyond the current one: a
             # proportional push that stops on the goal.
             lead = float(np.clip(LEAD_GAIN * (offset @ d), 0.0, PUSH_LEAD))
-            # The tips stick to the block's face (friction 0.5), so where they push on it is what it is: aim
-            # them at the face where they are, and share the push between them so that the torque about the
-            # block's centre turns the face back square to the push line (none when it is square), rather than
-            # turning the block away from a pair that has slid off its centre.
+            # The tips stick to the block's face (friction 0.5) and slide along it only slowly, so the pair is
+            # often off the block's centre: aim each at the face where it is, and share the push between them
+            # so that the torque about the block's centre turns the face back square to the push line (none
+            # when it is square), rather than turning the block away from an off-centre pair.
             phi = self._face_angle(orientation, d)
             tan_phi = math.tan(phi)
             on_face = np.clip(rel @ n, -half + TIP_RADIUS / 2, half - TIP_RADIUS / 2)
             depth = self._share_push(on_face, 2.0 * lead, phi)
             # The back face of a block turned by phi lies at -half / cos(phi) - s tan(phi) along the line.
             along = -half * math.sqrt(1.0 + tan_phi**2) - on_face * tan_phi - TIP_RADIUS + depth
-            lateral = on_face + LATERAL_GAIN * (sides - on_face)
-            targets[pushers, :2] = block[:2] + np.outer(lateral, n) + np.outer(along, d)
+            # Sideways the tips are still steered to their places: letting them stay where they are lets
+            # them drift together (measured), after which one pushes alone.
+            targets[pushers, :2] = block[:2] + np.outer(sides, n) + np.outer(along, d)
             targets[pushers, 2] = PUSH_HEIGHT
         elif self.phase == "descend":
             targets[pushers] = np.column_stack([standby, [PUSH_HEIGHT] * 2])
@@ -324,15 +340,21 @@ class ScriptedPusher:
             targets[pushers] = np.column_stack([self._hold_xy, [LIFT_HEIGHT] * 2])
         else:
             for finger, xy in zip(pushers, standby, strict=True):
-                targets[finger] = self._move_high(finger, xy, LIFT_HEIGHT)
+                targets[finger] = self._move_high(finger, xy, LIFT_HEIGHT, 2 * half)
         # The parked finger: above its own rest position, clear of the block (0.065 m high) and the others.
-        targets[self.parked] = self._move_high(self.parked, _REST_TIPS[self.parked, :2], PARK_HEIGHT)
+        targets[self.parked] = self._move_high(self.parked, _REST_TIPS[self.parked, :2], PARK_HEIGHT, 2 * half)
         return targets
 
-    def _move_high(self, finger: int, xy: np.ndarray, z: float) -> np.ndarray:
+    def _move_high(self, finger: int, xy: np.ndarray, z: float, block_height: float) -> np.ndarray:
         """Target of a tip going to ``(xy, z)`` above the block: straight up first while it is low and far away,
-        since moving sideways at block height could sweep through the block."""
-        if self.filtered[finger, 2] < LIFT_HEIGHT - 0.03 and np.linalg.norm(self.reference[finger, :2] - xy) > 0.02:
+        since moving sideways at block height could sweep through the block.
+
+        Low is judged on the reference and on the filtered tip, with a clearance over the block's top: under
+        action noise the tips sag by centimetres below a high reference, so a test on the tip alone against
+        the lift height could hold a tip there for ever.
+        """
+        low = self.reference[finger, 2] < LIFT_HEIGHT - 0.01 or self.filtered[finger, 2] < block_height + TIP_RADIUS + 0.01
+        if low and np.linalg.norm(self.reference[finger, :2] - xy) > 0.02:
             return np.array([*self.reference[finger, :2], max(z, LIFT_HEIGHT)])
         return np.array([*xy, z])
 
@@ -478,13 +500,16 @@ def main(argv: list[str] | None = None) -> int:
         summary = episode_summary(data, layout)
         n_episodes = len(data["episode_mass"])
         print(f"action_noise={noise}: {n_episodes} episodes, {wall:.1f} s ({wall / n_episodes:.2f} s per episode)")
-        print("  mass (kg) | episode FSR (mean, min) | final distance (m, mean, max) | moved toward goal (m, mean)")
+        print("  mass (kg) | episode FSR mean | FSR > 0.5 | final block-goal distance (m) mean, max | moved toward goal (m) mean")
         for mass in args.masses:
             rows = data["episode_mass"] == mass
             fsr = data["episode_fractional_success"][rows]
             final = summary["final_distance"][rows]
             moved = summary["moved_toward_goal"][rows].mean()
-            print(f"  {mass:9.3f} | {fsr.mean():.3f}, {fsr.min():.3f} | {final.mean():.4f}, {final.max():.4f} | {moved:.4f}")
+            print(
+                f"  {mass:9.3f} | {fsr.mean():16.3f} | {int((fsr > 0.5).sum()):>4d} of {len(fsr):<2d} "
+                f"| {final.mean():24.4f}, {final.max():.4f} | {moved:.4f}"
+            )
     return 0
 
 

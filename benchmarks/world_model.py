@@ -225,7 +225,7 @@ def _puck_probe(env: gym.Env, model: DynamicsModel) -> dict[str, Any]:
 
 
 def _pushing_collect(env: gym.Env, n: int, seed: int) -> dict[str, np.ndarray]:
-    """A third of the episodes random actions, the rest the scripted pusher with action noise 0.1-0.3."""
+    """A third of the episodes random actions, the rest the scripted pusher with action noise U[0, 0.1] (it pushes the block onto the goal at noise 0-0.03, in about half the episodes at 0.1)."""
     from scripted_pusher import ScriptedPusher
 
     state: dict[str, Any] = {"policy": None, "t": None}
@@ -233,7 +233,7 @@ def _pushing_collect(env: gym.Env, n: int, seed: int) -> dict[str, np.ndarray]:
     def act(obs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         time_left = float(env.unwrapped.observation_layout.to_physical(obs)[0])
         if state["t"] is None or time_left > state["t"]:
-            state["policy"] = None if rng.random() < 1 / 3 else ScriptedPusher(env, action_noise=rng.uniform(0.1, 0.3), rng=rng)
+            state["policy"] = None if rng.random() < 1 / 3 else ScriptedPusher(env, action_noise=rng.uniform(0.0, 0.1), rng=rng)
         state["t"] = time_left
         if state["policy"] is None:
             return rng.uniform(-1, 1, 9).astype(np.float32)
@@ -520,7 +520,8 @@ def refit_cost(sizes: Sequence[int], opts: Sequence[ModelOption], seed: int) -> 
             )
             opt = th.optim.Adam(model.parameters(), lr=3e-4, weight_decay=1e-5, fused=True)
             model.fit(*t, opt, rng, **dict(option.first_fit, max_epochs=3))
-            fit = model.fit(*t, opt, rng, **option.fit)
+            # At most 120 s: MBPO's open-ended rule can run for many epochs at 100k transitions.
+            fit = model.fit(*t, opt, rng, **option.fit, max_seconds=120.0)
             out[f"{option.name}@{n}"] = {"seconds": fit.seconds, "updates": fit.updates, "epochs": fit.epochs}
             print(f"[refit cost] {option.name} at {n}: {fit.seconds:.2f} s, {fit.updates} updates", flush=True)
     return out
