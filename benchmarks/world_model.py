@@ -408,7 +408,7 @@ def _field_errors(env: gym.Env, model: DynamicsModel, test: dict[str, np.ndarray
     layout = env.unwrapped.observation_layout
     pred = _elite_next(model, test["obs"], test["actions"], env).mean(0)
     true_d, pred_d = test["next_obs"] - test["obs"], pred - test["obs"]
-    dynamic = set(model.dynamic_idx.tolist())
+    dynamic = set(model.dynamic_idx.tolist()) | set(model.derived_idx.tolist())  # derived: FK of the predicted joints
     out = {}
     for name, sl in layout.slices.items():
         idx = [i for i in range(sl.start, sl.stop) if i in dynamic]
@@ -430,7 +430,7 @@ def _open_loop(env: gym.Env, model: DynamicsModel, test: dict[str, np.ndarray], 
         state = _elite_next(model, state, test["actions"][[s + k for s in starts]], env).mean(0)
     truth = test["next_obs"][[s + horizon - 1 for s in starts]]
     change = truth - test["obs"][starts]
-    dynamic = set(model.dynamic_idx.tolist())
+    dynamic = set(model.dynamic_idx.tolist()) | set(model.derived_idx.tolist())  # derived: FK of the predicted joints
     out = {}
     for name, sl in layout.slices.items():
         idx = [i for i in range(sl.start, sl.stop) if i in dynamic]
@@ -527,6 +527,10 @@ def refit_cost(sizes: Sequence[int], opts: Sequence[ModelOption], seed: int) -> 
     return out
 
 
+def _cell(values: dict[str, float], key: str) -> str:
+    return f"{values[key]:.4f}" if key in values else "n/a"
+
+
 def render(result: dict[str, Any]) -> str:
     lines = [
         "# World model benchmark",
@@ -545,7 +549,7 @@ def render(result: dict[str, Any]) -> str:
             f"Model: {task['n_members']} members ({task['n_elites']} elites) of {task['net_arch']}.",
             "",
         ]
-        fields = list(next(iter(opts.values()))["one_step"])
+        fields = list(dict.fromkeys(k for r in opts.values() for k in r["one_step"]))
         lines += [
             "### One-step error (elite mean) / variance of the true change, per field (1.0 = the mean change)",
             "",
@@ -556,7 +560,7 @@ def render(result: dict[str, Any]) -> str:
             f = r["fits"]
             lines.append(
                 f"| {o} | "
-                + " | ".join(f"{r['one_step'][k]:.4f}" for k in fields)
+                + " | ".join(_cell(r["one_step"], k) for k in fields)
                 + f" | {f['warm_refit_seconds_mean']:.3f} | {f['warm_refit_updates_mean']:.0f} | {f['holdout_mse_last']:.4f} |"
             )
         lines += [
@@ -567,7 +571,7 @@ def render(result: dict[str, Any]) -> str:
             "|---" * (len(fields) + 1) + "|",
         ]
         for o, r in opts.items():
-            lines.append(f"| {o} | " + " | ".join(f"{r['open_loop'][k]:.4f}" for k in fields) + " |")
+            lines.append(f"| {o} | " + " | ".join(_cell(r["open_loop"], k) for k in fields) + " |")
         keys = list(next(iter(opts.values()))["reward_terms"])
         lines += [
             "",

@@ -84,6 +84,16 @@ PuckMass-v0:
   n_elites: 3
   model_net_arch: [64, 64, 64]
   counterfactual_ratio: 0.2
+  # The world model of issue 33, chosen on 8 seeds per method (results/experiments/puck-ood-model-linear/):
+  # CausalDyna's unseen FSR 0.573 +- 0.234 -> 0.783 +- 0.059 (exact Mann-Whitney p = 0.003), now above MBPO's
+  # 0.642 +- 0.147 (p = 0.038); MBPO's own unseen FSR fell from 0.716 +- 0.088 (p = 0.16). The paper's model:
+  # delete these six lines.
+  model_property_structure: "linear"  # affine in 1/m: F/m exactly representable, unseen masses extrapolated linearly
+  model_property_features: "env"      # phi(mass) = 1/m, as the env layout declares
+  model_reward_from: "mean"           # rewards on the mean prediction (the stored state stays sampled)
+  model_epoch_size: null              # MBPO's refit rule: full passes over the training split ...
+  model_patience: 5                   # ... until 5 epochs without a 1% holdout gain ...
+  model_max_epochs: 100               # ... at most 100 epochs (about 1 s per refit at 10k puck transitions)
 
 PuckMassUnbalanced-v0:
   n_timesteps: !!float 3e4
