@@ -31,7 +31,7 @@ import os
 import shlex
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -527,11 +527,23 @@ def refit_cost(sizes: Sequence[int], opts: Sequence[ModelOption], seed: int) -> 
     return out
 
 
+def _table(header: Sequence[str], rows: Iterable[Sequence[str]]) -> list[str]:
+    """A markdown table."""
+    return ["| " + " | ".join(header) + " |", "|---" * len(header) + "|", *("| " + " | ".join(r) + " |" for r in rows)]
+
+
 def _cell(values: dict[str, float], key: str) -> str:
     return f"{values[key]:.4f}" if key in values else "n/a"
 
 
+def _probe_cell(v: dict[str, float]) -> str:
+    if "truth" in v:
+        return f"{v['pred_mean']:+.4f} [{v['pred_elite_min']:+.3f}, {v['pred_elite_max']:+.3f}]"
+    return f"{v['true_displacement_mm']:.0f} / {v['pred_displacement_mm']:.0f}, {v['pred_error_mm_per_step']:.2f}"
+
+
 def render(result: dict[str, Any]) -> str:
+    """The benchmark's markdown report."""
     lines = [
         "# World model benchmark",
         "",
@@ -543,99 +555,76 @@ def render(result: dict[str, Any]) -> str:
     ]
     for task in result["tasks"].values():
         opts = task["options"]
-        lines += [
-            f"## {task['env_id']} ({task['train_steps']} training transitions, refit every {task['refit_every']}; {task['test_steps']} test transitions)",
-            "",
-            f"Model: {task['n_members']} members ({task['n_elites']} elites) of {task['net_arch']}.",
-            "",
-        ]
+        some = next(iter(opts.values()))
         fields = list(dict.fromkeys(k for r in opts.values() for k in r["one_step"]))
+        terms = list(some["reward_terms"])
+        probes = list(some["out_of_range"])
         lines += [
+            f"## {task['env_id']} ({task['train_steps']} training transitions, refit every {task['refit_every']}; "
+            f"{task['test_steps']} test transitions)",
+            "",
+            f"Model: {task['n_members']} members ({task['n_elites']} elites) of {task['net_arch']}. Derived entries "
+            "(fingertips of a model with derived entries) are scored as the forward kinematics of its predicted joints.",
+            "",
             "### One-step error (elite mean) / variance of the true change, per field (1.0 = the mean change)",
             "",
-            "| option | " + " | ".join(fields) + " | warm refit s | updates / refit | holdout MSE |",
-            "|---" * (len(fields) + 4) + "|",
-        ]
-        for o, r in opts.items():
-            f = r["fits"]
-            lines.append(
-                f"| {o} | "
-                + " | ".join(_cell(r["one_step"], k) for k in fields)
-                + f" | {f['warm_refit_seconds_mean']:.3f} | {f['warm_refit_updates_mean']:.0f} | {f['holdout_mse_last']:.4f} |"
-            )
-        lines += [
+            *_table(
+                ["option", *fields, "warm refit s", "updates / refit", "holdout MSE"],
+                (
+                    [
+                        o,
+                        *(_cell(r["one_step"], k) for k in fields),
+                        f"{r['fits']['warm_refit_seconds_mean']:.3f}",
+                        f"{r['fits']['warm_refit_updates_mean']:.0f}",
+                        f"{r['fits']['holdout_mse_last']:.4f}",
+                    ]
+                    for o, r in opts.items()
+                ),
+            ),
             "",
             f"### K = {HORIZON} open-loop error / variance of the true {HORIZON}-step change",
             "",
-            "| option | " + " | ".join(fields) + " |",
-            "|---" * (len(fields) + 1) + "|",
-        ]
-        for o, r in opts.items():
-            lines.append(f"| {o} | " + " | ".join(_cell(r["open_loop"], k) for k in fields) + " |")
-        keys = list(next(iter(opts.values()))["reward_terms"])
-        lines += [
+            *_table(["option", *fields], ([o, *(_cell(r["open_loop"], k) for k in fields)] for o, r in opts.items())),
             "",
             "### Reward terms on predicted next states: mean abs error (correlation with the truth); true mean abs in the header",
             "",
-            "| option | "
-            + " | ".join(f"{k} ({next(iter(opts.values()))['reward_terms'][k]['true_mean_abs']:.4f})" for k in keys)
-            + " |",
-            "|---" * (len(keys) + 1) + "|",
+            *_table(
+                ["option", *(f"{k} ({some['reward_terms'][k]['true_mean_abs']:.4f})" for k in terms)],
+                (
+                    [o, *(f"{r['reward_terms'][k]['mean_abs_error']:.4f} ({r['reward_terms'][k]['corr']:.2f})" for k in terms)]
+                    for o, r in opts.items()
+                ),
+            ),
+            "",
+            "### Out of the training range: the model's response against the truth",
+            "",
+            "Velocity change of a full push from rest: truth; elite mean [elite min, max]."
+            if "truth" in some["out_of_range"][probes[0]]
+            else "Block displacement summed over the scripted pusher's moving steps (no noise, 2 episodes): true / "
+            "predicted mm; mean error per step.",
+            "",
+            *_table(
+                [
+                    "option",
+                    *(
+                        f"{k} (truth {some['out_of_range'][k]['truth']:.4f})" if "truth" in some["out_of_range"][k] else k
+                        for k in probes
+                    ),
+                ],
+                ([o, *(_probe_cell(r["out_of_range"][k]) for k in probes)] for o, r in opts.items()),
+            ),
+            "",
         ]
-        for o, r in opts.items():
-            lines.append(
-                f"| {o} | "
-                + " | ".join(f"{r['reward_terms'][k]['mean_abs_error']:.4f} ({r['reward_terms'][k]['corr']:.2f})" for k in keys)
-                + " |"
-            )
-        probe_keys = list(next(iter(opts.values()))["out_of_range"])
-        lines += ["", "### Out of the training range: the model's response against the truth", ""]
-        first = next(iter(opts.values()))["out_of_range"][probe_keys[0]]
-        if "truth" in first:
-            lines += [
-                "Velocity change of a full push from rest: truth; elite mean [elite min, max].",
-                "",
-                "| option | "
-                + " | ".join(f"{k} (truth {next(iter(opts.values()))['out_of_range'][k]['truth']:.4f})" for k in probe_keys)
-                + " |",
-                "|---" * (len(probe_keys) + 1) + "|",
-            ]
-            for o, r in opts.items():
-                lines.append(
-                    f"| {o} | "
-                    + " | ".join(
-                        f"{r['out_of_range'][k]['pred_mean']:+.4f} [{r['out_of_range'][k]['pred_elite_min']:+.3f}, {r['out_of_range'][k]['pred_elite_max']:+.3f}]"
-                        for k in probe_keys
-                    )
-                    + " |"
-                )
-        else:
-            lines += [
-                "Block displacement summed over the scripted pusher's moving steps (no noise, 2 episodes): true / predicted mm; mean error per step.",
-                "",
-                "| option | " + " | ".join(probe_keys) + " |",
-                "|---" * (len(probe_keys) + 1) + "|",
-            ]
-            for o, r in opts.items():
-                lines.append(
-                    f"| {o} | "
-                    + " | ".join(
-                        f"{r['out_of_range'][k]['true_displacement_mm']:.0f} / {r['out_of_range'][k]['pred_displacement_mm']:.0f}, {r['out_of_range'][k]['pred_error_mm_per_step']:.2f}"
-                        for k in probe_keys
-                    )
-                    + " |"
-                )
-        lines.append("")
     if result.get("refit_cost"):
         lines += [
             "## One warm refit at the paper's model size (7 x 3 x 200, 62 inputs), synthetic data, one thread",
             "",
-            "| option @ transitions | seconds | minibatch updates | epochs |",
-            "|---|---|---|---|",
+            *_table(
+                ["option @ transitions", "seconds", "minibatch updates", "epochs"],
+                ([k, f"{v['seconds']:.2f}", str(v["updates"]), str(v["epochs"])] for k, v in result["refit_cost"].items()),
+            ),
+            "",
         ]
-        for k, v in result["refit_cost"].items():
-            lines.append(f"| {k} | {v['seconds']:.2f} | {v['updates']} | {v['epochs']} |")
-        lines.append("")
     return "\n".join(lines)
 
 

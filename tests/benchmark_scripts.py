@@ -15,6 +15,8 @@ def load_benchmark(name: str) -> ModuleType:
     the scripts import each other (``model_error_by_entry`` imports ``block_trajectories``)."""
     spec = importlib.util.spec_from_file_location(name, BENCHMARKS / f"{name}.py")
     module = importlib.util.module_from_spec(spec)
+    # Registered before it runs: dataclasses look their module up in sys.modules.
+    sys.modules[name] = module
     sys.path.insert(0, str(BENCHMARKS))
     try:
         spec.loader.exec_module(module)
