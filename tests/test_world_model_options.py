@@ -249,3 +249,10 @@ def test_trifinger_fingertips_are_the_forward_kinematics_of_the_predicted_joints
     assert not np.allclose(pred[:, joints].numpy(), obs[:, joints].numpy()), "an untrained model moves the joints"
     with pytest.raises(ValueError, match="model_derived_entries='all'"):
         MBPO("PushingMass-v0", **SMALL, model_derived_entries="all")
+
+
+def test_options_with_nothing_to_act_on_warn():
+    with pytest.warns(UserWarning, match="model_derived_entries='env' \\(the env layout declares no derived entry\\)"):
+        MBPO("PuckMass-v0", **SMALL, model_derived_entries="env")
+    with pytest.warns(UserWarning, match="model_property_features=\\{'mass': 'identity'\\}"):
+        MBPO("PuckMass-v0", **SMALL, model_property_features={"mass": "identity"})

@@ -553,6 +553,16 @@ class MBPO(SAC):
         self.input_features = {} if linear else roles.input_features
         self.linear_features = dict(roles.property_features) if linear else {}
         self.derived_indices = list(roles.derived)
+        # Options that find nothing to act on in this env say so rather than do nothing silently.
+        idle = []
+        if linear and not self.linear_features:
+            idle.append("model_property_structure='linear' (the env declares no property)")
+        if self.model_property_features is not None and not linear and not self.input_features:
+            idle.append(f"model_property_features={self.model_property_features!r} (every property's feature is the identity)")
+        if self.model_derived_entries is not None and not self.derived_indices:
+            idle.append(f"model_derived_entries={self.model_derived_entries!r} (the env layout declares no derived entry)")
+        if idle:
+            warnings.warn(f"{type(self).__name__}: {'; '.join(idle)}: the model is the same as without it", stacklevel=4)
         if self.derived_indices and self._env_attr(DERIVED_METHOD) is None:
             raise ValueError(
                 f"model_derived_entries={self.model_derived_entries!r}: the env declares derived entries "
