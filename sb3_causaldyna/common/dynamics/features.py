@@ -39,9 +39,6 @@ class InputFeatures:
         self.spec = {i: spec for i, spec in items if spec[0] != "identity"}
         self._tensors: dict[th.device, tuple[th.Tensor, th.Tensor, th.Tensor]] = {}
 
-    def __bool__(self) -> bool:
-        return bool(self.spec)
-
     def _on(self, device: th.device) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
         if device not in self._tensors:
             idx = th.as_tensor(list(self.spec), dtype=th.long, device=device)
