@@ -42,6 +42,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from sb3_causaldyna.common.dynamics.settings import MODEL_KWARGS_DEFAULTS
 from sb3_causaldyna.experiments.records import source_commit
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -115,12 +116,14 @@ def worker(args: argparse.Namespace) -> dict:
         device=getattr(args, "device", "cpu"),
         verbose=0,
     )
-    model_kw = dict(model_train_freq=250, rollout_length=10, ensemble_size=7, model_net_arch=(200, 200, 200))
+    model_kw = dict(model_train_freq=250, rollout_length=10, model_kwargs=dict(ensemble_size=7, net_arch=(200, 200, 200)))
     if args.fast_update is not None:
         model_kw["fast_update"] = bool(args.fast_update)
     for item in args.model_kwargs or []:
         key, value = item.split("=", 1)
-        model_kw[key] = json.loads(value)
+        # A world-model setting goes into model_kwargs, any other key is a constructor argument.
+        target = model_kw["model_kwargs"] if key in MODEL_KWARGS_DEFAULTS else model_kw
+        target[key] = json.loads(value)
     env = TimedEnv(gym.make(args.env))
     if args.worker == "sac":
         model = TimedSAC("MlpPolicy", env, **common)
@@ -309,7 +312,12 @@ def main() -> None:
     ap.add_argument(
         "--fast-update", type=int, choices=(0, 1), default=None, help="CausalDyna/MBPO fast_update (default: the class default)"
     )
-    ap.add_argument("--model-kwargs", nargs="*", help="extra MBPO/CausalDyna kwargs as key=json, e.g. model_max_epochs=5")
+    ap.add_argument(
+        "--model-kwargs",
+        nargs="*",
+        help="extra MBPO/CausalDyna settings as key=json: model_kwargs keys (e.g. max_epochs=5) or constructor "
+        "arguments (e.g. n_rollouts=64)",
+    )
     ap.add_argument("--parallel", action="store_true", help="run the algorithms at the same time, one core each")
     ap.add_argument(
         "--out",

@@ -64,11 +64,11 @@ DEFAULT_OUT = ROOT / "results" / "benchmarks" / "gpu_check"
 #: ``--tiny`` model side of the speed comparison (check 3), as ``bench_training.py --model-kwargs``.
 TINY_BENCH_MODEL = [
     "ensemble_size=2",
-    "model_net_arch=[32]",
+    "net_arch=[32]",
     "n_rollouts=64",
-    "model_first_fit_max_epochs=2",
-    "model_epoch_size=256",
-    "model_max_epochs=1",
+    "first_fit_max_epochs=2",
+    "epoch_size=256",
+    "max_epochs=1",
 ]
 
 
@@ -189,7 +189,7 @@ def check_causaldyna_run(args: argparse.Namespace, device: th.device) -> dict[st
     model, out, failures = _train_and_audit(args, device, settings, args.steps)
 
     # The round trip: saved on the device, loaded on the CPU, trained, saved, loaded back.
-    resume = {"model_first_fit_max_epochs": args.resume_first_fit_epochs}
+    resume = {"model_kwargs": {"first_fit_max_epochs": args.resume_first_fit_epochs}}
     trip: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory() as tmp:
         current, probe_obs = model, model.replay_buffer.observations[:32, 0].copy()

@@ -122,7 +122,7 @@ def main(argv: list[str] | None = None) -> int:
     n_total = data[0].shape[0] if args.until is None else min(args.until, data[0].shape[0])
     models = {}
     for rule in (True, False):
-        model = CausalDyna(args.env, seed=args.seed, model_prefit_baseline=rule, learning_starts=0)
+        model = CausalDyna(args.env, seed=args.seed, model_kwargs=dict(prefit_baseline=rule), learning_starts=0)
         models[rule] = model
     start = time.perf_counter()
     rows = []

@@ -61,6 +61,7 @@ class ModelOption:
     :param property_structure: ``model_property_structure`` (``"input"`` or ``"linear"``).
     :param derived: ``model_derived_entries="env"`` (the TriFinger fingertips from the joints).
     :param reinit_freq: refits between fresh re-initialisations (``None``: never).
+    :param n_elites: members used for predictions (``None``: the task's; MBPO keeps 5 of 7).
     :param note: what the option is, for the table.
     """
 
@@ -71,6 +72,7 @@ class ModelOption:
     property_structure: str = "input"
     derived: bool = False
     reinit_freq: int | None = None
+    n_elites: int | None = None
     note: str = ""
 
 
@@ -96,6 +98,13 @@ def options() -> list[ModelOption]:
         ModelOption("today_linear", TODAY, **linear, note="today's, affine in 1/m"),
         ModelOption("mbpo_rule_linear", MBPO_RULE, **linear, note="MBPO's rule, affine in 1/m"),
         ModelOption("fixed_200_linear", FIXED_200, **linear, note="200 minibatches, affine in 1/m"),
+        # Elites (issue 33, 2e): the puck's tasks keep 3 of 5 members, the TriFinger's all 7 (the
+        # constructor's default); MBPO keeps 5 of 7.
+        ModelOption("today_all_elites", TODAY, n_elites=5, note="today's, all 5 members as elites (puck)"),
+        ModelOption(
+            "mbpo_rule_linear_all_elites", MBPO_RULE, **linear, n_elites=5, note="MBPO's rule, affine in 1/m, all 5 (puck)"
+        ),
+        ModelOption("fixed_200_elites5", FIXED_200, n_elites=5, note="200 minibatches, 5 of 7 elites (TriFinger)"),
         ModelOption("today_derived", TODAY, derived=True, note="today's, fingertips from the joints (TriFinger)"),
         ModelOption("fixed_200_derived", FIXED_200, derived=True, note="200 minibatches, fingertips from the joints"),
         ModelOption(
@@ -320,7 +329,7 @@ def _build(env: gym.Env, task: Task, option: ModelOption) -> DynamicsModel:
         roles.constant_mask,
         learn_reward=False,
         n_members=task.n_members,
-        n_elites=task.n_elites,
+        n_elites=task.n_elites if option.n_elites is None else option.n_elites,
         net_arch=task.net_arch,
         clock_steps={i: step for i, (step, _) in roles.clocks.items()},
         input_features=roles.input_features if option.property_structure == "input" else None,

@@ -170,9 +170,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, float]:
         counterfactual_ratio=0.2,
         rollout_length=5,
         model_train_freq=250,
-        ensemble_size=3,
-        n_elites=2,
-        model_net_arch=(64, 64),
+        model_kwargs=dict(ensemble_size=3, n_elites=2, net_arch=(64, 64)),
         seed=args.seed,
     )
     model.learn(args.timesteps)

@@ -67,9 +67,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, float]:
         rollout_length=5,  # K
         real_ratio=0.2,
         model_train_freq=250,
-        ensemble_size=5,
-        n_elites=3,
-        model_net_arch=(64, 64, 64),
+        model_kwargs=dict(ensemble_size=5, n_elites=3, net_arch=(64, 64, 64)),
         seed=args.seed,
         verbose=0,
     )

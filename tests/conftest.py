@@ -15,7 +15,7 @@ from stable_baselines3 import SAC
 from stable_baselines3.common.logger import configure
 
 from sb3_causaldyna import MBPO, CausalDyna
-from sb3_causaldyna.common.hyperparams import TINY_MODEL_BASED
+from sb3_causaldyna.common.hyperparams import TINY_MODEL_BASED, merge_overrides
 
 th.set_num_threads(1)
 
@@ -31,7 +31,8 @@ MODEL_BASED = [CausalDyna, MBPO]
 
 def tiny(cls: type = CausalDyna, env: Any = "PuckMass-v0", **kwargs: Any) -> Any:
     """A tiny ``cls`` (CausalDyna, MBPO or SAC) on ``env``; ``kwargs`` override the tiny settings."""
-    return cls("MlpPolicy", env, **{**(TINY_SAC if cls is SAC else TINY), **kwargs})
+    # model_kwargs given here update the tiny ones key by key (as the front-ends' overrides do).
+    return cls("MlpPolicy", env, **merge_overrides(TINY_SAC if cls is SAC else TINY, kwargs))
 
 
 def learned(model: Any, steps: int = 450, reset: bool = True) -> Any:

@@ -46,19 +46,21 @@ TINY = dict(
     learning_starts=300,
     gradient_steps=1,
     batch_size=64,
-    ensemble_size=3,
-    n_elites=2,
-    model_net_arch=(32, 32),
+    # prefit_baseline: the fixture was recorded when the pre-fit baseline was the default (it is now False,
+    # c96fb18): pinned explicitly, so the recorded values stay the reference.
+    model_kwargs=dict(
+        ensemble_size=3,
+        n_elites=2,
+        net_arch=(32, 32),
+        max_epochs=3,
+        epoch_size=512,
+        first_fit_max_epochs=20,
+        prefit_baseline=True,
+    ),
     model_train_freq=100,
     rollout_length=4,
     n_rollouts=200,
-    model_max_epochs=3,
-    model_epoch_size=512,
-    model_first_fit_max_epochs=20,
     policy_kwargs=dict(net_arch=[32, 32]),
-    # The fixture was recorded when the pre-fit baseline was the default (it is now False, c96fb18):
-    # pinned explicitly, so the recorded values stay the reference.
-    model_prefit_baseline=True,
 )
 
 
@@ -228,7 +230,7 @@ def mbpo_puck() -> Any:
     """MBPO on PuckMass-v0 with its own settings: rollout-length schedule, default N_f, a FIFO model
     buffer of two refits, MBPO's early-stopping rule and one-pass epochs."""
     kwargs = {**TINY, "rollout_length": [0, 1, 2, 3], "n_rollouts": None, "model_retain_refits": 2}
-    kwargs.update(model_prefit_baseline=False, model_epoch_size=None)
+    kwargs["model_kwargs"] = {**TINY["model_kwargs"], "prefit_baseline": False, "epoch_size": None}
     return _learn(MBPO("MlpPolicy", "PuckMass-v0", seed=2, **kwargs), 450)
 
 

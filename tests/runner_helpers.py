@@ -19,11 +19,7 @@ TINY = {
     "batch_size": 32,
     "policy_kwargs": "dict(net_arch=[16])",
     "model_train_freq": 100,
-    "model_max_epochs": 1,
-    "model_batch_size": 32,
-    "model_net_arch": [16, 16],
-    "ensemble_size": 2,
-    "n_elites": 2,
+    "model_kwargs": {"max_epochs": 1, "batch_size": 32, "net_arch": [16, 16], "ensemble_size": 2, "n_elites": 2},
     "n_rollouts": 64,
 }
 EVAL = {"eval_freq": 100, "eval_episodes": 1, "sweep_episodes": 1}

@@ -51,18 +51,21 @@ def test_env_id_alone_builds_the_paper_defaults(cls):
         (dict(rollout_length=0), "rollout_length=0"),
         (dict(real_ratio=0.0), "real_ratio=0.0 must be in \\(0, 1\\]"),
         (dict(real_ratio=1.2), "real_ratio"),
-        (dict(ensemble_size=3, n_elites=4), "n_elites=4 must be <= ensemble_size=3"),
+        (
+            dict(model_kwargs=dict(ensemble_size=3, n_elites=4)),
+            "model_kwargs\\['n_elites'\\]=4 must be <= model_kwargs\\['ensemble_size'\\]=3",
+        ),
         (dict(property_indices={"mass": 99}), "property_indices\\['mass'\\]=99"),
         (dict(property_indices={"mass": 7, "friction": 7}), "overlap"),
-        (dict(holdout_ratio=1.0), "holdout_ratio"),
+        (dict(model_kwargs=dict(holdout_ratio=1.0)), "holdout_ratio"),
         (dict(optimize_memory_usage=True), "optimize_memory_usage"),
         (dict(precision="float16"), "precision='float16' must be one of \\['bfloat16', 'float32'\\]"),
         (dict(model_retain_refits=0), "model_retain_refits=0 must be an integer >= 1"),
-        (dict(model_holdout_eval_size=0), "model_holdout_eval_size=0"),
-        (dict(model_first_fit_max_epochs=0), "model_first_fit_max_epochs=0"),
-        (dict(model_first_fit_patience=1.5), "model_first_fit_patience=1.5"),
-        (dict(model_epoch_size=0), "model_epoch_size=0"),
-        (dict(model_prefit_baseline=1), "model_prefit_baseline=1 must be True or False"),
+        (dict(model_kwargs=dict(holdout_eval_size=0)), "model_kwargs\\['holdout_eval_size'\\]=0"),
+        (dict(model_kwargs=dict(first_fit_max_epochs=0)), "model_kwargs\\['first_fit_max_epochs'\\]=0"),
+        (dict(model_kwargs=dict(first_fit_patience=1.5)), "model_kwargs\\['first_fit_patience'\\]=1.5"),
+        (dict(model_kwargs=dict(epoch_size=0)), "model_kwargs\\['epoch_size'\\]=0"),
+        (dict(model_kwargs=dict(prefit_baseline=1)), "model_kwargs\\['prefit_baseline'\\]=1 must be True or False"),
     ],
 )
 @pytest.mark.parametrize("cls", MODEL_BASED)
@@ -160,7 +163,7 @@ def test_tensorboard_runs_are_named_after_the_algorithm(tmp_path):
 
 @pytest.mark.parametrize("cls", MODEL_BASED)
 def test_learn_that_ends_within_learning_starts_warns_once(cls):
-    model = tiny(cls, learning_starts=100, model_batch_size=32)
+    model = tiny(cls, learning_starts=100, model_kwargs=dict(batch_size=32))
     model.set_logger(configure(None, []))
     with pytest.warns(UserWarning, match=f"{cls.__name__}.learn\\(\\) ends at 60 env steps, not past learning_starts=100"):
         model.learn(60)
@@ -185,3 +188,14 @@ def test_bfloat16_precision_computes_in_bf16_keeps_float32_state_and_is_saved(tm
     assert 0 < diff < 0.5, diff
     bf16.save(tmp_path / "bf16.zip")
     assert CausalDyna.load(tmp_path / "bf16.zip", env=gym.make("PuckMass-v0")).precision == "bfloat16"
+
+
+@pytest.mark.parametrize("cls", MODEL_BASED)
+def test_a_first_argument_that_is_neither_a_policy_nor_an_env_id_is_refused_naming_both(cls):
+    with pytest.raises(
+        ValueError, match=r"policy='MlpPolcy' with no env: neither a policy alias .*'MlpPolicy'.*did you mean 'MlpPolicy'\?"
+    ):
+        cls("MlpPolcy")
+    with pytest.raises(ValueError, match=r"neither a policy alias .* nor a registered env id; did you mean 'PuckMass-v0'\?"):
+        cls("PuckMas-v0")
+    assert cls("PuckMass-v0", learning_starts=10).env is not None  # the sugar itself still works

@@ -90,14 +90,10 @@ def test_causaldyna_uses_fast_path_and_routes_sde_to_sb3(monkeypatch):
         learning_starts=150,
         gradient_steps=1,
         batch_size=32,
-        ensemble_size=2,
-        n_elites=1,
-        model_net_arch=(16,),
+        model_kwargs=dict(ensemble_size=2, n_elites=1, net_arch=(16,), max_epochs=1, epoch_size=64),
         model_train_freq=50,
         rollout_length=2,
         n_rollouts=50,
-        model_max_epochs=1,
-        model_epoch_size=64,
         policy_kwargs=dict(net_arch=[16]),
     )
     model = CausalDyna("MlpPolicy", "PuckMass-v0", **kw)

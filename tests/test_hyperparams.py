@@ -198,3 +198,29 @@ def test_cells_recorded_before_the_schema_moved_keep_their_identity(
     monkeypatch.setattr(cell, "EVAL_SEED", schema.EVAL_SEED + 1)
     with pytest.raises(RunnerError, match="eval_seed"):
         plan()
+
+
+# ------------------------------------------------------------------------------------ model_kwargs
+def test_runner_model_kwargs_override_updates_the_entry_key_by_key() -> None:
+    entry = yaml.safe_load((Path(schema.__file__).parent.parent / "hyperparams" / "mbpo.yml").read_text())["PuckMass-v0"]
+    for given in ("dict(patience=7, epoch_size=1024)", {"patience": 7, "epoch_size": 1024}):
+        config = load_config("mbpo", "PuckMass-v0", {"model_kwargs": given})
+        assert config.entry["model_kwargs"] == {**entry["model_kwargs"], "patience": 7, "epoch_size": 1024}
+        json.dumps(config.entry)  # the records store it
+        model = cell.build_model(config, gym.make("PuckMass-v0"), seed=0, device="cpu")
+        assert (model.model_patience, model.model_epoch_size, model.model_property_structure) == (7, 1024, "linear")
+    with pytest.raises(ValueError, match=r"model_kwargs: unknown key 'patiense'; did you mean 'patience'\?"):
+        load_config("mbpo", "PuckMass-v0", {"model_kwargs": "dict(patiense=7)"})
+    with pytest.raises(ValueError, match=r"unknown key 'model_patience'.*model_kwargs"):
+        load_config("mbpo", "PuckMass-v0", {"model_patience": 7})
+
+
+def test_recorded_flat_model_settings_read_as_model_kwargs() -> None:
+    from sb3_causaldyna.common.dynamics.settings import moved_to_model_kwargs
+
+    recorded = {"gradient_steps": 5, "ensemble_size": 7, "model_epoch_size": 4000, "holdout_ratio": 0.2}
+    assert moved_to_model_kwargs(recorded) == {
+        "gradient_steps": 5,
+        "model_kwargs": {"ensemble_size": 7, "epoch_size": 4000, "holdout_ratio": 0.2},
+    }
+    assert moved_to_model_kwargs({"gradient_steps": 5}) == {"gradient_steps": 5}

@@ -14,7 +14,7 @@ from sb3_causaldyna.evaluation import episode_fractional_success
 th.set_num_threads(1)
 
 COMMON = dict(learning_starts=500, gradient_steps=1, batch_size=256, learning_rate=1e-3, policy_kwargs=dict(net_arch=[64, 64]))
-MODEL = dict(ensemble_size=5, n_elites=3, model_net_arch=(64, 64, 64), rollout_length=5, model_train_freq=250)
+MODEL = dict(model_kwargs=dict(ensemble_size=5, n_elites=3, net_arch=(64, 64, 64)), rollout_length=5, model_train_freq=250)
 STEPS = 3000
 
 

@@ -118,7 +118,7 @@ def test_layout_clocks_are_validated_and_described():
 
 # ---------------------------------------------------------------------------------------- first fit
 def test_first_fit_runs_to_convergence_then_warm_refits_keep_their_caps(tmp_path):
-    model = tiny(seed=0, model_max_epochs=2, model_first_fit_max_epochs=60, model_first_fit_patience=5)
+    model = tiny(seed=0, model_kwargs=dict(max_epochs=2, first_fit_max_epochs=60, first_fit_patience=5))
     learned(model, 301)
     first = dict(model.model_stats)
     assert first["first_fit"] == 1.0 and first["epochs"] >= 5, "patience 5: at least 5 epochs"
@@ -152,7 +152,7 @@ def test_warm_refits_train_every_member_by_default():
 def test_resumed_run_continues_the_model_random_stream(tmp_path):
     # First fit = warm refit settings, so that the loaded model's first fit draws as many numbers
     # as the uninterrupted model's next refit.
-    model = learned(tiny(seed=0, model_first_fit_max_epochs=3, model_first_fit_patience=2), 450)
+    model = learned(tiny(seed=0, model_kwargs=dict(first_fit_max_epochs=3, first_fit_patience=2)), 450)
     model.save(tmp_path / "m.zip")
     model.save_replay_buffer(tmp_path / "b.pkl")
     loaded = CausalDyna.load(tmp_path / "m.zip", env=gym.make("PuckMass-v0"))

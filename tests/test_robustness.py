@@ -124,13 +124,22 @@ def test_a_fit_never_steps_on_a_non_finite_loss():
 @pytest.mark.parametrize(
     "kwargs, match",
     [
-        (dict(model_net_arch=[]), r"model_net_arch=\[\] must be a non-empty list of hidden layer widths, integers >= 1"),
-        (dict(model_net_arch=[0]), r"model_net_arch=\[0\] must be"),
-        (dict(model_net_arch=[-5]), r"model_net_arch=\[-5\] must be"),
-        (dict(model_net_arch="200"), r"model_net_arch='200' must be"),
-        (dict(model_activation_fn="relu"), r"model_activation_fn='relu' must be a torch.nn.Module class"),
-        (dict(model_activation_fn=nn.ReLU()), r"model_activation_fn=ReLU\(\) must be a torch.nn.Module class"),
-        (dict(buffer_size=100), r"buffer_size=100 must be >= model_batch_size=256.*at most 100 transitions"),
+        (
+            dict(model_kwargs=dict(net_arch=[])),
+            r"model_kwargs\['net_arch'\]=\[\] must be a non-empty list of hidden layer widths, integers >= 1",
+        ),
+        (dict(model_kwargs=dict(net_arch=[0])), r"model_kwargs\['net_arch'\]=\[0\] must be"),
+        (dict(model_kwargs=dict(net_arch=[-5])), r"model_kwargs\['net_arch'\]=\[-5\] must be"),
+        (dict(model_kwargs=dict(net_arch="200")), r"model_kwargs\['net_arch'\]='200' must be"),
+        (
+            dict(model_kwargs=dict(activation_fn="relu")),
+            r"model_kwargs\['activation_fn'\]='relu' must be a torch.nn.Module class",
+        ),
+        (
+            dict(model_kwargs=dict(activation_fn=nn.ReLU())),
+            r"model_kwargs\['activation_fn'\]=ReLU\(\) must be a torch.nn.Module class",
+        ),
+        (dict(buffer_size=100), r"buffer_size=100 must be >= model_kwargs\['batch_size'\]=256.*at most 100 transitions"),
         (dict(buffer_size=0), r"buffer_size=0 must be an integer >= 1"),
     ],
 )
@@ -145,12 +154,12 @@ def test_buffer_size_counts_every_env():
 
     env = make_vec_env("PuckMass-v0", n_envs=4)
     with pytest.raises(ValueError, match=r"buffer_size=258.*at most 256 transitions \(4 envs\)"):
-        MBPO("MlpPolicy", env, buffer_size=258, model_batch_size=257)
-    assert MBPO("MlpPolicy", env, buffer_size=256, model_batch_size=256).replay_buffer.buffer_size == 64
+        MBPO("MlpPolicy", env, buffer_size=258, model_kwargs=dict(batch_size=257))
+    assert MBPO("MlpPolicy", env, buffer_size=256, model_kwargs=dict(batch_size=256)).replay_buffer.buffer_size == 64
 
 
 def test_model_activation_class_is_used():
-    model = tiny(MBPO, model_activation_fn=nn.ReLU)
+    model = tiny(MBPO, model_kwargs=dict(activation_fn=nn.ReLU))
     assert type(model.dynamics_model.ensemble.activation) is nn.ReLU
 
 
@@ -236,7 +245,7 @@ def test_load_keeps_what_the_saved_ensemble_is_shaped_by(tmp_path):
     assert not learned_reward.use_env_reward
     learned_reward.save(tmp_path / "head.zip")
     with pytest.warns(UserWarning, match="predicts the reward and keeps doing so"):
-        loaded = MBPO.load(tmp_path / "head.zip", env=RewardOnlyPuck(), learning_starts=20, model_batch_size=16)
+        loaded = MBPO.load(tmp_path / "head.zip", env=RewardOnlyPuck(), learning_starts=20, model_kwargs=dict(batch_size=16))
     assert not loaded.use_env_reward and loaded.dynamics_model.learn_reward
     learned(loaded, 30)
     assert loaded.n_model_fits == 1 and loaded.model_buffer.size() > 0  # rollouts with the learned reward

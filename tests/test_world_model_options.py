@@ -1,6 +1,8 @@
 """The world model's options: property features, the property-linear ensemble, rewards judged on the
 mean prediction, deterministic rollouts and periodic re-initialisation."""
 
+from typing import Any
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -11,6 +13,7 @@ import sb3_causaldyna_envs  # noqa: F401
 from sb3_causaldyna import MBPO, CausalDyna
 from sb3_causaldyna.common.dynamics.features import InputFeatures
 from sb3_causaldyna.common.dynamics.model import DynamicsModel
+from sb3_causaldyna.common.hyperparams import merge_overrides
 from sb3_causaldyna.common.model_env import ModelEnv
 from sb3_causaldyna.common.observation_roles import resolve_observation_roles
 from sb3_causaldyna_envs.layout import ObservationLayout
@@ -134,14 +137,13 @@ def test_layout_property_features_are_checked_and_resolved():
         ObservationLayout.build([("x", 1), ("mass", 1)], properties=["mass"], property_features={"x": "inverse"})
     with pytest.raises(ValueError, match="'square'"):
         ObservationLayout.build([("x", 1), ("mass", 1)], properties=["mass"], property_features={"mass": "square"})
-    with pytest.raises(ValueError, match="model_property_features"):
+    with pytest.raises(ValueError, match="property_features"):
         resolve_observation_roles(2, layout, property_features={"size": "log"})
 
 
 SMALL = dict(
     learning_starts=300,
-    model_first_fit_max_epochs=20,
-    model_net_arch=[16, 16],
+    model_kwargs=dict(first_fit_max_epochs=20, net_arch=[16, 16]),
     policy_kwargs=dict(net_arch=[16]),
     batch_size=64,
     gradient_steps=1,
@@ -149,26 +151,29 @@ SMALL = dict(
 )
 
 
+def small(**model_kwargs: Any) -> dict[str, Any]:
+    """:data:`SMALL` with ``model_kwargs`` updated key by key."""
+    return merge_overrides(SMALL, {"model_kwargs": model_kwargs})
+
+
 @pytest.mark.parametrize(
     "kwargs, match",
     [
-        (dict(model_reward_from="median"), "model_reward_from='median'"),
-        (dict(model_property_structure="product"), "model_property_structure='product'"),
-        (dict(model_property_features="physics"), "model_property_features='physics'"),
-        (dict(model_property_features=3), "model_property_features=3"),
-        (dict(model_reinit_freq=0), "model_reinit_freq"),
-        (dict(model_deterministic_rollouts="yes"), "model_deterministic_rollouts='yes'"),
+        (dict(model_kwargs=dict(reward_from="median")), "model_kwargs\\['reward_from'\\]='median'"),
+        (dict(model_kwargs=dict(property_structure="product")), "model_kwargs\\['property_structure'\\]='product'"),
+        (dict(model_kwargs=dict(property_features="physics")), "model_kwargs\\['property_features'\\]='physics'"),
+        (dict(model_kwargs=dict(property_features=3)), "model_kwargs\\['property_features'\\]=3"),
+        (dict(model_kwargs=dict(reinit_freq=0)), "model_kwargs\\[.reinit_freq.\\]=0"),
+        (dict(model_kwargs=dict(deterministic_rollouts="yes")), "model_kwargs\\['deterministic_rollouts'\\]='yes'"),
     ],
 )
 def test_bad_model_options_are_refused(kwargs, match):
     with pytest.raises(ValueError, match=match):
-        MBPO("PuckMass-v0", **SMALL, **kwargs)
+        MBPO("PuckMass-v0", **merge_overrides(SMALL, kwargs))
 
 
 def test_causaldyna_with_a_linear_model_saves_and_loads_its_structure(tmp_path):
-    model = CausalDyna(
-        "PuckMass-v0", **SMALL, model_property_features="env", model_property_structure="linear", model_reward_from="mean", seed=0
-    )
+    model = CausalDyna("PuckMass-v0", **small(property_features="env", property_structure="linear", reward_from="mean"), seed=0)
     mass = gym.make("PuckMass-v0").unwrapped.observation_layout.index("mass")
     assert model.linear_features == {mass: ("inverse", 1.0, 0.0)} and model.input_features == {}
     model.learn(600)
@@ -183,7 +188,12 @@ def test_causaldyna_with_a_linear_model_saves_and_loads_its_structure(tmp_path):
 
 
 def test_reinit_freq_starts_the_ensemble_afresh_and_fits_it_to_convergence():
-    model = MBPO("PuckMass-v0", **{**SMALL, "model_first_fit_max_epochs": 7}, model_train_freq=100, model_reinit_freq=2, seed=0)
+    model = MBPO(
+        "PuckMass-v0",
+        **small(first_fit_max_epochs=7, reinit_freq=2),
+        model_train_freq=100,
+        seed=0,
+    )
     ensemble, fit = model.dynamics_model.ensemble, model.dynamics_model.fit
     max_epochs, changed, fresh_optimizer = [], [], []
 
@@ -233,7 +243,7 @@ def test_derived_entries_are_recomputed_not_predicted():
 
 
 def test_trifinger_fingertips_are_the_forward_kinematics_of_the_predicted_joints():
-    model = MBPO("PushingMass-v0", **SMALL, model_derived_entries="env")
+    model = MBPO("PushingMass-v0", **small(derived_entries="env"))
     env = model.env.envs[0].unwrapped
     layout = env.observation_layout
     tips, joints = layout.slice("fingertip_positions"), layout.slice("joint_positions")
@@ -247,12 +257,49 @@ def test_trifinger_fingertips_are_the_forward_kinematics_of_the_predicted_joints
 
     np.testing.assert_allclose(physical[:, tips], fingertip_positions(physical[:, joints]), atol=1e-5)
     assert not np.allclose(pred[:, joints].numpy(), obs[:, joints].numpy()), "an untrained model moves the joints"
-    with pytest.raises(ValueError, match="model_derived_entries='all'"):
-        MBPO("PushingMass-v0", **SMALL, model_derived_entries="all")
+    with pytest.raises(ValueError, match="model_kwargs\\['derived_entries'\\]='all'"):
+        MBPO("PushingMass-v0", **small(derived_entries="all"))
 
 
 def test_options_with_nothing_to_act_on_warn():
-    with pytest.warns(UserWarning, match="model_derived_entries='env' \\(the env layout declares no derived entry\\)"):
-        MBPO("PuckMass-v0", **SMALL, model_derived_entries="env")
-    with pytest.warns(UserWarning, match="model_property_features=\\{'mass': 'identity'\\}"):
-        MBPO("PuckMass-v0", **SMALL, model_property_features={"mass": "identity"})
+    with pytest.warns(
+        UserWarning, match="model_kwargs\\['derived_entries'\\]='env' \\(the env layout declares no derived entry\\)"
+    ):
+        MBPO("PuckMass-v0", **small(derived_entries="env"))
+    with pytest.warns(UserWarning, match="model_kwargs\\['property_features'\\]=\\{'mass': 'identity'\\}"):
+        MBPO("PuckMass-v0", **small(property_features={"mass": "identity"}))
+
+
+# ------------------------------------------------------------------------------------- model_kwargs
+@pytest.mark.parametrize("cls", [MBPO, CausalDyna])
+def test_former_flat_model_arguments_are_refused_with_a_pointer(cls, tmp_path):
+    with pytest.raises(ValueError, match=r"^model_epoch_size=512: .*model_kwargs=dict\(epoch_size=512\)$"):
+        cls("PuckMass-v0", model_epoch_size=512)
+    with pytest.raises(ValueError, match=r"^ensemble_size=3: .*model_kwargs=dict\(ensemble_size=3\)$"):
+        cls("PuckMass-v0", ensemble_size=3)
+    with pytest.raises(ValueError, match=r"unknown key 'model_patience'; did you mean 'patience'\?"):
+        cls("PuckMass-v0", model_kwargs=dict(model_patience=3))
+    with pytest.raises(ValueError, match=r"unknown key 'epoch_sise'; did you mean 'epoch_size'\?"):
+        cls("PuckMass-v0", model_kwargs=dict(epoch_sise=3))
+    with pytest.raises(ValueError, match=r"model_kwargs=\[\('patience', 3\)\] must be a dict"):
+        cls("PuckMass-v0", model_kwargs=[("patience", 3)])
+    model = cls("PuckMass-v0", **small())
+    model.save(tmp_path / "m.zip")
+    with pytest.raises(ValueError, match=r"^model_patience=3: .*model_kwargs=dict\(patience=3\)$"):
+        cls.load(tmp_path / "m.zip", model_patience=3)
+
+
+def test_model_kwargs_set_the_model_and_its_fit_and_load_can_change_the_fit(tmp_path):
+    model = MBPO("PuckMass-v0", **small(ensemble_size=4, n_elites=3, epoch_size=None, patience=3, learning_rate=np.float32(1e-3)))
+    ensemble = model.dynamics_model.ensemble
+    assert (ensemble.n_members, model.n_elites, model.model_epoch_size, model.model_patience) == (4, 3, None, 3)
+    assert [layer.weight.shape[-1] for layer in ensemble.hidden] == [16, 16]
+    assert isinstance(model.model_learning_rate, float) and model.model_kwargs["ensemble_size"] == 4
+    learned = model.learn(350)  # one fit, with these settings
+    assert learned.model_stats["updates"] > 0
+    model.save(tmp_path / "m.zip")
+    loaded = MBPO.load(tmp_path / "m.zip", env=gym.make("PuckMass-v0"), model_kwargs=dict(patience=7))
+    assert (loaded.model_patience, loaded.model_epoch_size, loaded.dynamics_model.ensemble.n_members) == (7, None, 4)
+    assert loaded.model_kwargs == {**model.model_kwargs, "patience": 7}
+    with pytest.raises(ValueError, match=r"model_kwargs\['patience'\]=0 must be an integer >= 1"):
+        MBPO.load(tmp_path / "m.zip", model_kwargs=dict(patience=0))

@@ -46,9 +46,7 @@ TEST_MASS_RANGE = (1.5, 4.0)
 TINY_MODEL = [
     "learning_starts:200",
     "gradient_steps:1",
-    "ensemble_size:2",
-    "n_elites:2",
-    "model_net_arch:[16,16]",
+    "model_kwargs:dict(ensemble_size=2, n_elites=2, net_arch=[16, 16])",
     "n_rollouts:100",
     "rollout_length:2",
     "policy_kwargs:dict(net_arch=[16])",
@@ -360,13 +358,31 @@ def test_hyperparameter_files_cover_every_task() -> None:
             assert (entry["learning_rate"], entry["batch_size"], entry["gradient_steps"]) == (1e-4, 256, 5)
             assert entry["policy_kwargs"] == "dict(net_arch=[256, 256])"
             if algo != "sac":
-                assert entry["model_net_arch"] == [200, 200, 200] and entry["ensemble_size"] == 7
-                assert (entry["model_learning_rate"], entry["model_batch_size"], entry["model_train_freq"]) == (3e-4, 256, 250)
+                model = entry["model_kwargs"]
+                assert model["net_arch"] == [200, 200, 200] and model["ensemble_size"] == 7
+                assert (model["learning_rate"], model["batch_size"], entry["model_train_freq"]) == (3e-4, 256, 250)
                 assert (entry["rollout_length"], entry["real_ratio"]) == (10, 0.2)
             if algo == "causaldyna":
                 assert entry["counterfactual_ratio"] == paper["counterfactual_ratio"]["Unbalanced" if unbalanced else ""]
             else:
                 assert "counterfactual_ratio" not in entry
+
+
+def test_params_model_kwargs_update_the_entry_key_by_key(tmp_path: Path) -> None:
+    """-params model_kwargs:dict(...) changes the keys it names; the entry's other world-model settings stay."""
+    register_algorithms()
+    given = {"model_kwargs": {"patience": 9, "activation_fn": th.nn.ReLU}}
+    manager = CausalDynaExperimentManager(
+        argparse.Namespace(conf_file=None), "causaldyna", ENV_ID, str(tmp_path), hyperparams=given, verbose=0
+    )
+    hyperparams, saved = manager.read_hyperparameters()
+    entry = yaml.safe_load((HYPERPARAMS_DIR / "causaldyna.yml").read_text())[ENV_ID]["model_kwargs"]
+    assert hyperparams["model_kwargs"] == {**entry, "patience": 9, "activation_fn": th.nn.ReLU}
+    assert saved["model_kwargs"] == hyperparams["model_kwargs"] and entry["property_structure"] == "linear"
+    kwargs, *_ = manager._preprocess_hyperparams(hyperparams)
+    model = CausalDyna(kwargs.pop("policy"), ENV_ID, device="cpu", **kwargs)
+    assert (model.model_patience, model.model_property_structure, model.ensemble_size) == (9, "linear", 5)
+    assert type(model.dynamics_model.ensemble.activation) is th.nn.ReLU
 
 
 @pytest.mark.parametrize(("algo", "env_id"), _entries())
@@ -388,7 +404,8 @@ def test_every_entry_constructs_its_algorithm(algo: str, env_id: str, tmp_path: 
     )
     assert model.policy.net_args["net_arch"] == hyperparams["policy_kwargs"]["net_arch"]
     if algo != "sac":
-        assert model.ensemble_size == hyperparams["ensemble_size"] and model.model_net_arch == hyperparams["model_net_arch"]
+        settings = hyperparams["model_kwargs"]
+        assert model.ensemble_size == settings["ensemble_size"] and model.model_net_arch == settings["net_arch"]
         assert model.rollout_length == hyperparams["rollout_length"]
     if algo == "causaldyna":
         assert model.counterfactual_space is not None, "the env's counterfactual space was not found"
@@ -462,7 +479,7 @@ def _manager(tmp_path: Path, conf: str, optimize: bool) -> CausalDynaExperimentM
 @pytest.mark.parametrize("optimize", [True, False])
 def test_only_the_tuning_eval_env_is_on_the_test_distribution(tmp_path: Path, optimize: bool) -> None:
     """The entry's env_kwargs (here: the unbalanced preset) reach the eval env, and only --optimize wraps it."""
-    conf = _conf_with(tmp_path, env_kwargs={"preset": "unbalanced"}, ensemble_size=2, n_elites=2, model_net_arch=[8])
+    conf = _conf_with(tmp_path, env_kwargs={"preset": "unbalanced"}, model_kwargs=dict(ensemble_size=2, n_elites=2, net_arch=[8]))
     manager = _manager(tmp_path, conf, optimize)
     manager.setup_experiment()
     eval_env = manager.create_envs(1, eval_env=True).envs[0]
@@ -481,7 +498,7 @@ def test_sampler_returns_constructor_kwargs() -> None:
     assert set(params) == {"counterfactual_ratio", "rollout_length"}
     assert trial.distributions["counterfactual_ratio"] == optuna.distributions.FloatDistribution(0.0, 1.0)
     assert trial.distributions["rollout_length"] == optuna.distributions.IntDistribution(1, 20)
-    CausalDyna(ENV_ID, learning_starts=10, ensemble_size=2, model_net_arch=[8], **params)  # valid values
+    CausalDyna(ENV_ID, learning_starts=10, model_kwargs=dict(ensemble_size=2, net_arch=[8]), **params)  # valid values
 
 
 # ------------------------------------------------------------------------------------ --optimize
@@ -596,11 +613,13 @@ def test_bad_model_settings_end_with_one_line_error(
     monkeypatch.chdir(tmp_path)
     base = ["--algo", "causaldyna", "--env", ENV_ID, "-n", "100", "--num-threads", "1", "-f", "logs"]
     for param, shown in [
-        ("model_net_arch:[]", "model_net_arch=[] must be a non-empty list"),
-        ("model_net_arch:[0]", "model_net_arch=[0] must be"),
-        ("model_net_arch:[-5]", "model_net_arch=[-5] must be"),
-        ("model_activation_fn:'relu'", "model_activation_fn='relu' must be a torch.nn.Module class"),
-        ("buffer_size:100", "buffer_size=100 must be >= model_batch_size="),
+        ("model_kwargs:dict(net_arch=[])", "model_kwargs['net_arch']=[] must be a non-empty list"),
+        ("model_kwargs:dict(net_arch=[0])", "model_kwargs['net_arch']=[0] must be"),
+        ("model_kwargs:dict(net_arch=[-5])", "model_kwargs['net_arch']=[-5] must be"),
+        ("model_kwargs:dict(activation_fn='relu')", "model_kwargs['activation_fn']='relu' must be a torch.nn.Module class"),
+        ("model_kwargs:dict(patiense=3)", "model_kwargs: unknown key 'patiense'; did you mean 'patience'?"),
+        ("model_patience:3", "unknown key 'model_patience'"),
+        ("buffer_size:100", "buffer_size=100 must be >= model_kwargs['batch_size']="),
     ]:
         assert shown in run_train_main([*base, "-params", param], capsys)
     assert not list((tmp_path / "logs" / "causaldyna").glob(f"{ENV_ID}_*"))

@@ -26,6 +26,7 @@ PuckMass-v0:
   # the world model: a 5-member ensemble of 3 x 64, refit every 250 env steps
   real_ratio: 0.2
   model_train_freq: 250
-  ensemble_size: 5
-  n_elites: 3
-  model_net_arch: [64, 64, 64]
+  model_kwargs:
+    ensemble_size: 5
+    n_elites: 3
+    net_arch: [64, 64, 64]

@@ -173,6 +173,15 @@ KEY_HINTS: dict[str, str] = {
 }
 
 
+def _flat_model_argument_hint(key: str) -> str | None:
+    """The pointer to ``model_kwargs`` for a former flat world-model argument (``model_epoch_size``, ...)."""
+    from sb3_causaldyna.common.dynamics.settings import FLAT_MODEL_ARGUMENTS
+
+    if key not in FLAT_MODEL_ARGUMENTS:
+        return None
+    return f"the world model's settings go in model_kwargs, e.g. model_kwargs: {{{FLAT_MODEL_ARGUMENTS[key]}: ...}}"
+
+
 def constructor_parameters(cls: type) -> frozenset[str]:
     """Names of the keyword parameters of ``cls.__init__``, following ``**kwargs`` up the MRO."""
     names: set[str] = set()
@@ -222,6 +231,9 @@ def unknown_key_hint(key: str, allowed: Iterable[str]) -> str:
     """``"; did you mean 'x'?"`` (or a fixed hint such as ``alpha``'s) for an unknown key; ``""`` without one."""
     if key in KEY_HINTS:
         return f"; {KEY_HINTS[key]}"
+    flat = _flat_model_argument_hint(key)
+    if flat:
+        return f"; {flat}"
     close = difflib.get_close_matches(key, sorted(allowed), n=1)
     return f"; did you mean {close[0]!r}?" if close else ""
 
@@ -311,7 +323,40 @@ def preprocess_entry(algo: str, env_id: str, entry: Mapping[str, Any]) -> dict[s
     # rl-zoo3 reads the budget from the entry when no -n is given (and removes it): give it one it can read
     hyperparams = {**copy.deepcopy(dict(entry)), "n_timesteps": 0}
     kwargs, *_ = manager._preprocess_hyperparams(hyperparams)
+    return evaluate_model_kwargs(kwargs)
+
+
+def evaluate_model_kwargs(kwargs: dict[str, Any]) -> dict[str, Any]:
+    """``kwargs`` with a ``model_kwargs`` string evaluated (``nn`` is ``torch.nn``, as rl-zoo3 evaluates
+    ``policy_kwargs``) and its keys and values checked
+    (:func:`~sb3_causaldyna.common.dynamics.settings.resolve_model_kwargs`); modified in place and returned."""
+    if kwargs.get("model_kwargs") is not None:
+        from sb3_causaldyna.common.dynamics.settings import resolve_model_kwargs
+
+        kwargs["model_kwargs"] = _evaluated(kwargs["model_kwargs"])
+        resolve_model_kwargs(kwargs["model_kwargs"])
     return kwargs
+
+
+def _evaluated(value: Any) -> Any:
+    if not isinstance(value, str):
+        return value
+    from torch import nn
+
+    return eval(value, {"nn": nn, "dict": dict})  # as rl-zoo3 evaluates policy_kwargs strings
+
+
+def merge_overrides(entry: Mapping[str, Any], overrides: Mapping[str, Any]) -> dict[str, Any]:
+    """``entry`` with ``overrides`` applied: each replaces the entry's value, except ``model_kwargs``,
+    which updates the entry's ``model_kwargs`` key by key when both are dicts (``dict(...)`` strings are
+    evaluated first), so that ``-params model_kwargs:"dict(epoch_size=None)"`` keeps the entry's other
+    world-model settings. Shallow: the values are not copied."""
+    merged = {**entry, **overrides}
+    if "model_kwargs" in overrides and entry.get("model_kwargs") is not None:
+        base, given = _evaluated(entry["model_kwargs"]), _evaluated(overrides["model_kwargs"])
+        if isinstance(base, Mapping) and isinstance(given, Mapping):
+            merged["model_kwargs"] = {**base, **given}
+    return merged
 
 
 # ------------------------------------------------------------------------------------ evaluation
@@ -342,14 +387,9 @@ TINY_MODEL_BASED: dict[str, Any] = dict(
     learning_starts=300,
     gradient_steps=1,
     batch_size=64,
-    ensemble_size=3,
-    n_elites=2,
-    model_net_arch=(32, 32),
+    model_kwargs=dict(ensemble_size=3, n_elites=2, net_arch=(32, 32), max_epochs=3, epoch_size=512, first_fit_max_epochs=20),
     model_train_freq=100,
     rollout_length=4,
     n_rollouts=200,
-    model_max_epochs=3,
-    model_epoch_size=512,
-    model_first_fit_max_epochs=20,
     policy_kwargs=dict(net_arch=[32, 32]),
 )

@@ -109,7 +109,7 @@ def resolve_observation_roles(
     features = _input_features(property_features, indices, full_layout)
     if derived_entries not in (None, FROM_ENV):
         raise ValueError(
-            f"model_derived_entries={derived_entries!r}: allowed are {FROM_ENV!r} (the env layout's derived entries) or None"
+            f"model_kwargs['derived_entries']={derived_entries!r}: allowed are {FROM_ENV!r} (the env layout's derived entries) or None"
         )
     derived = (
         [i for i in full_layout.derived_indices if not mask[i] and i not in clocks] if derived_entries and full_layout else []
@@ -126,7 +126,7 @@ def _input_features(
     elif isinstance(spec, str):
         if spec != FROM_ENV:
             raise ValueError(
-                f"model_property_features={spec!r}: allowed are {FROM_ENV!r} (the env layout's property_features), None "
+                f"model_kwargs['property_features']={spec!r}: allowed are {FROM_ENV!r} (the env layout's property_features), None "
                 f"or a mapping property name -> one of {list(PROPERTY_FEATURES)}"
             )
         kinds = {n: layout.property_feature(n) for n in indices} if layout is not None else {}
@@ -135,12 +135,14 @@ def _input_features(
         for name, kind in kinds.items():
             if name not in indices:
                 raise ValueError(
-                    f"model_property_features names {name!r}, which is not a known property; known are {sorted(indices)}"
+                    f"model_kwargs['property_features'] names {name!r}, which is not a known property; known are {sorted(indices)}"
                 )
             if kind not in PROPERTY_FEATURES:
-                raise ValueError(f"model_property_features[{name!r}]={kind!r}: allowed are {list(PROPERTY_FEATURES)}")
+                raise ValueError(f"model_kwargs['property_features'][{name!r}]={kind!r}: allowed are {list(PROPERTY_FEATURES)}")
     else:
-        raise ValueError(f"model_property_features={spec!r}: expected {FROM_ENV!r}, None or a mapping property name -> transform")
+        raise ValueError(
+            f"model_kwargs['property_features']={spec!r}: expected {FROM_ENV!r}, None or a mapping property name -> transform"
+        )
     out = {}
     for name in indices:
         kind, i = kinds.get(name, "identity"), indices[name]

@@ -52,6 +52,7 @@ from typing import Any
 import pandas as pd
 from stable_baselines3.common.callbacks import BaseCallback
 
+from sb3_causaldyna.common.dynamics.settings import moved_to_model_kwargs
 from sb3_causaldyna.common.hyperparams import EVAL_SEED
 from sb3_causaldyna.evaluation.callbacks import FractionalSuccessCallback
 from sb3_causaldyna.evaluation.fractional_success import sweep_fractional_success
@@ -474,6 +475,9 @@ def identity_conflict(spec: CellSpec) -> str | None:
     previous = read_json(spec.cell_dir / "config.json")
     if previous is None:
         return None
+    if isinstance(previous.get("hyperparams"), dict):
+        # Cells recorded before model_kwargs hold the world-model settings as flat keys: the same settings.
+        previous = {**previous, "hyperparams": moved_to_model_kwargs(previous["hyperparams"])}
     current = json.loads(json.dumps(to_jsonable(spec.identity())))  # as it reads back from the file
     diff = sorted(k for k in set(previous) | set(current) if previous.get(k) != current.get(k))
     if not diff:

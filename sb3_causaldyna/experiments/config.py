@@ -23,6 +23,7 @@ from sb3_causaldyna.common.hyperparams import (
     check_entry,
     get_algorithm_class,
     hyperparams_file,
+    merge_overrides,
     preprocess_entry,
     read_entry,
     refusal,
@@ -110,8 +111,7 @@ def load_config(
     :param directory: folder of the YAML files (default: the package's).
     :raises ValueError: for refused or unknown keys, or a bad ``n_envs``.
     """
-    entry = read_entry(algo, env_id, directory)
-    entry.update(copy.deepcopy(dict(overrides or {})))
+    entry = merge_overrides(read_entry(algo, env_id, directory), copy.deepcopy(dict(overrides or {})))
     where = f"{hyperparams_file(algo, directory)} [{env_id}]"
     check_entry(algo, entry, where, RUNNER)
     if int(entry.get("n_envs", 1)) < 1:

@@ -33,16 +33,17 @@ PushingMass-v0: &paper
   buffer_size: 100000                # [B] real replay buffer D_r of MBPO and CausalDyna: 100k
   real_ratio: 0.2                    # [5.2] 20% of each policy batch from the real buffer, the rest from model rollouts
   rollout_length: 10                 # [5.2] K = 10
-  ensemble_size: 7                   # [5.2] bootstrap ensemble of 7 (Swish activation [A]: the constructor's default)
-  n_elites: 7                        # [5.2] "we randomly pick one model from the ensemble" (no elite selection is mentioned)
-  model_net_arch: [200, 200, 200]    # [A] world model 3 x 200
-  model_learning_rate: !!float 3e-4  # [B]
-  model_batch_size: 256              # [B]
+  model_kwargs:
+    ensemble_size: 7                 # [5.2] bootstrap ensemble of 7 (Swish activation [A]: the constructor's default)
+    n_elites: 7                      # [5.2] "we randomly pick one model from the ensemble" (no elite selection is mentioned)
+    net_arch: [200, 200, 200]        # [A] world model 3 x 200
+    learning_rate: !!float 3e-4      # [B]
+    batch_size: 256                  # [B]
+    holdout_ratio: 0.2               # [B] random 80% / 20% train / holdout split of D_r
+    patience: 2                      # [ours] "until converge is evaluated on the holdout set" [B]: stop after 2 epochs without a 1% holdout improvement of any member (MBPO's rule with patience 2; warm refits every 250 steps, see results/benchmarks/model_fit_caps.md)
+    max_epochs: 6                    # [ours] bounds the time of one refit (the constructor's default)
+    epoch_size: 4000                 # [ours] samples per member per epoch (the constructor's default)
   model_train_freq: 250              # [B] "we train the model once for every 250 real environment steps"
-  holdout_ratio: 0.2                 # [B] random 80% / 20% train / holdout split of D_r
-  model_patience: 2                  # [ours] "until converge is evaluated on the holdout set" [B]: stop after 2 epochs without a 1% holdout improvement of any member (MBPO's rule with patience 2; warm refits every 250 steps, see results/benchmarks/model_fit_caps.md)
-  model_max_epochs: 6                # [ours] bounds the time of one refit (the constructor's default)
-  model_epoch_size: 4000             # [ours] samples per member per epoch (the constructor's default)
   # n_rollouts: not set [ours]: the constructor's default generates enough rollouts for each model transition to be drawn about once per refit
   counterfactual_ratio: 0.2          # [5.2] alpha of Alg. 2: 20% of the rollouts counterfactual (out-of-distribution)
 
@@ -80,20 +81,21 @@ PuckMass-v0:
   real_ratio: 0.2
   model_train_freq: 250
   rollout_length: 5
-  ensemble_size: 5
-  n_elites: 3
-  model_net_arch: [64, 64, 64]
+  model_kwargs:
+    ensemble_size: 5
+    n_elites: 3
+    net_arch: [64, 64, 64]
+    # The world model of issue 33, chosen on 8 seeds per method (results/experiments/puck-ood-model-linear/):
+    # CausalDyna's unseen FSR 0.573 +- 0.234 -> 0.783 +- 0.059 (exact Mann-Whitney p = 0.003), now above MBPO's
+    # 0.642 +- 0.147 (p = 0.038); MBPO's own unseen FSR fell from 0.716 +- 0.088 (p = 0.16). The paper's model:
+    # delete these six keys.
+    property_structure: "linear"     # affine in 1/m: F/m exactly representable, unseen masses extrapolated linearly
+    property_features: "env"         # phi(mass) = 1/m, as the env layout declares
+    reward_from: "mean"              # rewards on the mean prediction (the stored state stays sampled)
+    epoch_size: null                 # MBPO's refit rule: full passes over the training split ...
+    patience: 5                      # ... until 5 epochs without a 1% holdout gain ...
+    max_epochs: 100                  # ... at most 100 epochs (about 1 s per refit at 10k puck transitions)
   counterfactual_ratio: 0.2
-  # The world model of issue 33, chosen on 8 seeds per method (results/experiments/puck-ood-model-linear/):
-  # CausalDyna's unseen FSR 0.573 +- 0.234 -> 0.783 +- 0.059 (exact Mann-Whitney p = 0.003), now above MBPO's
-  # 0.642 +- 0.147 (p = 0.038); MBPO's own unseen FSR fell from 0.716 +- 0.088 (p = 0.16). The paper's model:
-  # delete these six lines.
-  model_property_structure: "linear"  # affine in 1/m: F/m exactly representable, unseen masses extrapolated linearly
-  model_property_features: "env"      # phi(mass) = 1/m, as the env layout declares
-  model_reward_from: "mean"           # rewards on the mean prediction (the stored state stays sampled)
-  model_epoch_size: null              # MBPO's refit rule: full passes over the training split ...
-  model_patience: 5                   # ... until 5 epochs without a 1% holdout gain ...
-  model_max_epochs: 100               # ... at most 100 epochs (about 1 s per refit at 10k puck transitions)
 
 PuckMassUnbalanced-v0:
   n_timesteps: !!float 3e4
@@ -110,7 +112,8 @@ PuckMassUnbalanced-v0:
   real_ratio: 0.2
   model_train_freq: 250
   rollout_length: 5
-  ensemble_size: 5
-  n_elites: 3
-  model_net_arch: [64, 64, 64]
+  model_kwargs:
+    ensemble_size: 5
+    n_elites: 3
+    net_arch: [64, 64, 64]
   counterfactual_ratio: 0.667

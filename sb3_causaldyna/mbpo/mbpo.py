@@ -5,6 +5,7 @@ branches through one hook, :meth:`MBPO._branch_start_states`."""
 
 from __future__ import annotations
 
+import difflib
 import json
 import math
 import pathlib
@@ -14,6 +15,7 @@ import zipfile
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any, ClassVar, TypeVar
 
+import gymnasium as gym
 import numpy as np
 import torch as th
 from gymnasium import spaces
@@ -21,15 +23,20 @@ from stable_baselines3 import SAC
 from stable_baselines3.common.save_util import open_path
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.vec_env import VecEnv
-from torch import nn
 
 from sb3_causaldyna.common.batch_mix import MixedReplayView
 from sb3_causaldyna.common.checks import check_finite_transitions, check_int
 from sb3_causaldyna.common.dynamics.model import DynamicsModel
+from sb3_causaldyna.common.dynamics.settings import (
+    FLAT_MODEL_ARGUMENTS,
+    attribute_name,
+    flat_argument_pointer,
+    resolve_model_kwargs,
+)
 from sb3_causaldyna.common.dynamics.trainer import FitResult
 from sb3_causaldyna.common.fused_sac import fast_path_supported, fused_sac_train, set_optimizer_impl
 from sb3_causaldyna.common.model_buffer import ModelReplayBuffer
-from sb3_causaldyna.common.model_env import REWARD_FROM, ModelEnv
+from sb3_causaldyna.common.model_env import ModelEnv
 from sb3_causaldyna.common.observation_roles import ObservationRoles, resolve_observation_roles
 from sb3_causaldyna.common.precision import PRECISIONS, autocast, float32_layers, sac_output_layers
 from sb3_causaldyna.common.real_buffer import real_terminal_count, real_transitions
@@ -44,9 +51,6 @@ from sb3_causaldyna.common.transition_functions import (
     env_transition_fn,
     resolve_termination_fn,
 )
-
-#: ``model_property_structure``: properties as network inputs, or a prediction affine in their features.
-PROPERTY_STRUCTURES = ("input", "linear")
 
 #: Env steps per epoch of a rollout-length schedule (MBPO's epoch).
 ROLLOUT_SCHEDULE_EPOCH = 1000
@@ -114,60 +118,65 @@ class MBPO(SAC):
         be drawn about once before the next refit
         (``gradient_steps * model_train_freq * batch_size * (1 - real_ratio) / rollout_length``).
     :param real_ratio: share of real transitions in each SAC batch, in (0, 1].
-    :param ensemble_size: members of the bootstrap ensemble.
-    :param n_elites: members used in rollouts, the ones with the lowest holdout error (default: the
-        whole ensemble, as the paper draws one member of the ensemble per step).
-    :param model_net_arch: hidden widths of each member (the paper's 3 x 200).
-    :param model_activation_fn: activation of the model (Swish / SiLU, as the paper).
-    :param model_learning_rate: Adam learning rate of the model.
-    :param model_weight_decay: Adam weight decay of the model.
-    :param model_batch_size: minibatch size per member.
-    :param holdout_ratio: share of the real buffer held out for early stopping, in (0, 1); the
-        model trains on the rest.
-    :param model_holdout_eval_size: the holdout error is evaluated after every epoch on a random
-        subset of this many holdout samples (drawn once per fit); ``None``: the whole holdout.
-    :param model_max_epochs: cap on epochs per warm refit.
-    :param model_epoch_size: samples per member in one epoch (minibatches drawn with replacement
-        from its bootstrap resample); ``None``: one pass over the training split (MBPO's epoch).
-    :param model_patience: epochs without a >1% holdout improvement of any member before a warm
-        refit stops.
-    :param model_first_fit_max_epochs: cap on epochs of the first fit (and of the first fit after
-        ``load()``), which runs to convergence: until no member improves its holdout error by more
-        than 1% for ``model_first_fit_patience`` epochs.
-    :param model_first_fit_patience: patience of the first fit.
-    :param model_max_seconds: optional wall-clock cap per fit, first fit included (makes runs
-        non-reproducible).
-    :param model_prefit_baseline: ``False`` (default): MBPO's official rule, the first epoch of a
-        fit always counts as an improvement, so every member keeps at least one epoch of training on
-        the new data and the model follows the policy's changing state distribution. ``True``: early
-        stopping measures each member's improvement against its holdout error before the fit, so a
-        member whose epochs never improve it by 1% keeps its previous weights (on ``PushingMass-v0``
-        this froze the model at its first fit: ``results/benchmarks/model_refit_rules.md``).
     :param model_retain_refits: the model buffer keeps the rollouts of this many refits (FIFO);
         1 (default): it is emptied at every refit, as the CausalDyna paper does; MBPO keeps one epoch
         of 1000 env steps, ``1000 // model_train_freq`` refits.
-    :param model_property_features: what the model sees of each property: ``None`` (default: its
-        observed value, the paper's model), ``"env"`` (the transform the env layout declares, e.g.
-        ``1 / m`` for a mass, see ``ObservationLayout.property_features``) or a mapping property
-        name -> ``"identity"``, ``"inverse"`` or ``"log"`` of its physical value. The observation, the
-        buffers and the counterfactual intervention are unchanged: only the ensemble's input is.
-    :param model_property_structure: how the properties enter the model: ``"input"`` (default: as
-        inputs of the network, through ``model_property_features``) or ``"linear"``: the prediction is
-        affine in each property's feature, ``f(s', a) + sum_p phi_p(m_p) g_p(s', a)``, the network
-        seeing the other entries ``s'`` only; with ``model_property_features="env"`` (``phi = 1 / m``
-        for a mass) a force acting as ``F / m`` is exactly representable and extrapolates to unseen masses.
-    :param model_derived_entries: ``"env"``: the entries the env layout declares derived (the
-        TriFinger fingertips, the forward kinematics of the joints) are not predicted but recomputed
-        from each predicted state by the env's ``compute_derived_entries``; ``None`` (default, the
-        paper's model): every time-varying entry is predicted.
-    :param model_reward_from: ``"sample"`` (default, the paper's and MBPO's): a model transition's
-        reward and termination are computed on its sampled next state; ``"mean"``: on the elite's mean
-        prediction, while the stored next state stays sampled (model noise stays out of the reward).
-    :param model_deterministic_rollouts: rollouts step the elites' mean predictions, with no Gaussian
-        draw (default ``False``).
-    :param model_reinit_freq: every this many refits the ensemble starts afresh (new weights, a new
-        optimiser state) and is fit to convergence with the first fit's settings; ``None`` (default):
-        always warm-started.
+    :param model_kwargs: the world model's settings (as ``policy_kwargs`` holds the policy's), any of
+        the keys below; the others keep their defaults (the paper's model). The flat arguments these
+        replaced (``model_epoch_size``, ``ensemble_size``, ...) are refused with a pointer to this form.
+
+        - ``ensemble_size`` (``7``): members of the bootstrap ensemble.
+        - ``n_elites`` (``None``): members used in rollouts, the ones with the lowest holdout error (default: the
+          whole ensemble, as the paper draws one member of the ensemble per step).
+        - ``net_arch`` (``[200, 200, 200]``): hidden widths of each member (the paper's 3 x 200).
+        - ``activation_fn`` (``nn.SiLU``): activation of the model (Swish / SiLU, as the paper).
+        - ``learning_rate`` (``0.0003``): Adam learning rate of the model.
+        - ``weight_decay`` (``1e-05``): Adam weight decay of the model.
+        - ``batch_size`` (``256``): minibatch size per member.
+        - ``holdout_ratio`` (``0.2``): share of the real buffer held out for early stopping, in (0, 1); the
+          model trains on the rest.
+        - ``holdout_eval_size`` (``5000``): the holdout error is evaluated after every epoch on a random
+          subset of this many holdout samples (drawn once per fit); ``None``: the whole holdout.
+        - ``max_epochs`` (``6``): cap on epochs per warm refit.
+        - ``epoch_size`` (``4000``): samples per member in one epoch (minibatches drawn with replacement
+          from its bootstrap resample); ``None``: one pass over the training split (MBPO's epoch).
+        - ``patience`` (``2``): epochs without a >1% holdout improvement of any member before a warm
+          refit stops.
+        - ``first_fit_max_epochs`` (``300``): cap on epochs of the first fit (and of the first fit after
+          ``load()``), which runs to convergence: until no member improves its holdout error by more
+          than 1% for ``first_fit_patience`` epochs.
+        - ``first_fit_patience`` (``5``): patience of the first fit.
+        - ``max_seconds`` (``None``): optional wall-clock cap per fit, first fit included (makes runs
+          non-reproducible).
+        - ``prefit_baseline`` (``False``): ``False`` (default): MBPO's official rule, the first epoch of a
+          fit always counts as an improvement, so every member keeps at least one epoch of training on
+          the new data and the model follows the policy's changing state distribution. ``True``: early
+          stopping measures each member's improvement against its holdout error before the fit, so a
+          member whose epochs never improve it by 1% keeps its previous weights (on ``PushingMass-v0``
+          this froze the model at its first fit: ``results/benchmarks/model_refit_rules.md``).
+        - ``property_features`` (``None``): what the model sees of each property: ``None`` (default: its
+          observed value, the paper's model), ``"env"`` (the transform the env layout declares, e.g.
+          ``1 / m`` for a mass, see ``ObservationLayout.property_features``) or a mapping property
+          name -> ``"identity"``, ``"inverse"`` or ``"log"`` of its physical value. The observation, the
+          buffers and the counterfactual intervention are unchanged: only the ensemble's input is.
+        - ``property_structure`` (``'input'``): how the properties enter the model: ``"input"`` (default: as
+          inputs of the network, through ``property_features``) or ``"linear"``: the prediction is
+          affine in each property's feature, ``f(s', a) + sum_p phi_p(m_p) g_p(s', a)``, the network
+          seeing the other entries ``s'`` only; with ``property_features="env"`` (``phi = 1 / m``
+          for a mass) a force acting as ``F / m`` is exactly representable and extrapolates to unseen masses.
+        - ``derived_entries`` (``None``): ``"env"``: the entries the env layout declares derived (the
+          TriFinger fingertips, the forward kinematics of the joints) are not predicted but recomputed
+          from each predicted state by the env's ``compute_derived_entries``; ``None`` (default, the
+          paper's model): every time-varying entry is predicted.
+        - ``reward_from`` (``'sample'``): ``"sample"`` (default, the paper's and MBPO's): a model transition's
+          reward and termination are computed on its sampled next state; ``"mean"``: on the elite's mean
+          prediction, while the stored next state stays sampled (model noise stays out of the reward).
+        - ``deterministic_rollouts`` (``False``): rollouts step the elites' mean predictions, with no Gaussian
+          draw (default ``False``).
+        - ``reinit_freq`` (``None``): every this many refits the ensemble starts afresh (new weights, a new
+          optimiser state) and is fit to convergence with the first fit's settings; ``None`` (default):
+          always warm-started.
+
     :param fast_update: run the SAC updates with :func:`~sb3_causaldyna.common.fused_sac.fused_sac_train`
         (same result as SB3's ``SAC.train`` within float tolerance, checked by
         ``tests/test_fast_update.py``: critic weight gradients skipped in the actor backward, batches
@@ -202,29 +211,8 @@ class MBPO(SAC):
         model_train_freq: int = 250,
         n_rollouts: int | None = None,
         real_ratio: float = 0.2,
-        ensemble_size: int = 7,
-        n_elites: int | None = None,
-        model_net_arch: Sequence[int] = (200, 200, 200),
-        model_activation_fn: type[nn.Module] = nn.SiLU,
-        model_learning_rate: float = 3e-4,
-        model_weight_decay: float = 1e-5,
-        model_batch_size: int = 256,
-        holdout_ratio: float = 0.2,
-        model_holdout_eval_size: int | None = 5000,
-        model_max_epochs: int = 6,
-        model_epoch_size: int | None = 4000,
-        model_patience: int = 2,
-        model_first_fit_max_epochs: int = 300,
-        model_first_fit_patience: int = 5,
-        model_max_seconds: float | None = None,
-        model_prefit_baseline: bool = False,
         model_retain_refits: int = 1,
-        model_property_features: str | Mapping[str, str] | None = None,
-        model_property_structure: str = "input",
-        model_derived_entries: str | None = None,
-        model_reward_from: str = "sample",
-        model_deterministic_rollouts: bool = False,
-        model_reinit_freq: int | None = None,
+        model_kwargs: Mapping[str, Any] | None = None,
         fast_update: bool = True,
         precision: str = "float32",
         _init_setup_model: bool = True,
@@ -232,6 +220,8 @@ class MBPO(SAC):
     ):
         # MBPO("PickingMass-v0") or MBPO(env): the first argument is the env.
         is_env_id = isinstance(policy, str) and policy not in self.policy_aliases
+        if env is None and is_env_id:
+            _check_env_id(policy, self.policy_aliases)
         if env is None and (is_env_id or not isinstance(policy, (str, type))):
             policy, env = "MlpPolicy", policy
         for name in ("counterfactual_ratio", "counterfactual_space", *_AUTO_SPACE_KWARGS):
@@ -239,42 +229,12 @@ class MBPO(SAC):
                 raise ValueError(
                     f"{name}={kwargs[name]!r}: {type(self).__name__} has no counterfactual rollouts; use CausalDyna for that"
                 )
+        for name in FLAT_MODEL_ARGUMENTS.keys() & kwargs.keys():
+            raise ValueError(flat_argument_pointer(name, kwargs[name]))
         rollout_length = _check_rollout_length(rollout_length)
-        model_net_arch = _check_model_net_arch(model_net_arch)
-        if not (isinstance(model_activation_fn, type) and issubclass(model_activation_fn, nn.Module)):
-            raise ValueError(
-                f"model_activation_fn={model_activation_fn!r} must be a torch.nn.Module class, such as torch.nn.SiLU "
-                "(the default) or torch.nn.ReLU: the class, not its name or an instance (rl-zoo3: -params model_activation_fn:nn.ReLU)"
-            )
+        model_settings = resolve_model_kwargs(model_kwargs)
         check_int("model_train_freq", model_train_freq, 1)
-        check_int("ensemble_size", ensemble_size, 1)
-        check_int("model_batch_size", model_batch_size, 1)
-        check_int("model_max_epochs", model_max_epochs, 1)
-        if model_epoch_size is not None:
-            check_int("model_epoch_size", model_epoch_size, 1)
-        check_int("model_patience", model_patience, 1)
-        check_int("model_first_fit_max_epochs", model_first_fit_max_epochs, 1)
-        check_int("model_first_fit_patience", model_first_fit_patience, 1)
         check_int("model_retain_refits", model_retain_refits, 1)
-        if model_holdout_eval_size is not None:
-            check_int("model_holdout_eval_size", model_holdout_eval_size, 1)
-        if not isinstance(model_prefit_baseline, bool):
-            raise ValueError(f"model_prefit_baseline={model_prefit_baseline!r} must be True or False")
-        if model_property_structure not in PROPERTY_STRUCTURES:
-            raise ValueError(f"model_property_structure={model_property_structure!r}: allowed are {list(PROPERTY_STRUCTURES)}")
-        if model_derived_entries not in (None, "env"):
-            raise ValueError(f"model_derived_entries={model_derived_entries!r}: allowed are 'env' or None")
-        if model_reward_from not in REWARD_FROM:
-            raise ValueError(f"model_reward_from={model_reward_from!r}: allowed are {list(REWARD_FROM)}")
-        if not isinstance(model_deterministic_rollouts, bool):
-            raise ValueError(f"model_deterministic_rollouts={model_deterministic_rollouts!r} must be True or False")
-        if model_reinit_freq is not None:
-            check_int("model_reinit_freq", model_reinit_freq, 1)
-        if not (model_property_features is None or isinstance(model_property_features, (str, Mapping))):
-            raise ValueError(
-                f"model_property_features={model_property_features!r}: expected 'env', None or a mapping property "
-                "name -> 'identity' | 'inverse' | 'log'"
-            )
         if termination_fn is not None and not callable(termination_fn):
             raise ValueError(
                 f"termination_fn={termination_fn!r} must be a callable (obs, action, next_obs) -> bool tensor, or None"
@@ -285,17 +245,6 @@ class MBPO(SAC):
             check_int("n_rollouts", n_rollouts, 1)
         if not (isinstance(real_ratio, (int, float)) and 0.0 < real_ratio <= 1.0):
             raise ValueError(f"real_ratio={real_ratio!r} must be in (0, 1]")
-        if not (isinstance(holdout_ratio, (int, float)) and 0.0 < holdout_ratio < 1.0):
-            raise ValueError(f"holdout_ratio={holdout_ratio!r} must be in (0, 1)")
-        if n_elites is None:
-            n_elites = ensemble_size
-        check_int("n_elites", n_elites, 1)
-        if n_elites > ensemble_size:
-            raise ValueError(f"n_elites={n_elites!r} must be <= ensemble_size={ensemble_size!r}")
-        if not (isinstance(model_learning_rate, (int, float)) and model_learning_rate > 0):
-            raise ValueError(f"model_learning_rate={model_learning_rate!r} must be > 0")
-        if model_max_seconds is not None and not model_max_seconds > 0:
-            raise ValueError(f"model_max_seconds={model_max_seconds!r} must be > 0 or None")
         if precision not in PRECISIONS:
             raise ValueError(f"precision={precision!r} must be one of {sorted(PRECISIONS)}")
         if kwargs.get("optimize_memory_usage"):
@@ -309,36 +258,17 @@ class MBPO(SAC):
         self.model_train_freq = int(model_train_freq)
         self.n_rollouts_spec = n_rollouts
         self.real_ratio = float(real_ratio)
-        self.ensemble_size = int(ensemble_size)
-        self.n_elites = int(n_elites)
-        self.model_net_arch = model_net_arch
-        self.model_activation_fn = model_activation_fn
-        self.model_learning_rate = float(model_learning_rate)
-        self.model_weight_decay = float(model_weight_decay)
-        self.model_batch_size = int(model_batch_size)
-        self.holdout_ratio = float(holdout_ratio)
-        self.model_holdout_eval_size = None if model_holdout_eval_size is None else int(model_holdout_eval_size)
-        self.model_max_epochs = int(model_max_epochs)
-        self.model_epoch_size = None if model_epoch_size is None else int(model_epoch_size)
-        self.model_patience = int(model_patience)
-        self.model_first_fit_max_epochs = int(model_first_fit_max_epochs)
-        self.model_first_fit_patience = int(model_first_fit_patience)
-        self.model_max_seconds = model_max_seconds
-        self.model_prefit_baseline = bool(model_prefit_baseline)
+        #: the user's ``model_kwargs`` as given; each setting (defaults filled in) is kept in the
+        #: attribute of its former flat argument (``settings.attribute_name``), as saved files hold it.
+        self.model_kwargs = None if model_kwargs is None else dict(model_kwargs)
+        for key, value in model_settings.items():
+            setattr(self, attribute_name(key), value)
         self.model_retain_refits = int(model_retain_refits)
-        self.model_property_features = (
-            dict(model_property_features) if isinstance(model_property_features, Mapping) else model_property_features
-        )
-        self.model_property_structure = model_property_structure
-        self.model_derived_entries = model_derived_entries
         #: observation indices the model recomputes (the env's derived entries) instead of predicting.
         self.derived_indices: list[int] = []
-        self.model_reward_from = model_reward_from
-        self.model_deterministic_rollouts = model_deterministic_rollouts
-        self.model_reinit_freq = None if model_reinit_freq is None else int(model_reinit_freq)
         #: observation index -> (kind, scale, offset) of the properties the model sees transformed.
         self.input_features: dict[int, tuple[str, float, float]] = {}
-        #: the same of the properties the model's prediction is affine in (``model_property_structure="linear"``).
+        #: the same of the properties the model's prediction is affine in (``model_kwargs["property_structure"]="linear"``).
         self.linear_features: dict[int, tuple[str, float, float]] = {}
         self.fast_update = bool(fast_update)
         self.precision = precision
@@ -374,7 +304,7 @@ class MBPO(SAC):
         capacity = max(buffer_size // n_envs, 1) * n_envs
         if capacity < self.model_batch_size:
             raise ValueError(
-                f"buffer_size={buffer_size!r} must be >= model_batch_size={self.model_batch_size!r}: the model is fit "
+                f"buffer_size={buffer_size!r} must be >= model_kwargs['batch_size']={self.model_batch_size!r}: the model is fit "
                 f"once the real replay buffer holds a minibatch, and this one holds at most {capacity} transitions"
                 + (f" ({n_envs} envs)" if n_envs > 1 else "")
             )
@@ -556,16 +486,20 @@ class MBPO(SAC):
         # Options that find nothing to act on in this env say so rather than do nothing silently.
         idle = []
         if linear and not self.linear_features:
-            idle.append("model_property_structure='linear' (the env declares no property)")
+            idle.append("model_kwargs['property_structure']='linear' (the env declares no property)")
         if self.model_property_features is not None and not linear and not self.input_features:
-            idle.append(f"model_property_features={self.model_property_features!r} (every property's feature is the identity)")
+            idle.append(
+                f"model_kwargs['property_features']={self.model_property_features!r} (every property's feature is the identity)"
+            )
         if self.model_derived_entries is not None and not self.derived_indices:
-            idle.append(f"model_derived_entries={self.model_derived_entries!r} (the env layout declares no derived entry)")
+            idle.append(
+                f"model_kwargs['derived_entries']={self.model_derived_entries!r} (the env layout declares no derived entry)"
+            )
         if idle:
             warnings.warn(f"{type(self).__name__}: {'; '.join(idle)}: the model is the same as without it", stacklevel=4)
         if self.derived_indices and self._env_attr(DERIVED_METHOD) is None:
             raise ValueError(
-                f"model_derived_entries={self.model_derived_entries!r}: the env declares derived entries "
+                f"model_kwargs['derived_entries']={self.model_derived_entries!r}: the env declares derived entries "
                 f"{self.derived_indices} but no {DERIVED_METHOD}(obs) to recompute them"
             )
         self.use_env_reward = self.env is not None and self._env_attr(REWARD_METHOD) is not None
@@ -897,11 +831,19 @@ class MBPO(SAC):
         clock is adopted with a warning; what the saved ensemble's shape depends on (the entries it
         predicts, its reward head) stays as saved, with a warning where the env differs; an env
         without a reward function for an ensemble without a reward head is refused, as SB3 refuses
-        other spaces."""
+        other spaces. ``model_kwargs=dict(...)`` changes those world-model settings (e.g. the fit's; the
+        ensemble's shape must match the saved one), the others stay as saved."""
+        for name in FLAT_MODEL_ARGUMENTS.keys() & kwargs.keys():
+            raise ValueError(flat_argument_pointer(name, kwargs[name]))
+        # model_kwargs=dict(...) sets those settings (SB3's load sets attributes by their names), the
+        # others stay as saved.
+        given = dict(kwargs.pop("model_kwargs", None) or {})
+        settings = resolve_model_kwargs(given)
+        kwargs.update({attribute_name(key): settings[key] for key in given})
         saved = _saved_archive(path)
         if saved is not None:
             cls._check_saved_parts(*saved, path)
-        return super().load(
+        model = super().load(
             path,
             env=env,
             device=device,
@@ -910,6 +852,9 @@ class MBPO(SAC):
             force_reset=force_reset,
             **kwargs,
         )
+        if given:
+            model.model_kwargs = {**(model.model_kwargs or {}), **given}
+        return model
 
     @classmethod
     def _check_saved_parts(cls, data: dict[str, Any], names: list[str], path: Any) -> None:
@@ -991,20 +936,16 @@ def _saved_archive(path: Any) -> tuple[dict[str, Any], list[str]] | None:
     return (data, names) if isinstance(data, dict) else None
 
 
-def _check_model_net_arch(value: Any) -> list[int]:
-    """``model_net_arch``: the hidden widths, a non-empty sequence of integers >= 1."""
-    # No hidden layer (a linear model) is refused: the predictor folds the input normalisation into
-    # the first hidden layer, and a linear model of the dynamics is not the paper's model.
-    if (
-        isinstance(value, (str, bytes))
-        or not isinstance(value, Sequence)
-        or not value
-        or any(isinstance(w, bool) or not isinstance(w, (int, np.integer)) or w < 1 for w in value)
-    ):
-        raise ValueError(
-            f"model_net_arch={value!r} must be a non-empty list of hidden layer widths, integers >= 1 (e.g. [200, 200, 200])"
-        )
-    return [int(w) for w in value]
+def _check_env_id(name: str, policy_aliases: Mapping[str, Any]) -> None:
+    """``MBPO(name)`` with no env: ``name`` must be a registered env id (or ``"module:EnvId"``, which
+    Gymnasium imports), else neither reading of it works and the message names both."""
+    if name in gym.registry or ":" in name:
+        return
+    close = difflib.get_close_matches(name, [*policy_aliases, *gym.registry], n=1)
+    raise ValueError(
+        f"policy={name!r} with no env: neither a policy alias ({sorted(policy_aliases)}) nor a registered env id"
+        + (f"; did you mean {close[0]!r}?" if close else "")
+    )
 
 
 def _check_rollout_length(value: Any) -> int | tuple[int, int, int, int]:

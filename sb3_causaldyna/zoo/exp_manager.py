@@ -49,7 +49,15 @@ from stable_baselines3.common import logger as sb3_logger
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.vec_env import VecEnv
 
-from sb3_causaldyna.common.hyperparams import EVAL_SEED, GROUP_LABELS, ZOO, check_entry, hyperparams_file
+from sb3_causaldyna.common.hyperparams import (
+    EVAL_SEED,
+    GROUP_LABELS,
+    ZOO,
+    check_entry,
+    evaluate_model_kwargs,
+    hyperparams_file,
+    merge_overrides,
+)
 from sb3_causaldyna.evaluation import evaluate_plan, infer_protocol, learning_curve_plan, make_eval_env
 from sb3_causaldyna.zoo import tuning
 from sb3_causaldyna.zoo.callbacks import FractionalSuccessEvalCallback
@@ -194,7 +202,18 @@ class CausalDynaExperimentManager(ExperimentManager):
         return f"{self.config} [{self.env_name.gym_id}]{extra}"
 
     def read_hyperparameters(self) -> tuple[dict[str, Any], dict[str, Any]]:
-        hyperparams, saved_hyperparams = super().read_hyperparameters()
+        # rl-zoo3 replaces an entry's key by the -params value; model_kwargs is merged key by key instead
+        # (merge_overrides), so rl-zoo3 reads the entry without it and the merge follows.
+        custom = self.custom_hyperparams
+        if custom and "model_kwargs" in custom:
+            self.custom_hyperparams = {k: v for k, v in custom.items() if k != "model_kwargs"}
+        try:
+            hyperparams, saved_hyperparams = super().read_hyperparameters()
+        finally:
+            self.custom_hyperparams = custom
+        if custom and "model_kwargs" in custom:
+            hyperparams = merge_overrides(hyperparams, {"model_kwargs": custom["model_kwargs"]})
+            saved_hyperparams = {**saved_hyperparams, "model_kwargs": hyperparams["model_kwargs"]}
         check_hyperparameters(self.algo, hyperparams, self._entry_description)
         if self.n_timesteps <= 0 and "n_timesteps" not in hyperparams:
             raise ConfigurationError(f"{self._entry_description}: no n_timesteps; add it to the entry or pass -n")
@@ -265,6 +284,7 @@ class CausalDynaExperimentManager(ExperimentManager):
     def _preprocess_hyperparams(self, hyperparams: dict[str, Any]) -> tuple[dict[str, Any], Any, list, Any]:
         user_monitor_kwargs = "monitor_kwargs" in hyperparams
         result = super()._preprocess_hyperparams(hyperparams)
+        evaluate_model_kwargs(result[0])
         if self._eval_env_kwargs_args is None:
             # rl-zoo3 means "eval env kwargs = env kwargs unless --eval-env-kwargs is given", but leaves the
             # eval env without the entry's env_kwargs when none are given on the command line: the

@@ -34,20 +34,21 @@ InvertedPendulum-v5:
   n_rollouts: 100000                  # [cfg] rollout_batch_size 100e3 start states per refit
   rollout_length: 1                   # [cfg] rollout_schedule [1, 15, 1, 1]: k = 1 throughout
   model_retain_refits: 1              # [cfg] model_retain_epochs 1 x epoch_length 250 / model_train_freq 250
-  ensemble_size: 7                    # [cfg] num_networks 7
-  n_elites: 5                         # [cfg] num_elites 5 (one elite drawn per sample and step)
-  model_net_arch: [200, 200, 200, 200]  # [model] 4 hidden layers (hidden_dim 200), swish (the default activation)
-  model_learning_rate: !!float 1e-3   # [model] Adam, learning rate 1e-3
-  model_weight_decay: !!float 5e-5    # [approx] MBPO: L2 decay per layer 2.5e-5, 5e-5, 7.5e-5, 7.5e-5, 1e-4 (output); ours: one value for every parameter
-  model_batch_size: 256               # [model]
-  holdout_ratio: 0.2                  # [model] 20% holdout ...
-  model_holdout_eval_size: 5000       # [approx] ... of at most 5,000 samples (max_logging), the rest trained on; ours trains on the 80% and evaluates 5,000 of the holdout
-  model_epoch_size: null              # [model] an epoch is one pass over the training split
-  model_patience: 6                   # [model] stop when epochs_since_update > 5
-  model_max_epochs: 1000              # [approx] MBPO: no cap (max_epochs None, max_model_t None); ours must have one
-  model_first_fit_patience: 6         # [model] the same rule for the first fit
-  model_first_fit_max_epochs: 1000    # [approx] as model_max_epochs
-  model_prefit_baseline: false        # [model] the snapshots start at 1e10 at every fit: each member's first epoch always counts as an improvement
+  model_kwargs:
+    ensemble_size: 7                 # [cfg] num_networks 7
+    n_elites: 5                      # [cfg] num_elites 5 (one elite drawn per sample and step)
+    net_arch: [200, 200, 200, 200]   # [model] 4 hidden layers (hidden_dim 200), swish (the default activation)
+    learning_rate: !!float 1e-3      # [model] Adam, learning rate 1e-3
+    weight_decay: !!float 5e-5       # [approx] MBPO: L2 decay per layer 2.5e-5, 5e-5, 7.5e-5, 7.5e-5, 1e-4 (output); ours: one value for every parameter
+    batch_size: 256                  # [model]
+    holdout_ratio: 0.2               # [model] 20% holdout ...
+    holdout_eval_size: 5000          # [approx] ... of at most 5,000 samples (max_logging), the rest trained on; ours trains on the 80% and evaluates 5,000 of the holdout
+    epoch_size: null                 # [model] an epoch is one pass over the training split
+    patience: 6                      # [model] stop when epochs_since_update > 5
+    max_epochs: 1000                 # [approx] MBPO: no cap (max_epochs None, max_model_t None); ours must have one
+    first_fit_patience: 6            # [model] the same rule for the first fit
+    first_fit_max_epochs: 1000       # [approx] as max_epochs
+    prefit_baseline: false           # [model] the snapshots start at 1e10 at every fit: each member's first epoch always counts as an improvement
 
 Hopper-v5:
   n_timesteps: !!float 1.25e5         # [ours] the range of the paper's Fig. 2 for Hopper (the config's n_epochs is 1000, i.e. 1M steps)
@@ -69,17 +70,18 @@ Hopper-v5:
   n_rollouts: 100000                  # [cfg] rollout_batch_size 100e3
   rollout_length: [20, 150, 1, 15]    # [cfg] rollout_schedule: k from 1 (epoch 20) to 15 (epoch 150), epochs of 1000 steps (epoch_length 1000)
   model_retain_refits: 4              # [cfg] model_retain_epochs 1 x epoch_length 1000 / model_train_freq 250 (FIFO)
-  ensemble_size: 7                    # [cfg]
-  n_elites: 5                         # [cfg]
-  model_net_arch: [200, 200, 200, 200]  # [model]
-  model_learning_rate: !!float 1e-3   # [model]
-  model_weight_decay: !!float 5e-5    # [approx] see InvertedPendulum-v5
-  model_batch_size: 256               # [model]
-  holdout_ratio: 0.2                  # [model]
-  model_holdout_eval_size: 5000       # [approx] see InvertedPendulum-v5
-  model_epoch_size: null              # [model]
-  model_patience: 6                   # [model]
-  model_max_epochs: 1000              # [approx]
-  model_first_fit_patience: 6         # [model]
-  model_first_fit_max_epochs: 1000    # [approx]
-  model_prefit_baseline: false        # [model]
+  model_kwargs:
+    ensemble_size: 7                 # [cfg]
+    n_elites: 5                      # [cfg]
+    net_arch: [200, 200, 200, 200]   # [model]
+    learning_rate: !!float 1e-3      # [model]
+    weight_decay: !!float 5e-5       # [approx] see InvertedPendulum-v5
+    batch_size: 256                  # [model]
+    holdout_ratio: 0.2               # [model]
+    holdout_eval_size: 5000          # [approx] see InvertedPendulum-v5
+    epoch_size: null                 # [model]
+    patience: 6                      # [model]
+    max_epochs: 1000                 # [approx]
+    first_fit_patience: 6            # [model]
+    first_fit_max_epochs: 1000       # [approx]
+    prefit_baseline: false           # [model]
