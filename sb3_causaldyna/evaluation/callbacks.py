@@ -11,6 +11,7 @@ import gymnasium as gym
 import pandas as pd
 from stable_baselines3.common.callbacks import BaseCallback
 
+from sb3_causaldyna.common.atomic import atomic_path
 from sb3_causaldyna.evaluation.experimental_protocols import check_protocol, infer_protocol, learning_curve_plan
 from sb3_causaldyna.evaluation.fractional_success import LAST_N_STEPS, evaluate_plan_details
 
@@ -30,9 +31,8 @@ def make_eval_env(source: EnvSource, env_kwargs: Mapping[str, Any] | None = None
 
 def write_csv_atomic(path: str | os.PathLike, frame: pd.DataFrame) -> None:
     """Write a DataFrame as CSV through a temporary file and ``os.replace``: a kill mid-write keeps the old file."""
-    tmp = f"{os.fspath(path)}.tmp"
-    frame.to_csv(tmp, index=False)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        frame.to_csv(tmp, index=False)
 
 
 class FractionalSuccessCallback(BaseCallback):

@@ -52,6 +52,7 @@ from typing import Any
 import pandas as pd
 from stable_baselines3.common.callbacks import BaseCallback
 
+from sb3_causaldyna.common.atomic import fsync_path
 from sb3_causaldyna.common.hyperparams import EVAL_SEED
 from sb3_causaldyna.evaluation.callbacks import FractionalSuccessCallback
 from sb3_causaldyna.evaluation.fractional_success import sweep_fractional_success
@@ -65,7 +66,6 @@ from sb3_causaldyna.experiments.control import (
     stop_requested,
 )
 from sb3_causaldyna.experiments.records import (
-    fsync_path,
     machine_description,
     read_json,
     software_versions,
@@ -300,26 +300,13 @@ class CheckpointStore:
         tmp = self.directory / f".{final.name}.tmp"
         shutil.rmtree(tmp, ignore_errors=True)
         tmp.mkdir()
-        model.save(tmp / "model.zip")
-        model.save_replay_buffer(tmp / "replay_buffer.pkl")
-        write_csv(tmp / "curve.csv", curve)
-        files = {}
-        for name in CHECKPOINT_FILES:
-            fsync_path(tmp / name)
-            files[name] = {"size": (tmp / name).stat().st_size, "sha256": _sha256(tmp / name)}
-        info = {
-            "num_timesteps": step,
-            "n_evaluations": len(curve),
-            "episodes": int(getattr(model, "_episode_num", 0)),
-            "n_updates": int(getattr(model, "_n_updates", 0)),
-            "replay_buffer_size": int(model.replay_buffer.size()) if getattr(model, "replay_buffer", None) is not None else None,
-            "wall_time_s": float(wall_time_s),
-            "saved_at": time.strftime("%Y-%m-%dT%H:%M:%S"),
-            "files": files,
-        }
-        write_json(tmp / CHECKPOINT_INFO, info)
-        fsync_path(tmp)
-        os.replace(tmp, final)
+        try:
+            info = self._write(tmp, model, curve, step, wall_time_s)
+            os.replace(tmp, final)
+        except BaseException:
+            # An interrupt or a full disk mid-write: the previous checkpoints stay, the partial one goes.
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
         fsync_path(self.directory)
         checkpoint = Checkpoint(final, info)
         kept = [checkpoint]
@@ -330,6 +317,33 @@ class CheckpointStore:
         write_json(self.directory / "state.json", state)
         self._prune({c.directory.name for c in kept})
         return checkpoint
+
+    @staticmethod
+    def _write(folder: Path, model: Any, curve: pd.DataFrame, step: int, wall_time_s: float) -> dict[str, Any]:
+        """Write the files of a checkpoint into ``folder`` and flush them to disk.
+
+        :return: the checkpoint's info (also written to ``folder / CHECKPOINT_INFO``).
+        """
+        model.save(folder / "model.zip")
+        model.save_replay_buffer(folder / "replay_buffer.pkl")
+        write_csv(folder / "curve.csv", curve)
+        files = {}
+        for name in CHECKPOINT_FILES:
+            fsync_path(folder / name)
+            files[name] = {"size": (folder / name).stat().st_size, "sha256": _sha256(folder / name)}
+        info = {
+            "num_timesteps": step,
+            "n_evaluations": len(curve),
+            "episodes": int(getattr(model, "_episode_num", 0)),
+            "n_updates": int(getattr(model, "_n_updates", 0)),
+            "replay_buffer_size": int(model.replay_buffer.size()) if getattr(model, "replay_buffer", None) is not None else None,
+            "wall_time_s": float(wall_time_s),
+            "saved_at": time.strftime("%Y-%m-%dT%H:%M:%S"),
+            "files": files,
+        }
+        write_json(folder / CHECKPOINT_INFO, info)
+        fsync_path(folder)
+        return info
 
     @staticmethod
     def _entry(checkpoint: Checkpoint) -> dict[str, Any]:

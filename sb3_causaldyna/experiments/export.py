@@ -17,6 +17,7 @@ import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
+from sb3_causaldyna.common.atomic import atomic_path
 from sb3_causaldyna.experiments.analysis import MODEL_ERROR_FILE
 from sb3_causaldyna.experiments.control import RunnerError
 from sb3_causaldyna.experiments.records import read_experiment_record, read_json
@@ -102,10 +103,8 @@ def _first_session(cell: Path) -> str | None:
 
 def _copy(src: Path, dst: Path) -> None:
     """Copy one file atomically (a temporary file beside ``dst``, then ``os.replace``), keeping its modification time."""
-    dst.parent.mkdir(parents=True, exist_ok=True)
-    tmp = dst.with_name(dst.name + ".tmp")
-    shutil.copy2(src, tmp)
-    os.replace(tmp, dst)
+    with atomic_path(dst, durable=False) as tmp:
+        shutil.copy2(src, tmp)
 
 
 def export_experiment(

@@ -16,6 +16,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+from sb3_causaldyna.common.atomic import atomic_path
 from sb3_causaldyna.evaluation.callbacks import write_csv_atomic as write_csv  # noqa: F401  (one implementation)
 from sb3_causaldyna.experiments.control import RunnerError
 
@@ -103,26 +104,10 @@ def to_jsonable(value: Any) -> Any:
 
 def write_json(path: str | os.PathLike, data: Mapping[str, Any]) -> None:
     """Write ``data`` as indented JSON, atomically and flushed to disk (non-JSON values become their ``repr``, NaN becomes null)."""
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w") as f:
+    # (atomic_path flushes the file to disk before the rename; a failed write leaves no .tmp behind.)
+    with atomic_path(path) as tmp, open(tmp, "w") as f:
         json.dump(to_jsonable(data), f, indent=2, sort_keys=False)
         f.write("\n")
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
-def fsync_path(path: str | os.PathLike) -> None:
-    """Flush a file, or a folder's entries, to disk (so that a rename after it never exposes a file the disk lost)."""
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    except OSError:  # some file systems cannot fsync a folder; the file data was flushed already
-        if Path(path).is_file():
-            raise
-    finally:
-        os.close(fd)
 
 
 def read_json(path: str | os.PathLike) -> dict[str, Any] | None:

@@ -5,13 +5,14 @@ branches through one hook, :meth:`MBPO._branch_start_states`."""
 
 from __future__ import annotations
 
+import io
 import json
 import math
 import pathlib
 import time
 import warnings
 import zipfile
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
@@ -23,6 +24,7 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedul
 from stable_baselines3.common.vec_env import VecEnv
 from torch import nn
 
+from sb3_causaldyna.common.atomic import write_zip_atomically
 from sb3_causaldyna.common.batch_mix import MixedReplayView
 from sb3_causaldyna.common.checks import check_finite_transitions, check_int
 from sb3_causaldyna.common.dynamics.model import DynamicsModel
@@ -185,6 +187,8 @@ class MBPO(SAC):
     rollout_chunk_size: int = 4096
     #: Whether the class has counterfactual rollouts (CausalDyna); decides which saved files it loads.
     has_counterfactual_rollouts: ClassVar[bool] = False
+    #: ``save`` writes atomically (:func:`~sb3_causaldyna.common.atomic.save_atomically` need not wrap it).
+    saves_atomically: ClassVar[bool] = True
 
     def __init__(
         self,
@@ -860,6 +864,23 @@ class MBPO(SAC):
         return stats
 
     # ------------------------------------------------------------------------------ save / load
+    def save(
+        self,
+        path: str | pathlib.Path | io.BufferedIOBase,
+        exclude: Iterable[str] | None = None,
+        include: Iterable[str] | None = None,
+    ) -> None:
+        """SB3's ``save``, written atomically: to a temporary file beside ``path``, renamed onto it once
+        complete and flushed to disk (:func:`~sb3_causaldyna.common.atomic.write_zip_atomically`), so an
+        interrupt or a full disk mid-write leaves the previous file at ``path`` intact (and no partial
+        temporary file).
+
+        :param path: where to save (``.zip`` appended when it has no suffix, as SB3 does), or a file object.
+        :param exclude: attributes not to save, in addition to the default ones.
+        :param include: attributes to save although they are excluded by default.
+        """
+        write_zip_atomically(lambda target: super(MBPO, self).save(target, exclude=exclude, include=include), path)
+
     def _excluded_save_params(self) -> list[str]:
         # _reward_fn / _termination may hold the env's bound methods: resolved again at every refit.
         return [

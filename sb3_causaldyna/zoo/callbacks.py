@@ -8,6 +8,8 @@ from typing import Any
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
 
+from sb3_causaldyna.common.atomic import save_atomically
+
 #: The ``info`` key of an episode's last step holding its fractional success (the paper's episode FSR).
 EPISODE_FSR_KEY = "episode_fractional_success"
 
@@ -92,7 +94,8 @@ class FractionalSuccessEvalCallback(EvalCallback):
             if self.verbose >= 1:
                 print("New best mean fractional success!" if self._fsr_buffer else "New best mean reward!")
             if self.fsr_best_model_save_path is not None:
-                self.model.save(os.path.join(self.fsr_best_model_save_path, "best_model"))
+                # Atomically: an interrupt mid-write must not destroy the best model so far.
+                save_atomically(self.model, os.path.join(self.fsr_best_model_save_path, "best_model"))
             self.best_score = score
             if self.fsr_callback_on_new_best is not None:
                 continue_training = self.fsr_callback_on_new_best.on_step() and continue_training

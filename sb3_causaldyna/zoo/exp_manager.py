@@ -49,6 +49,7 @@ from stable_baselines3.common import logger as sb3_logger
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.vec_env import VecEnv
 
+from sb3_causaldyna.common.atomic import atomic_path, save_atomically
 from sb3_causaldyna.common.hyperparams import EVAL_SEED, GROUP_LABELS, ZOO, check_entry, hyperparams_file
 from sb3_causaldyna.evaluation import evaluate_plan, infer_protocol, learning_curve_plan, make_eval_env
 from sb3_causaldyna.zoo import tuning
@@ -409,7 +410,23 @@ class CausalDynaExperimentManager(ExperimentManager):
 
     # ------------------------------------------------------------------------------ final evaluation
     def save_trained_model(self, model: BaseAlgorithm) -> None:
-        super().save_trained_model(model)
+        """rl-zoo3's ``save_trained_model`` (the model, its replay buffer with ``--save-replay-buffer``,
+        the ``VecNormalize`` statistics), each file written atomically
+        (:mod:`sb3_causaldyna.common.atomic`): an interrupt or a full disk keeps the previous file; then
+        the final evaluation."""
+        print(f"Saving to {self.save_path}")
+        save_atomically(model, f"{self.save_path}/{self.env_name}")
+        if hasattr(model, "save_replay_buffer") and self.save_replay_buffer:
+            print("Saving replay buffer")
+            with atomic_path(os.path.join(self.save_path, "replay_buffer.pkl")) as tmp:
+                model.save_replay_buffer(tmp)
+        if self.normalize:
+            # The running averages, which evaluating the agent needs.
+            vec_normalize = model.get_vec_normalize_env()
+            if vec_normalize is None:
+                raise ValueError("normalize is set but the model has no VecNormalize env to save the statistics of")
+            with atomic_path(os.path.join(self.params_path, "vecnormalize.pkl")) as tmp:
+                vec_normalize.save(tmp)
         if self.final_eval_episodes > 0:
             self.final_fractional_success = self.evaluate_final_model(model)
         print(f"Saved model: {self.save_path}/{self.env_name}.zip")
@@ -441,6 +458,6 @@ class CausalDynaExperimentManager(ExperimentManager):
             n_episodes = sum(n for n, weight in zip(plan.episodes, plan.groups[group], strict=True) if weight > 0)
             print(f"Final mean fractional success ({n_episodes} episodes, {GROUP_LABELS.get(group, group)}): {value:.2f}")
         result = {"protocol": protocol, "n_episodes": plan.n_episodes, "seed": EVAL_SEED, "fractional_success": fsr}
-        with open(os.path.join(self.save_path, FINAL_EVAL_FILE), "w") as f:
+        with atomic_path(os.path.join(self.save_path, FINAL_EVAL_FILE)) as tmp, open(tmp, "w") as f:
             json.dump(result, f, indent=2)
         return fsr
