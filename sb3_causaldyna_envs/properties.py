@@ -29,6 +29,10 @@ PROPERTY_DOMAINS: dict[str, tuple[str, Any]] = {
 }
 
 
+#: The observation's number format holds a property value intact only as 0 or within these magnitudes.
+_F32_TINY, _F32_MAX = float(np.finfo(np.float32).tiny), float(np.finfo(np.float32).max)
+
+
 class PropertyDistribution(ABC):
     """A distribution of one scalar property."""
 
@@ -46,13 +50,22 @@ class PropertyDistribution(ABC):
         """Values that must all lie in a property's domain for the distribution to be valid."""
 
     def validate(self, name: str, parameter: str | None = None) -> PropertyDistribution:
-        """Raise ``ValueError`` if any value this distribution can produce is invalid for ``name``.
+        """Raise ``ValueError`` if any value this distribution can produce is invalid for ``name``, or is
+        not representable in the float32 observation (it overflows, or underflows to a denormal or 0).
 
         :param name: the property name (``"mass"``, ``"friction"``, ...).
         :param parameter: the parameter to name in the error (defaults to ``name``).
         :return: ``self``, for chaining.
         """
         parameter = parameter or name
+        for value in self.values_to_check():
+            problem = _float32_problem(float(value))
+            if problem is not None:
+                rule = f" ({PROPERTY_DOMAINS[name][0]})" if name in PROPERTY_DOMAINS else ""
+                raise ValueError(
+                    f"{parameter}={self!r}: the value {value!r} of property {name!r} {problem}; allowed is 0 or a "
+                    f"magnitude in [{_F32_TINY:.4g}, {_F32_MAX:.4g}]{rule}, as the observation is float32"
+                )
         if name not in PROPERTY_DOMAINS:
             return self
         rule, ok = PROPERTY_DOMAINS[name]
@@ -203,6 +216,17 @@ def as_distribution(spec: DistributionLike, name: str = "property", parameter: s
     else:
         raise ValueError(f"{parameter}={spec!r}: expected a number, a PropertyDistribution or a dict form")
     return dist.validate(name, parameter)
+
+
+def _float32_problem(value: float) -> str | None:
+    """Why ``value`` does not survive the float32 observation intact (``None`` when it does)."""
+    magnitude = abs(value)
+    if magnitude > _F32_MAX:
+        return "overflows float32 (it would be observed as inf)"
+    if 0 < magnitude < _F32_TINY:
+        # A denormal loses precision, and below ~1.4e-45 it is observed as 0 (a mass of 0, 1 / m = inf).
+        return "is below float32's smallest normal value (it would be observed as a denormal or as 0)"
+    return None
 
 
 def _finite(field: str, value: Any) -> float:

@@ -54,6 +54,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_causaldyna.common.atomic import fsync_path
 from sb3_causaldyna.common.hyperparams import EVAL_SEED
+from sb3_causaldyna.common.non_finite import refuse_non_finite_save
 from sb3_causaldyna.evaluation.callbacks import FractionalSuccessCallback
 from sb3_causaldyna.evaluation.fractional_success import sweep_fractional_success
 from sb3_causaldyna.evaluation.metrics import auc_ratio, summarize_sweep
@@ -324,6 +325,8 @@ class CheckpointStore:
 
         :return: the checkpoint's info (also written to ``folder / CHECKPOINT_INFO``).
         """
+        # Never a checkpoint of non-finite weights (SAC's included, which saves without the package's check).
+        refuse_non_finite_save(model, f"the checkpoint at step {step} in {folder.parent}")
         model.save(folder / "model.zip")
         model.save_replay_buffer(folder / "replay_buffer.pkl")
         write_csv(folder / "curve.csv", curve)

@@ -32,6 +32,14 @@ from sb3_causaldyna.common.dynamics.trainer import FitResult
 from sb3_causaldyna.common.fused_sac import fast_path_supported, fused_sac_train, set_optimizer_impl
 from sb3_causaldyna.common.model_buffer import ModelReplayBuffer
 from sb3_causaldyna.common.model_env import REWARD_FROM, ModelEnv
+from sb3_causaldyna.common.non_finite import (
+    SAC_LOSSES,
+    NonFiniteError,
+    check_update,
+    parameter_screen,
+    raise_if_update_non_finite,
+    refuse_non_finite_save,
+)
 from sb3_causaldyna.common.observation_roles import ObservationRoles, resolve_observation_roles
 from sb3_causaldyna.common.precision import PRECISIONS, autocast, float32_layers, sac_output_layers
 from sb3_causaldyna.common.real_buffer import real_terminal_count, real_transitions
@@ -189,6 +197,13 @@ class MBPO(SAC):
     has_counterfactual_rollouts: ClassVar[bool] = False
     #: ``save`` writes atomically (:func:`~sb3_causaldyna.common.atomic.save_atomically` need not wrap it).
     saves_atomically: ClassVar[bool] = True
+    #: Saved tensors that may be infinite by design (the model's bounds, the holdout error of a member
+    #: never evaluated): a save refuses a NaN there, and any non-finite value elsewhere.
+    infinite_by_design: ClassVar[tuple[str, ...]] = (
+        "dynamics_model.obs_low",
+        "dynamics_model.obs_high",
+        "dynamics_model.ensemble.holdout_error",
+    )
 
     def __init__(
         self,
@@ -675,8 +690,20 @@ class MBPO(SAC):
                 self.replay_buffer = mixed  # type: ignore[assignment]
                 try:
                     super().train(gradient_steps, batch_size)
+                except ValueError as exc:
+                    # SB3's actor builds a torch Normal, which refuses a NaN mean naming no cause: name it.
+                    raise_if_update_non_finite(self, gradient_steps, {}, cause=exc, counted=False)
+                    raise
                 finally:
                     self.replay_buffer = real_buffer
+                if gradient_steps > 0:
+                    # SB3 logged the call's mean losses (host floats): one synchronisation more per call, for the screen.
+                    logged = {
+                        name: self.logger.name_to_value[f"train/{name}"]
+                        for name in SAC_LOSSES
+                        if f"train/{name}" in self.logger.name_to_value
+                    }
+                    check_update(self, gradient_steps, [*logged.values(), float(parameter_screen(self))], logged)
         self.timings["policy_update"] += time.perf_counter() - start
         for key, seconds in self.timings.items():
             self.logger.record(f"time/{key}_s", seconds)
@@ -734,6 +761,16 @@ class MBPO(SAC):
         )
         first = self._first_fit_pending
         fit = self.fit_model(obs, actions, next_obs, rewards)
+        if fit.skipped_updates and not fit.updates:
+            # Every minibatch non-finite: the ensemble learned nothing from the data, and would run its
+            # rollouts on stale (or, at the first fit, random) weights as if it had.
+            raise NonFiniteError(
+                f"{type(self).__name__}: the model fit at num_timesteps={self.num_timesteps} took no optimiser step: "
+                f"the loss of each of its {fit.skipped_updates} minibatches was non-finite (its weights and optimiser "
+                "state are as before the fit). The real data is finite (it is checked where it enters the replay "
+                "buffer) but of a magnitude that overflows float32 in the model's normalisation or loss: an "
+                "observation or reward near 3.4e38, or a spread of values beyond float32's range."
+            )
         self.timings["model_fit"] += time.perf_counter() - start
         self._last_model_fit = self.num_timesteps
         self.n_model_fits += 1
@@ -873,12 +910,14 @@ class MBPO(SAC):
         """SB3's ``save``, written atomically: to a temporary file beside ``path``, renamed onto it once
         complete and flushed to disk (:func:`~sb3_causaldyna.common.atomic.write_zip_atomically`), so an
         interrupt or a full disk mid-write leaves the previous file at ``path`` intact (and no partial
-        temporary file).
+        temporary file). A model holding a NaN or inf is refused
+        (:class:`~sb3_causaldyna.common.non_finite.NonFiniteError`), writing nothing.
 
         :param path: where to save (``.zip`` appended when it has no suffix, as SB3 does), or a file object.
         :param exclude: attributes not to save, in addition to the default ones.
         :param include: attributes to save although they are excluded by default.
         """
+        refuse_non_finite_save(self, f"{type(self).__name__}.save({path!r})")
         write_zip_atomically(lambda target: super(MBPO, self).save(target, exclude=exclude, include=include), path)
 
     def _excluded_save_params(self) -> list[str]:

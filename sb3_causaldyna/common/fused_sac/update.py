@@ -14,7 +14,9 @@ on the parameters as ``SAC.train``, except for work whose result SB3 throws away
 - the entropy coefficient's gradient, ``-mean(log_prob + target_entropy)``, is set directly
   rather than computed by an autograd pass over one scalar (SB3's optimiser still steps on it;
   bit-identical for power-of-2 batch sizes, last-bit rounding otherwise);
-- losses are kept as tensors and logged once per call (no per-step ``.item()``);
+- losses are kept as tensors and logged once per call (no per-step ``.item()``); a non-finite loss, or a
+  non-finite parameter after the call, raises :class:`~sb3_causaldyna.common.non_finite.NonFiniteError`
+  naming the step (checked on the logged means and a sum of the parameters, in the same transfer);
 - the target update is one ``torch._foreach`` multiply-add over all parameters (the same two
   operations per tensor as ``polyak_update``);
 - fused Adam optimisers (:func:`~sb3_causaldyna.common.fused_sac.adam.set_optimizer_impl`) are
@@ -44,6 +46,7 @@ from stable_baselines3.common.vec_env import VecNormalize
 from torch.nn import functional as F
 
 from sb3_causaldyna.common.fused_sac.adam import AdamKernelStep
+from sb3_causaldyna.common.non_finite import check_update, parameter_screen
 from sb3_causaldyna.common.samples import split_samples
 from sb3_causaldyna.common.squashed_gaussian import actor_sample
 
@@ -173,8 +176,12 @@ def fused_sac_train(
     logged = {"train/ent_coef": ent_coefs, "train/actor_loss": actor_losses, "train/critic_loss": critic_losses}
     if ent_coef_losses:
         logged["train/ent_coef_loss"] = ent_coef_losses
-    # One device-to-host transfer for all the means (on a GPU each float() would be a synchronisation of its own).
-    means = th.stack([th.stack(values).mean() for values in logged.values()]).tolist()
+    # One device-to-host transfer for all the means (on a GPU each float() would be a synchronisation of its own),
+    # with the parameter screen of the non-finite guard: a NaN or inf loss makes its mean non-finite, a
+    # non-finite parameter the screen, and only then are the per-step losses read to name the step.
+    per_step = {key: th.stack(values) for key, values in logged.items()}
+    *means, screen = th.stack([*(values.mean() for values in per_step.values()), parameter_screen(model)]).tolist()
+    check_update(model, gradient_steps, [*means, screen], {key[len("train/") :]: v for key, v in per_step.items()})
     for key, mean in zip(logged, means, strict=True):
         logger.record(key, mean)
 
