@@ -6,9 +6,12 @@ killed or interrupted run as separate processes, the others in this process.
 
 from __future__ import annotations
 
+import contextlib
+import os
 import shutil
 import signal
 import sys
+import time
 from pathlib import Path
 
 import gymnasium as gym
@@ -310,3 +313,47 @@ def test_ray_backend_without_ray_says_how_to_install_it(tmp_path, capsys, monkey
     assert main(["ood", "--env", "PuckMass-v0", "--algos", "sac", "-n", "200", "-f", str(out), "--backend", "ray"]) == 2
     err = capsys.readouterr().err
     assert "pip install 'sb3-causaldyna[ray]'" in err and err.count("\n") == 1 and not out.exists()
+
+
+def _alive(pid: int) -> bool:
+    """Whether process ``pid`` runs (a zombie, which an init that never reaps keeps, does not)."""
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (FileNotFoundError, ProcessLookupError):
+        return False
+    return state not in ("Z", "X")
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the workers learn of a dead runner by PR_SET_PDEATHSIG")
+def test_sigkill_of_the_runner_checkpoints_each_worker_once_and_the_workers_exit(tmp_path):
+    """Issue 37.3: SIGKILL of the runner (``--n-jobs 2``), then a second SIGTERM to each worker: every worker
+    checkpoints once (the second signal does not abort it) and exits (none is left re-parented to init)."""
+    out = tmp_path / "exp"
+    args = ["ood", "--env", "PuckMass-v0", "--algos", "sac", "causaldyna", "--seed", "0", "-n", "20000", "-f", str(out)]
+    args += ["--eval-freq", "100", "--eval-episodes", "1", "--sweep-episodes", "1", "--n-jobs", "2", "--no-report", *TINY_ARGS]
+    proc = cli(args)
+    cells = [out / "sac" / "seed_0", out / "causaldyna" / "seed_0"]
+    workers: list[int] = []
+    try:
+        wait_for(lambda: all((c / "learning_curve.csv").is_file() and len(curve_rows(c)) >= 2 for c in cells), proc, timeout=180)
+        workers = [read(c / "result.json")["sessions"][-1]["pid"] for c in cells]
+        proc.kill()
+        proc.wait()
+        for pid in workers:  # the kernel's SIGTERM (PR_SET_PDEATHSIG), then another
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGTERM)
+        deadline = time.monotonic() + 120
+        while any(_alive(pid) for pid in workers) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert not [pid for pid in workers if _alive(pid)], "a worker outlived its runner"
+    finally:
+        proc.kill()
+        proc.wait()
+        for pid in workers:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+    for cell in cells:
+        result = read(cell / "result.json")
+        assert result["status"] == "interrupted" and result["interrupted_by"] == "SIGTERM", result.get("interrupted_by")
+        # the checkpoint of the stop: at the step where it stopped, not an older one
+        assert checkpoint_counts(cell)[:2] == (result["resumes_from"],) * 2 and result["resumes_from"] >= 100

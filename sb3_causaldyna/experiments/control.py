@@ -10,6 +10,9 @@
   signal aborts at once (the cells keep their previous checkpoint). The runner also writes a stop file into the
   experiment folder (:data:`STOP_FILE`): cells that run in other processes or on other machines (Ray)
   poll it, at most once a second.
+- Local worker processes (:func:`ignore_sigint_and_die_with_parent`) checkpoint once however many signals
+  arrive (their runner aborts them with SIGKILL, never with a second signal), and exit when their runner
+  dies: at once when idle, after the current cell's checkpoint otherwise (:func:`worker_task`).
 """
 
 from __future__ import annotations
@@ -20,6 +23,7 @@ import os
 import platform
 import signal
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -35,6 +39,8 @@ except ImportError:  # not on a POSIX system: no locking (a warning says so)
 STOP_FILE = ".stop-requested"
 #: Seconds between two looks at the stop file.
 STOP_FILE_POLL_S = 1.0
+#: Seconds between two looks of a local worker process at its runner.
+PARENT_POLL_S = 1.0
 
 SIGNAL_NAMES = {signal.SIGINT: "SIGINT", signal.SIGTERM: "SIGTERM"}
 
@@ -138,6 +144,11 @@ class _StopState:
         self._next_poll = 0.0
         self.on_first: Callable[[str], None] | None = None
         self.installed = False
+        #: whether a signal after the first aborts (``KeyboardInterrupt``); not in a local worker process.
+        self.repeat_aborts = True
+        #: a local worker process's parent (its runner), and whether it runs a cell now.
+        self.parent_pid: int | None = None
+        self.busy = False
 
 
 _STATE = _StopState()
@@ -189,6 +200,10 @@ def _handle(signum: int, frame: FrameType | None) -> None:
         if _STATE.on_first is not None:
             _STATE.on_first(name)
         return
+    if not _STATE.repeat_aborts:
+        # A worker: the first signal's checkpoint is under way, and a second (SIGTERM from its dying runner
+        # and from a user, say) must not abort it; its runner aborts a worker with SIGKILL.
+        return
     raise KeyboardInterrupt(f"{name} received again: stopping at once")
 
 
@@ -235,11 +250,53 @@ def ignore_sigint_and_die_with_parent() -> None:
     """For worker processes: Ctrl-C reaches the whole process group, but a cell handles it itself
     (:func:`handle_stop_signals`) and an idle worker must not die with a traceback; and when the
     runner process dies (even by SIGKILL), the kernel sends the worker SIGTERM, so its cell checkpoints and stops.
+
+    A signal after the first does not abort the worker's cell (its checkpoint is written once), and a
+    thread watches the parent: when it is gone, an idle worker exits at once and a busy one asks its
+    cell to stop (where no SIGTERM came, off Linux), then exits after it (:func:`worker_task`), so no
+    orphaned worker keeps its memory (and the runner's resource tracker) alive.
     """
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _STATE.repeat_aborts = False
+    _STATE.parent_pid = os.getppid()
     if sys.platform.startswith("linux"):
         import ctypes
 
         with contextlib.suppress(OSError, AttributeError):
             libc = ctypes.CDLL(None, use_errno=True)
             libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    threading.Thread(target=_watch_parent, name="watch-runner", daemon=True).start()
+
+
+def _parent_died() -> bool:
+    """Whether this worker's runner is gone (the worker was re-parented)."""
+    return _STATE.parent_pid is not None and os.getppid() != _STATE.parent_pid
+
+
+def _exit_orphan() -> None:
+    """End an orphaned worker: nobody waits for its results, and its task queue never ends."""
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(Exception):
+            stream.flush()
+    os._exit(0)
+
+
+def _watch_parent() -> None:
+    while True:
+        time.sleep(PARENT_POLL_S)
+        if _parent_died():
+            if not _STATE.busy:
+                _exit_orphan()
+            _STATE.reason = _STATE.reason or "runner died"  # the cell checkpoints at its step's end
+
+
+@contextlib.contextmanager
+def worker_task() -> Iterator[None]:
+    """Around a task of a local worker process: when the runner died meanwhile, exit after it."""
+    _STATE.busy = True
+    try:
+        yield
+    finally:
+        _STATE.busy = False
+        if _parent_died():
+            _exit_orphan()

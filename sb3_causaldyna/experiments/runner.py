@@ -64,6 +64,7 @@ from sb3_causaldyna.experiments.control import (
     reset_stop_request,
     stop_requested,
     stop_signal,
+    worker_task,
 )
 from sb3_causaldyna.experiments.export import export_experiment
 from sb3_causaldyna.experiments.records import (
@@ -170,6 +171,12 @@ def _init_worker() -> None:
     ignore_sigint_and_die_with_parent()
 
 
+def _worker_cell(spec: CellSpec, verbose: int) -> dict[str, Any]:
+    """:func:`run_cell` in a local worker process, which exits after it if the runner died meanwhile."""
+    with worker_task():
+        return run_cell(spec, verbose)
+
+
 def _run_local(specs: Sequence[CellSpec], n_jobs: int, verbose: int) -> list[dict[str, Any]]:
     """Run cells, ``n_jobs`` at a time in separate processes (in this process when ``n_jobs == 1``)."""
     if n_jobs <= 1 or len(specs) <= 1:
@@ -183,7 +190,7 @@ def _run_local(specs: Sequence[CellSpec], n_jobs: int, verbose: int) -> list[dic
     results: list[dict[str, Any]] = []
     try:
         with _child_thread_env():
-            futures = [(spec, pool.submit(run_cell, spec, verbose)) for spec in specs]
+            futures = [(spec, pool.submit(_worker_cell, spec, verbose)) for spec in specs]
         for spec, future in futures:
             try:
                 results.append(future.result())
