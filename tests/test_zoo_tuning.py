@@ -8,6 +8,7 @@ They skip when no server binaries can be found, except under CI (``CI`` set), wh
 from __future__ import annotations
 
 import glob
+import json
 import os
 import shutil
 import signal
@@ -260,3 +261,41 @@ def test_killed_worker_trial_is_failed_retried_and_resume_samples_new_parameters
     assert len(set(params)) == len(params), params
     assert _trials_of(study(), resumed.pid, TrialState.COMPLETE), "the resumed worker ran no trial"
     assert len({t.user_attrs[tuning.WORKER_ATTR] for t in trials}) == len(workers) + 1  # every process ran trials
+
+
+# --- a torn last record in the journal (issue 37.4) ----------------------------------------------------------------
+
+
+def _journal_study(path: Path, n_trials: int) -> int:
+    """Open (or create) the study ``s`` in journal ``path``, run ``n_trials`` trials; the number of trials after."""
+    study = optuna.create_study(storage=tuning.open_storage(str(path)), study_name="s", load_if_exists=True)
+    study.optimize(lambda trial: trial.suggest_float("x", 0, 1), n_trials=n_trials)
+    return len(study.trials)
+
+
+@pytest.mark.parametrize("torn", ["cut short", "no line end"])
+def test_a_torn_last_journal_record_is_repaired_before_the_next_append(tmp_path, torn):
+    path = tmp_path / "study.log"
+    assert _journal_study(path, 2) == 2
+    record = b'{"op_code":5,"worker_id":"w","trial_id":1,"user_attr":{"a":1}}'
+    intact = path.read_bytes()
+    # a power loss or a full disk while the next record was written
+    path.write_bytes(intact + (record[:25] if torn == "cut short" else record))
+    with pytest.warns(UserWarning, match=r"study\.log: its last record (was cut short \(25 bytes|lacked its line end)"):
+        assert _journal_study(path, 1) == 3  # the append after the repair does not merge with the torn record
+    assert _journal_study(path, 1) == 4  # and the study still loads
+    data = path.read_bytes()
+    assert all(json.loads(line) for line in data.splitlines())
+    if torn == "no line end":  # a whole record only lacking its line end is kept
+        assert data.startswith(intact + record + b"\n")
+    else:  # the partial one is gone
+        assert data.startswith(intact) and not data[len(intact) :].startswith(record[:25])
+
+
+def test_a_journal_damaged_in_the_middle_is_refused_with_the_fix(tmp_path):
+    path = tmp_path / "study.log"
+    _journal_study(path, 1)
+    lines = path.read_bytes().splitlines(keepends=True)
+    path.write_bytes(b"".join([*lines[:2], b'{"op_code":5,"wor{"op_code":4}\n', *lines[2:]]))
+    with pytest.raises(ValueError, match=r"line 3 is not a journal record .* sed -i '3d' .*study\.log"):
+        tuning.open_storage(str(path))

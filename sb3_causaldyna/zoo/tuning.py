@@ -6,7 +6,8 @@
   was killed or lost its machine) is set to ``FAIL`` by the next worker that starts a trial, then
   queued again with the same parameters (``max_retry`` times, Optuna's
   :class:`~optuna.storages.RetryHeartbeatStaleTrialCallback`). Optuna implements heartbeats for RDB
-  storages only; :class:`JournalFileStorageWithHeartbeat` adds them to the journal file.
+  storages only; :class:`JournalFileStorageWithHeartbeat` adds them to the journal file, and repairs a
+  journal whose last record was cut short before it appends (:func:`repair_torn_record`).
 - :func:`resumed_sampler_seed`: a study resumed with the same ``--seed`` gets a sampler seed of its
   own, so that it does not draw the parameters of the study's first trials again.
 - :func:`comparable_settings` / :func:`check_comparable`: what must be equal for two trials to be
@@ -20,6 +21,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
+import os
 import time
 import warnings
 from collections.abc import Callable, Mapping
@@ -32,6 +34,7 @@ from optuna.exceptions import ExperimentalWarning, UpdateFinishedTrialError
 from optuna.storages import BaseStorage, JournalStorage, RetryHeartbeatStaleTrialCallback
 from optuna.storages._heartbeat import BaseHeartbeat
 from optuna.storages.journal import JournalFileBackend
+from optuna.storages.journal._file import get_lock_file
 from optuna.trial import FrozenTrial, TrialState
 
 #: Seconds between two heartbeats of a running trial (``--heartbeat-interval``). A trial is stale,
@@ -82,7 +85,12 @@ class JournalFileStorageWithHeartbeat(JournalStorage, BaseHeartbeat):
         if grace_period is not None and grace_period < 1:
             raise ValueError(f"grace_period={grace_period!r}: expected a positive integer (seconds) or None")
         Path(path).parent.mkdir(parents=True, exist_ok=True)
-        super().__init__(JournalFileBackend(path))
+        backend = JournalFileBackend(path)
+        repair_torn_record(path, backend)
+        try:
+            super().__init__(backend)
+        except ValueError as exc:  # json.JSONDecodeError included
+            raise _damaged_journal_error(path) from exc
         self.heartbeat_interval = int(heartbeat_interval)
         self.grace_period = int(grace_period) if grace_period is not None else 2 * self.heartbeat_interval
         self.heartbeat_stale_trial_callback = heartbeat_stale_trial_callback
@@ -109,6 +117,79 @@ class JournalFileStorageWithHeartbeat(JournalStorage, BaseHeartbeat):
 
     def get_heartbeat_stale_trial_callback(self) -> Callable[[optuna.Study, FrozenTrial], None] | None:
         return self.heartbeat_stale_trial_callback
+
+
+def repair_torn_record(path: str | Path, backend: JournalFileBackend) -> str | None:
+    """Repair a journal file whose last record was cut short (a power loss or a full disk mid-write).
+
+    Optuna reads such a file (it skips the partial line) but appends the next record onto it, and the
+    merged line makes the study unloadable for good. Under the journal's own lock (a writer that is
+    appending now holds it), a last line without its line end is completed when it is a whole record, and
+    removed otherwise, with a warning.
+
+    :param path: the journal file.
+    :param backend: its Optuna backend (whose lock is taken).
+    :return: what was done (for the warning), or ``None`` when the file ends with a whole record.
+    """
+    with get_lock_file(backend._lock), open(path, "rb+") as f:
+        size = f.seek(0, os.SEEK_END)
+        if size == 0:
+            return None
+        f.seek(size - 1)
+        if f.read(1) == b"\n":
+            return None
+        # The last line, read backwards in blocks (a journal may be large, a record is small).
+        start, block = size, 1 << 16
+        while start > 0:
+            read_from = max(0, start - block)
+            f.seek(read_from)
+            newline = f.read(start - read_from).rfind(b"\n")
+            if newline >= 0:
+                start = read_from + newline + 1
+                break
+            start = read_from
+        f.seek(start)
+        tail = f.read()
+        if _is_record(tail):
+            f.seek(size)
+            f.write(b"\n")
+            done = f"its last record lacked its line end, which was added (the record is kept, {len(tail)} bytes)"
+        else:
+            f.truncate(start)
+            done = f"its last record was cut short ({len(tail)} bytes, not a whole record) and was removed"
+        f.flush()
+        os.fsync(f.fileno())
+    warnings.warn(
+        f"Optuna journal {path}: {done}, so that the next record does not merge with it (a crash or a full disk "
+        "while it was written). The study loads as it was before that record.",
+        stacklevel=3,
+    )
+    return done
+
+
+def _is_record(line: bytes) -> bool:
+    """Whether a journal line holds one whole JSON record."""
+    try:
+        json.loads(line)
+    except ValueError:
+        return False
+    return True
+
+
+def _damaged_journal_error(path: str | Path) -> ValueError:
+    """The error for a journal with a line that is not a record (Optuna says only "Invalid log format")."""
+    with open(path, "rb") as f:
+        bad = next(((n, line) for n, line in enumerate(f, start=1) if not _is_record(line)), None)
+    if bad is None:
+        return ValueError(f"Optuna journal {path}: Optuna cannot read it")
+    number, line = bad
+    shown = line[:80].decode("utf-8", "replace") + ("..." if len(line) > 80 else "")
+    return ValueError(
+        f"Optuna journal {path}: line {number} is not a journal record ({shown!r}), so the study cannot be loaded "
+        "(a record cut short by a crash or a full disk, then appended to by a version without the repair). To load "
+        f"the rest, keep a copy and delete that line: cp {path} {path}.bak && sed -i '{number}d' {path} (the "
+        "records on that line are lost; a trial they belonged to may show an older state)"
+    )
 
 
 def open_storage(
