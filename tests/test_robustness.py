@@ -272,3 +272,51 @@ def test_load_refuses_a_file_without_the_world_model(tmp_path):
                 cut.writestr(name, full.read(name))
     with pytest.raises(ValueError, match=r"cut.zip: this file has no dynamics_model.pth \(the world model's ensemble"):
         MBPO.load(tmp_path / "cut.zip")
+
+
+# ------------------------------------------------------------------------ unreadable files (issue 37)
+@pytest.fixture(scope="module")
+def saved_bytes(tmp_path_factory) -> bytes:
+    path = tmp_path_factory.mktemp("saved") / "model.zip"
+    tiny(MBPO).save(path)
+    return path.read_bytes()
+
+
+@pytest.mark.parametrize("cls", MODEL_BASED)
+def test_load_of_a_missing_file_names_it_not_path_zip_zip(cls, tmp_path):
+    with pytest.raises(FileNotFoundError, match=r"load\(\): no such file: '.*missing\.zip'$") as info:
+        cls.load(tmp_path / "missing.zip")
+    assert ".zip.zip" not in str(info.value)
+    with pytest.raises(FileNotFoundError, match=r"no such file: '.*missing' \(nor .*missing\.zip\)"):
+        cls.load(tmp_path / "missing")
+
+
+@pytest.mark.parametrize(
+    "cut, match",
+    [
+        (100, r"not a zip file \(100 bytes\): truncated, damaged"),
+        # at half the file the directory of a torch part inside it is found: SB3 said `AssertionError: No data found`
+        (0.5, r"truncated or damaged \(\d+ bytes\): its zip directory lists no 'data' part"),
+        (-1, r"not a zip file \(\d+ bytes\): truncated"),
+    ],
+)
+def test_load_of_a_truncated_file_says_so(saved_bytes, tmp_path, cut, match):
+    n = int(len(saved_bytes) * cut) if isinstance(cut, float) else cut % len(saved_bytes)
+    (tmp_path / "cut.zip").write_bytes(saved_bytes[:n])
+    with pytest.raises(ValueError, match=rf"cut\.zip: {match}"):
+        MBPO.load(tmp_path / "cut.zip")
+
+
+def test_load_of_a_damaged_part_names_it_and_never_suggests_loading_unsafely(saved_bytes, tmp_path):
+    damaged = bytearray(saved_bytes)
+    damaged[len(damaged) // 3] ^= 0xFF  # a flipped byte inside a part
+    (tmp_path / "flipped.zip").write_bytes(bytes(damaged))
+    with pytest.raises(ValueError, match=r"flipped\.zip: damaged: its part '[^']+' does not match its checksum"):
+        MBPO.load(tmp_path / "flipped.zip")
+    (tmp_path / "saved.zip").write_bytes(saved_bytes)
+    with zipfile.ZipFile(tmp_path / "saved.zip") as src, zipfile.ZipFile(tmp_path / "garbage.zip", "w") as dst:
+        for name in src.namelist():  # a part replaced by garbage, with a valid checksum
+            dst.writestr(name, b"garbage" * 10 if name == "policy.pth" else src.read(name))
+    with pytest.raises(ValueError, match=r"garbage\.zip: its part 'policy\.pth' is not a tensor file saved by save\(\)") as info:
+        MBPO.load(tmp_path / "garbage.zip")
+    assert "will likely succeed" not in str(info.value)  # torch's hint to load it unsafely

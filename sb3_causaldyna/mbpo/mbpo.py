@@ -5,9 +5,11 @@ branches through one hook, :meth:`MBPO._branch_start_states`."""
 
 from __future__ import annotations
 
+import errno
 import io
 import json
 import math
+import os
 import pathlib
 import time
 import warnings
@@ -957,19 +959,36 @@ class MBPO(SAC):
         clock is adopted with a warning; what the saved ensemble's shape depends on (the entries it
         predicts, its reward head) stays as saved, with a warning where the env differs; an env
         without a reward function for an ensemble without a reward head is refused, as SB3 refuses
-        other spaces."""
+        other spaces.
+
+        A path that does not exist, a file that is truncated or damaged (not a zip, no ``data`` part, a part
+        whose CRC does not match) or holds a part that is not a tensor file raises a ``FileNotFoundError`` /
+        ``ValueError`` naming the file and the part, where SB3 reports ``<path>.zip.zip``, a bare
+        ``AssertionError`` or torch's hint to load unsafely."""
+        if isinstance(path, (str, os.PathLike)):
+            _check_saved_file(cls.__name__, path)
         saved = _saved_archive(path)
         if saved is not None:
             cls._check_saved_parts(*saved, path)
-        return super().load(
-            path,
-            env=env,
-            device=device,
-            custom_objects=custom_objects,
-            print_system_info=print_system_info,
-            force_reset=force_reset,
-            **kwargs,
-        )
+        try:
+            return super().load(
+                path,
+                env=env,
+                device=device,
+                custom_objects=custom_objects,
+                print_system_info=print_system_info,
+                force_reset=force_reset,
+                **kwargs,
+            )
+        except Exception as exc:
+            damaged = _unreadable_part(path) if isinstance(path, (str, os.PathLike)) else None
+            if damaged is None:
+                raise
+            raise ValueError(
+                f"{path}: its part {damaged[0]!r} is not a tensor file saved by save() ({damaged[1]}): the file is "
+                "damaged or was altered, and cannot be loaded as it is (loading it with torch.load(weights_only=False) "
+                "is no fix: the part is not what save() wrote). Load an earlier copy, e.g. the previous checkpoint"
+            ) from exc
 
     @classmethod
     def _check_saved_parts(cls, data: dict[str, Any], names: list[str], path: Any) -> None:
@@ -1029,6 +1048,56 @@ def _feature_map(features: Mapping[Any, Any]) -> dict[int, tuple[str, float, flo
 def _no_counterfactuals(saved: Mapping[str, Any]) -> bool:
     """Whether saved counterfactual settings are MBPO's of version 0.1 (``counterfactual_ratio=0``, no ``M``)."""
     return saved.get("counterfactual_ratio") == 0 and saved.get("counterfactual_space_spec") is None
+
+
+def _zip_candidates(path: str | os.PathLike) -> list[pathlib.Path]:
+    """The files SB3's ``load(path)`` tries: ``path``, then ``path.zip``."""
+    return [pathlib.Path(path), pathlib.Path(f"{os.fspath(path)}.zip")]
+
+
+def _check_saved_file(owner: str, path: str | os.PathLike) -> None:
+    """Refuse a saved model that is missing, not a zip file (truncated, damaged) or holds a damaged part.
+
+    :param owner: the class that loads, for the message.
+    :param path: the path given to ``load()``.
+    :raises FileNotFoundError: when neither ``path`` nor ``path.zip`` exists (SB3 names ``path.zip.zip``).
+    :raises ValueError: naming the file and what is wrong with it.
+    """
+    found = next((p for p in _zip_candidates(path) if p.is_file()), None)
+    if found is None:
+        also = "" if os.fspath(path).endswith(".zip") else f" (nor {os.fspath(path)}.zip)"
+        raise FileNotFoundError(errno.ENOENT, f"{owner}.load(): no such file: {os.fspath(path)!r}{also}")
+    size = found.stat().st_size
+    try:
+        with zipfile.ZipFile(found) as archive:
+            names = archive.namelist()
+            # (A truncated file can show the directory of a torch part inside it, a zip itself: no 'data'.)
+            if "data" not in names:
+                raise ValueError(f"{found}: truncated or damaged ({size} bytes): its zip directory lists no 'data' part")
+            bad = archive.testzip()
+    except zipfile.BadZipFile as exc:
+        raise ValueError(f"{found}: not a zip file ({size} bytes): truncated, damaged, or not saved by save() ({exc})") from None
+    if bad is not None:
+        raise ValueError(f"{found}: damaged: its part {bad!r} does not match its checksum (CRC); load an earlier copy")
+
+
+def _unreadable_part(path: str | os.PathLike) -> tuple[str, str] | None:
+    """The first ``.pth`` part of a saved model that torch cannot load (weights only), and why; ``None`` if all load."""
+    found = next((p for p in _zip_candidates(path) if p.is_file()), None)
+    if found is None:
+        return None
+    try:
+        with zipfile.ZipFile(found) as archive:
+            for name in archive.namelist():
+                if name.endswith(".pth"):
+                    try:
+                        th.load(io.BytesIO(archive.read(name)), map_location="cpu", weights_only=True)
+                    except Exception as exc:
+                        # The first sentence only: torch's message goes on to suggest loading unsafely.
+                        return name, f"{type(exc).__name__}: {str(exc).split('. ')[0].splitlines()[0][:160]}"
+    except (OSError, zipfile.BadZipFile):
+        return None
+    return None
 
 
 def _saved_archive(path: Any) -> tuple[dict[str, Any], list[str]] | None:
