@@ -6,13 +6,16 @@ branches through one hook, :meth:`MBPO._branch_start_states`."""
 from __future__ import annotations
 
 import difflib
+import errno
+import io
 import json
 import math
+import os
 import pathlib
 import time
 import warnings
 import zipfile
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from typing import Any, ClassVar, TypeVar
 
 import gymnasium as gym
@@ -24,6 +27,7 @@ from stable_baselines3.common.save_util import open_path
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.vec_env import VecEnv
 
+from sb3_causaldyna.common.atomic import write_zip_atomically
 from sb3_causaldyna.common.batch_mix import MixedReplayView
 from sb3_causaldyna.common.checks import check_finite_transitions, check_int
 from sb3_causaldyna.common.dynamics.model import DynamicsModel
@@ -37,6 +41,14 @@ from sb3_causaldyna.common.dynamics.trainer import FitResult
 from sb3_causaldyna.common.fused_sac import fast_path_supported, fused_sac_train, set_optimizer_impl
 from sb3_causaldyna.common.model_buffer import ModelReplayBuffer
 from sb3_causaldyna.common.model_env import ModelEnv
+from sb3_causaldyna.common.non_finite import (
+    SAC_LOSSES,
+    NonFiniteError,
+    check_update,
+    parameter_screen,
+    raise_if_update_non_finite,
+    refuse_non_finite_save,
+)
 from sb3_causaldyna.common.observation_roles import ObservationRoles, resolve_observation_roles
 from sb3_causaldyna.common.precision import PRECISIONS, autocast, float32_layers, sac_output_layers
 from sb3_causaldyna.common.real_buffer import real_terminal_count, real_transitions
@@ -194,6 +206,15 @@ class MBPO(SAC):
     rollout_chunk_size: int = 4096
     #: Whether the class has counterfactual rollouts (CausalDyna); decides which saved files it loads.
     has_counterfactual_rollouts: ClassVar[bool] = False
+    #: ``save`` writes atomically (:func:`~sb3_causaldyna.common.atomic.save_atomically` need not wrap it).
+    saves_atomically: ClassVar[bool] = True
+    #: Saved tensors that may be infinite by design (the model's bounds, the holdout error of a member
+    #: never evaluated): a save refuses a NaN there, and any non-finite value elsewhere.
+    infinite_by_design: ClassVar[tuple[str, ...]] = (
+        "dynamics_model.obs_low",
+        "dynamics_model.obs_high",
+        "dynamics_model.ensemble.holdout_error",
+    )
 
     def __init__(
         self,
@@ -605,8 +626,20 @@ class MBPO(SAC):
                 self.replay_buffer = mixed  # type: ignore[assignment]
                 try:
                     super().train(gradient_steps, batch_size)
+                except ValueError as exc:
+                    # SB3's actor builds a torch Normal, which refuses a NaN mean naming no cause: name it.
+                    raise_if_update_non_finite(self, gradient_steps, {}, cause=exc, counted=False)
+                    raise
                 finally:
                     self.replay_buffer = real_buffer
+                if gradient_steps > 0:
+                    # SB3 logged the call's mean losses (host floats): one synchronisation more per call, for the screen.
+                    logged = {
+                        name: self.logger.name_to_value[f"train/{name}"]
+                        for name in SAC_LOSSES
+                        if f"train/{name}" in self.logger.name_to_value
+                    }
+                    check_update(self, gradient_steps, [*logged.values(), float(parameter_screen(self))], logged)
         self.timings["policy_update"] += time.perf_counter() - start
         for key, seconds in self.timings.items():
             self.logger.record(f"time/{key}_s", seconds)
@@ -664,6 +697,16 @@ class MBPO(SAC):
         )
         first = self._first_fit_pending
         fit = self.fit_model(obs, actions, next_obs, rewards)
+        if fit.skipped_updates and not fit.updates:
+            # Every minibatch non-finite: the ensemble learned nothing from the data, and would run its
+            # rollouts on stale (or, at the first fit, random) weights as if it had.
+            raise NonFiniteError(
+                f"{type(self).__name__}: the model fit at num_timesteps={self.num_timesteps} took no optimiser step: "
+                f"the loss of each of its {fit.skipped_updates} minibatches was non-finite (its weights and optimiser "
+                "state are as before the fit). The real data is finite (it is checked where it enters the replay "
+                "buffer) but of a magnitude that overflows float32 in the model's normalisation or loss: an "
+                "observation or reward near 3.4e38, or a spread of values beyond float32's range."
+            )
         self.timings["model_fit"] += time.perf_counter() - start
         self._last_model_fit = self.num_timesteps
         self.n_model_fits += 1
@@ -794,6 +837,25 @@ class MBPO(SAC):
         return stats
 
     # ------------------------------------------------------------------------------ save / load
+    def save(
+        self,
+        path: str | pathlib.Path | io.BufferedIOBase,
+        exclude: Iterable[str] | None = None,
+        include: Iterable[str] | None = None,
+    ) -> None:
+        """SB3's ``save``, written atomically: to a temporary file beside ``path``, renamed onto it once
+        complete and flushed to disk (:func:`~sb3_causaldyna.common.atomic.write_zip_atomically`), so an
+        interrupt or a full disk mid-write leaves the previous file at ``path`` intact (and no partial
+        temporary file). A model holding a NaN or inf is refused
+        (:class:`~sb3_causaldyna.common.non_finite.NonFiniteError`), writing nothing.
+
+        :param path: where to save (``.zip`` appended when it has no suffix, as SB3 does), or a file object.
+        :param exclude: attributes not to save, in addition to the default ones.
+        :param include: attributes to save although they are excluded by default.
+        """
+        refuse_non_finite_save(self, f"{type(self).__name__}.save({path!r})")
+        write_zip_atomically(lambda target: super(MBPO, self).save(target, exclude=exclude, include=include), path)
+
     def _excluded_save_params(self) -> list[str]:
         # _reward_fn / _termination may hold the env's bound methods: resolved again at every refit.
         return [
@@ -832,7 +894,12 @@ class MBPO(SAC):
         predicts, its reward head) stays as saved, with a warning where the env differs; an env
         without a reward function for an ensemble without a reward head is refused, as SB3 refuses
         other spaces. ``model_kwargs=dict(...)`` changes those world-model settings (e.g. the fit's; the
-        ensemble's shape must match the saved one), the others stay as saved."""
+        ensemble's shape must match the saved one), the others stay as saved.
+
+        A path that does not exist, a file that is truncated or damaged (not a zip, no ``data`` part, a part
+        whose CRC does not match) or holds a part that is not a tensor file raises a ``FileNotFoundError`` /
+        ``ValueError`` naming the file and the part, where SB3 reports ``<path>.zip.zip``, a bare
+        ``AssertionError`` or torch's hint to load unsafely."""
         for name in FLAT_MODEL_ARGUMENTS.keys() & kwargs.keys():
             raise ValueError(flat_argument_pointer(name, kwargs[name]))
         # model_kwargs=dict(...) sets those settings (SB3's load sets attributes by their names), the
@@ -840,18 +907,30 @@ class MBPO(SAC):
         given = dict(kwargs.pop("model_kwargs", None) or {})
         settings = resolve_model_kwargs(given)
         kwargs.update({attribute_name(key): settings[key] for key in given})
+        if isinstance(path, (str, os.PathLike)):
+            _check_saved_file(cls.__name__, path)
         saved = _saved_archive(path)
         if saved is not None:
             cls._check_saved_parts(*saved, path)
-        model = super().load(
-            path,
-            env=env,
-            device=device,
-            custom_objects=custom_objects,
-            print_system_info=print_system_info,
-            force_reset=force_reset,
-            **kwargs,
-        )
+        try:
+            model = super().load(
+                path,
+                env=env,
+                device=device,
+                custom_objects=custom_objects,
+                print_system_info=print_system_info,
+                force_reset=force_reset,
+                **kwargs,
+            )
+        except Exception as exc:
+            damaged = _unreadable_part(path) if isinstance(path, (str, os.PathLike)) else None
+            if damaged is None:
+                raise
+            raise ValueError(
+                f"{path}: its part {damaged[0]!r} is not a tensor file saved by save() ({damaged[1]}): the file is "
+                "damaged or was altered, and cannot be loaded as it is (loading it with torch.load(weights_only=False) "
+                "is no fix: the part is not what save() wrote). Load an earlier copy, e.g. the previous checkpoint"
+            ) from exc
         if given:
             model.model_kwargs = {**(model.model_kwargs or {}), **given}
         return model
@@ -914,6 +993,56 @@ def _feature_map(features: Mapping[Any, Any]) -> dict[int, tuple[str, float, flo
 def _no_counterfactuals(saved: Mapping[str, Any]) -> bool:
     """Whether saved counterfactual settings are MBPO's of version 0.1 (``counterfactual_ratio=0``, no ``M``)."""
     return saved.get("counterfactual_ratio") == 0 and saved.get("counterfactual_space_spec") is None
+
+
+def _zip_candidates(path: str | os.PathLike) -> list[pathlib.Path]:
+    """The files SB3's ``load(path)`` tries: ``path``, then ``path.zip``."""
+    return [pathlib.Path(path), pathlib.Path(f"{os.fspath(path)}.zip")]
+
+
+def _check_saved_file(owner: str, path: str | os.PathLike) -> None:
+    """Refuse a saved model that is missing, not a zip file (truncated, damaged) or holds a damaged part.
+
+    :param owner: the class that loads, for the message.
+    :param path: the path given to ``load()``.
+    :raises FileNotFoundError: when neither ``path`` nor ``path.zip`` exists (SB3 names ``path.zip.zip``).
+    :raises ValueError: naming the file and what is wrong with it.
+    """
+    found = next((p for p in _zip_candidates(path) if p.is_file()), None)
+    if found is None:
+        also = "" if os.fspath(path).endswith(".zip") else f" (nor {os.fspath(path)}.zip)"
+        raise FileNotFoundError(errno.ENOENT, f"{owner}.load(): no such file: {os.fspath(path)!r}{also}")
+    size = found.stat().st_size
+    try:
+        with zipfile.ZipFile(found) as archive:
+            names = archive.namelist()
+            # (A truncated file can show the directory of a torch part inside it, a zip itself: no 'data'.)
+            if "data" not in names:
+                raise ValueError(f"{found}: truncated or damaged ({size} bytes): its zip directory lists no 'data' part")
+            bad = archive.testzip()
+    except zipfile.BadZipFile as exc:
+        raise ValueError(f"{found}: not a zip file ({size} bytes): truncated, damaged, or not saved by save() ({exc})") from None
+    if bad is not None:
+        raise ValueError(f"{found}: damaged: its part {bad!r} does not match its checksum (CRC); load an earlier copy")
+
+
+def _unreadable_part(path: str | os.PathLike) -> tuple[str, str] | None:
+    """The first ``.pth`` part of a saved model that torch cannot load (weights only), and why; ``None`` if all load."""
+    found = next((p for p in _zip_candidates(path) if p.is_file()), None)
+    if found is None:
+        return None
+    try:
+        with zipfile.ZipFile(found) as archive:
+            for name in archive.namelist():
+                if name.endswith(".pth"):
+                    try:
+                        th.load(io.BytesIO(archive.read(name)), map_location="cpu", weights_only=True)
+                    except Exception as exc:
+                        # The first sentence only: torch's message goes on to suggest loading unsafely.
+                        return name, f"{type(exc).__name__}: {str(exc).split('. ')[0].splitlines()[0][:160]}"
+    except (OSError, zipfile.BadZipFile):
+        return None
+    return None
 
 
 def _saved_archive(path: Any) -> tuple[dict[str, Any], list[str]] | None:
