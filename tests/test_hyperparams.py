@@ -108,6 +108,10 @@ def test_every_rl_zoo3_key_has_one_rule_for_both_front_ends(key: str) -> None:
         else:
             schema.check_entry(algo, {key: value}, where, schema.RUNNER)
         for off in (None, False):
+            if key == "n_timesteps" and off is False:  # a budget of 0 steps: the budget rule refuses it
+                with pytest.raises(ValueError, match="n_timesteps=False must be a whole number of env steps >= 1"):
+                    schema.check_entry(algo, {key: off}, where, schema.RUNNER)
+                continue
             schema.check_entry(algo, {key: off}, where, schema.RUNNER)
             check_hyperparameters(algo, {key: off}, where)
 

@@ -13,6 +13,27 @@ def check_int(name: str, value: Any, minimum: int) -> None:
         raise ValueError(f"{name}={value!r} must be an integer >= {minimum}")
 
 
+#: The one rule for a training budget, stated alike by every front-end: ``learn(total_timesteps)``, ``causaldyna-train -n``,
+#: a YAML entry's ``n_timesteps`` and ``causaldyna-experiment --timesteps``. SB3 accepts 0 (and trains nothing), and
+#: rl-zoo3 reads ``-n`` <= 0 as "the YAML's budget"; here a budget that trains nothing is refused, since it is a mistake
+#: that would otherwise end as a run folder, a model and a final evaluation of an untrained policy.
+BUDGET_RULE = "must be a whole number of env steps >= 1 (the training budget; a budget <= 0 would train nothing)"
+
+
+def check_budget(name: str, value: Any) -> int:
+    """``value`` must be a training budget: a whole number >= 1 (an integral float such as YAML's ``!!float 6e5`` too).
+
+    :param name: the parameter as the user wrote it (``total_timesteps``, ``-n``, ``<file> [<env>]: n_timesteps``).
+    :param value: the budget.
+    :return: the budget as an ``int``.
+    :raises ValueError: ``<name>=<value> must be ...`` (:data:`BUDGET_RULE`) for anything else.
+    """
+    number = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
+    if number and float(value).is_integer() and value >= 1:
+        return int(value)
+    raise ValueError(f"{name}={value!r} {BUDGET_RULE}")
+
+
 def check_range(name: str, value: Any, low: float, high: float, allowed: str) -> None:
     """``value`` must be a number (not a bool) in ``[low, high]``; ``allowed`` says so in the message."""
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not low <= value <= high:
@@ -55,4 +76,4 @@ def check_finite_transitions(owner: str, num_timesteps: int, **arrays: Any) -> N
     )
 
 
-__all__ = ["check_finite_transitions", "check_int", "check_range", "non_finite_entries"]
+__all__ = ["BUDGET_RULE", "check_budget", "check_finite_transitions", "check_int", "check_range", "non_finite_entries"]

@@ -34,6 +34,8 @@ from typing import Any
 
 import yaml
 
+from sb3_causaldyna.common.checks import check_budget
+
 # ------------------------------------------------------------------------------------ algorithms
 
 
@@ -258,6 +260,8 @@ def check_entry(algo: str, entry: Mapping[str, Any], where: str, front_end: str,
         reason = refusal(algo, key, value, front_end)
         if reason:
             raise ValueError(f"{where}: {key}={value!r} is not supported: {reason}")
+    if entry.get("n_timesteps") is not None:  # the budget rule of every front-end (SB3's learn() and rl-zoo3 accept <= 0)
+        check_budget(f"{where}: n_timesteps", entry["n_timesteps"])
 
 
 # ------------------------------------------------------------------------------------ values

@@ -38,6 +38,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, NoReturn
 
+from sb3_causaldyna.common.checks import check_budget
 from sb3_causaldyna.common.hyperparams import ALGORITHMS, parse_overrides
 from sb3_causaldyna.evaluation.experimental_protocols import check_protocol, infer_protocol, training_support, varied_property
 from sb3_causaldyna.experiments.analysis import MODEL_ERROR_FILE, MODEL_ERROR_SEED, compare_arms, model_error_by_property
@@ -453,8 +454,9 @@ def prepare_experiment(
     unknown = [a for a in algos if a not in ALGORITHMS]
     if unknown:
         raise ValueError(f"--algos {unknown}: unknown; allowed are {sorted(ALGORITHMS)}")
+    if timesteps is not None:
+        check_budget("--timesteps", timesteps)
     for name, value, minimum in (
-        ("--timesteps", timesteps, 1),
         ("--eval-freq", eval_freq, 1),
         ("--eval-episodes", eval_episodes, 1),
         ("--sweep-episodes", sweep_episodes, 1),

@@ -24,7 +24,7 @@ from stable_baselines3.common.vec_env import VecEnv
 from torch import nn
 
 from sb3_causaldyna.common.batch_mix import MixedReplayView
-from sb3_causaldyna.common.checks import check_finite_transitions, check_int
+from sb3_causaldyna.common.checks import check_budget, check_finite_transitions, check_int
 from sb3_causaldyna.common.dynamics.model import DynamicsModel
 from sb3_causaldyna.common.dynamics.trainer import FitResult
 from sb3_causaldyna.common.fused_sac import fast_path_supported, fused_sac_train, set_optimizer_impl
@@ -602,7 +602,16 @@ class MBPO(SAC):
         progress_bar: bool = False,
     ) -> SelfMBPO:
         """SAC's ``learn``; the TensorBoard run is named after the class (``CausalDyna_1``,
-        ``MBPO_1``) unless ``tb_log_name`` is given."""
+        ``MBPO_1``) unless ``tb_log_name`` is given.
+
+        Unlike SB3, which accepts 0 (and a negative number) and trains nothing, ``total_timesteps`` must be >= 1:
+        the budget rule of every front-end of the package (``causaldyna-train -n``, a YAML entry's ``n_timesteps``,
+        ``causaldyna-experiment --timesteps``).
+
+        :param total_timesteps: env steps to train for (counted from ``num_timesteps`` when ``reset_num_timesteps=False``).
+        :raises ValueError: for a budget that is not a whole number >= 1.
+        """
+        check_budget("total_timesteps", total_timesteps)
         return super().learn(
             total_timesteps=total_timesteps,
             callback=callback,

@@ -7,6 +7,7 @@ entry point with the remaining arguments, so every rl-zoo3 flag works as documen
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import os
 import runpy
@@ -18,6 +19,7 @@ import rl_zoo3.enjoy
 import rl_zoo3.train
 
 import sb3_causaldyna_envs  # noqa: F401  (registers the task ids with Gymnasium)
+from sb3_causaldyna.common.checks import check_budget
 from sb3_causaldyna.zoo.exp_manager import (
     SETUP_ERRORS,
     CausalDynaExperimentManager,
@@ -41,6 +43,8 @@ causaldyna-train: rl-zoo3's train (all its options below) with the algorithms ca
     default --storage <log-folder>/<algo>/optuna/<study>.log and
     --study-name <algo>_<env>_<n_timesteps>-steps_<digest of the other settings trials share>,
     so rerunning the same command resumes the study; a study with other settings is refused
+  - -n N: the budget in env steps, N >= 1 (rl-zoo3 reads N <= 0 as the YAML's n_timesteps: refused here);
+    without -n the YAML's n_timesteps, which must be >= 1 too
   - --progress alone shows the progress bar and the final lines; add --verbose 1 for SB3's logger tables
 Extra options of causaldyna-train:
   --final-eval-episodes N   episodes per group of the final fractional-success evaluation
@@ -119,6 +123,37 @@ def _int_option(args: list[str], option: str, default: int, minimum: int) -> tup
     return args, value
 
 
+class _SilentParser(argparse.ArgumentParser):
+    """A parser that raises instead of printing a usage and exiting (for reading one option ahead of rl-zoo3)."""
+
+    def error(self, message: str) -> NoReturn:
+        raise argparse.ArgumentError(None, message)
+
+
+def _check_budget_option(args: Sequence[str]) -> None:
+    """A ``-n`` / ``--n-timesteps`` on the command line must be a budget >= 1 (the package's one budget rule).
+
+    rl-zoo3 reads ``-n`` <= 0 as "train the YAML's ``n_timesteps``", so ``-n -5`` would silently train the
+    full budget; its default (-1, no ``-n``) still means the YAML's. A value that is not an integer is left to
+    rl-zoo3's parser, which refuses it.
+
+    :raises ConfigurationError: ``-n=<value> must be ...`` (:data:`~sb3_causaldyna.common.checks.BUDGET_RULE`).
+    """
+    # parsed as rl-zoo3's parser will parse it (-n5, --n-timesteps=5, abbreviations), silently: rl-zoo3 reports bad syntax
+    parser = _SilentParser(add_help=False)
+    parser.add_argument("-n", "--n-timesteps", default=None)
+    try:
+        text = parser.parse_known_args(args)[0].n_timesteps
+        value = None if text is None else int(text)
+    except (argparse.ArgumentError, ValueError):
+        return
+    if value is not None:
+        try:
+            check_budget("-n", value)
+        except ValueError as exc:
+            raise ConfigurationError(str(exc)) from exc
+
+
 def _quiet_by_default(args: list[str]) -> list[str]:
     """``--progress`` without a verbosity: the bar and the final lines, not SB3's logger table at every log interval.
 
@@ -142,6 +177,7 @@ def train_main(argv: Sequence[str] | None = None) -> None:
     try:
         args, final_eval_episodes = _int_option(args, "--final-eval-episodes", DEFAULT_FINAL_EVAL_EPISODES, 0)
         args, heartbeat_interval = _int_option(args, "--heartbeat-interval", DEFAULT_HEARTBEAT_INTERVAL, 1)
+        _check_budget_option(args)
     except ConfigurationError as exc:
         _fail(prog, str(exc))
     if "-h" in args or "--help" in args:
