@@ -238,6 +238,14 @@ def test_enjoy_record_video_and_plots(trained) -> None:
     check_ok(train_plot)
     assert "No data available" not in train_plot.stdout
 
+    # the package's plot: two decimals, a PNG without a display (rl-zoo3's all_plots prints "0 +/- 0" for 0.26)
+    ours = cli("plot", "-e", ENV_ID, "-f", "logs", "-o", "curves.png", cwd=root)
+    check_ok(ours)
+    for algo in ALGOS:
+        pattern = rf"  {algo}: 1 run, last evaluation at 400 steps: mean fractional success \d\.\d\d, success rate \d\.\d\d"
+        assert re.search(pattern, ours.stdout), ours.stdout
+    assert (root / "curves.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
 
 def test_run_folder_is_claimed_atomically(tmp_path: Path) -> None:
     """rl-zoo3 picks ``<env>_<latest + 1>`` when a manager is built: two built before either creates it pick the same id."""

@@ -25,6 +25,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 from matplotlib.axes import Axes  # noqa: E402
+from matplotlib.figure import Figure  # noqa: E402
 from matplotlib.ticker import FuncFormatter  # noqa: E402
 
 from sb3_causaldyna.evaluation.metrics import auc_ratio, seed_statistics  # noqa: E402
@@ -97,7 +98,8 @@ def _draw_note(ax: Axes, note: str | None) -> None:
     )
 
 
-def _save(fig, out_path: str | os.PathLike) -> str:
+def save_figure(fig: Figure, out_path: str | os.PathLike) -> str:
+    """Write ``fig`` to ``out_path`` (PNG, 120 dpi, notes under the axes kept) and close it; return ``out_path``."""
     fig.tight_layout()
     fig.savefig(out_path, dpi=120, bbox_inches="tight")  # "tight": notes under the axes stay in the file
     plt.close(fig)
@@ -217,7 +219,7 @@ def plot_fsr_sweep(
     )
     if title:
         ax.set_title(title, fontsize=10)
-    return _save(fig, out_path)
+    return save_figure(fig, out_path)
 
 
 def steps_label(steps: float) -> str:
@@ -295,7 +297,7 @@ def plot_learning_curves(
         ax.set_title((titles or {}).get(column, column), fontsize=10)
     if suptitle:
         fig.suptitle(suptitle)
-    return _save(fig, out_path)
+    return save_figure(fig, out_path)
 
 
 def draw_head_tail(
@@ -377,4 +379,4 @@ def plot_head_tail(
     _draw_note(ax, note)
     if title:
         ax.set_title(title, fontsize=10)
-    return _save(fig, out_path)
+    return save_figure(fig, out_path)

@@ -1,4 +1,4 @@
-"""``python -m sb3_causaldyna.zoo train|enjoy|record-video [rl-zoo3 options]``."""
+"""``python -m sb3_causaldyna.zoo train|enjoy|record-video|plot [options]``."""
 
 from sb3_causaldyna.zoo.cli import main
 

@@ -246,15 +246,27 @@ def record_video_main(argv: Sequence[str] | None = None) -> None:
     )
 
 
+def plot_main(argv: Sequence[str] | None = None) -> None:
+    """``causaldyna-plot`` (:func:`sb3_causaldyna.zoo.plot.plot_main`).
+
+    Imported when called: ``python -m sb3_causaldyna.zoo.plot`` must find the module not yet imported by the package
+    (runpy warns otherwise).
+    """
+    from sb3_causaldyna.zoo import plot
+
+    plot.plot_main(argv)
+
+
 COMMANDS: dict[str, Callable[[Sequence[str] | None], None]] = {
     "train": train_main,
     "enjoy": enjoy_main,
     "record-video": record_video_main,
+    "plot": plot_main,
 }
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    """``python -m sb3_causaldyna.zoo {train,enjoy,record-video} ...``."""
+    """``python -m sb3_causaldyna.zoo {train,enjoy,record-video,plot} ...``."""
     args = list(sys.argv[1:] if argv is None else argv)
     if not args or args[0] not in COMMANDS:
         usage = "usage: python -m sb3_causaldyna.zoo {" + ",".join(COMMANDS) + "} [rl-zoo3 options]"
