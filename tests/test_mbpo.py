@@ -236,3 +236,20 @@ def test_model_buffer_keeps_the_rollouts_of_several_refits():
     # The default empties it at each refit (the CausalDyna paper).
     default = learned(tiny(MBPO, seed=0), 401)
     assert default.model_buffer.size() == int(default.model_stats["transitions"])
+
+
+def test_logged_timings_count_from_the_start_of_each_learn_call_as_sb3s_time_elapsed(tmp_path):
+    """After load(), SB3's time/time_elapsed restarts; time/<part>_s did not (the saved totals carried over)."""
+    import pandas as pd
+
+    model = learned(tiny(MBPO, seed=0), steps=350)
+    model.timings = {key: 1000.0 for key in model.timings}  # as saved after a long run
+    model.save(tmp_path / "model")
+    loaded = MBPO.load(tmp_path / "model", env=gym.make("PuckMass-v0"))
+    loaded.set_logger(configure(str(tmp_path / "log"), ["csv"]))
+    loaded.learn(200, reset_num_timesteps=False, log_interval=1)
+    rows = pd.read_csv(tmp_path / "log" / "progress.csv").dropna(subset=["time/policy_update_s"])
+    parts = rows[["time/model_fit_s", "time/rollout_s", "time/policy_update_s"]].sum(axis=1)
+    assert len(rows) and (parts <= rows["time/time_elapsed"] + 1).all(), rows.to_string()
+    # the totals since construction are kept
+    assert all(total >= 1000.0 for total in loaded.timings.values()) and loaded.timings["policy_update"] > 1000.0

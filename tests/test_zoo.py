@@ -33,6 +33,8 @@ from sb3_causaldyna.evaluation import episode_fractional_success
 from sb3_causaldyna.zoo import (
     CausalDynaExperimentManager,
     CounterfactualFSRWrapper,
+    enjoy_main,
+    record_video_main,
     register_algorithms,
     sample_causaldyna_params,
     train_main,
@@ -170,6 +172,9 @@ def test_train_writes_zoo_layout_and_model_loads(trained, algo: str) -> None:
     assert env.action_space.contains(action)
 
     assert "400/400" in result.stdout  # --progress: rl-zoo3's progress bar
+    # --progress alone: not rl-zoo3's dump of the file and its entry (it is in config.yml), which sac's -verbose 1 brings back
+    assert ("Default hyperparameters for environment" in result.stdout) == (algo == "sac")
+    assert ("'learning_starts'" in result.stdout) == (algo == "sac")
     # quiet by default with --progress: no SB3 logger table (they show with -verbose 1)
     tables = [line for line in result.stdout.splitlines() if line.startswith("| ")]
     assert bool(tables) == (algo == "sac"), tables[:5]
@@ -191,6 +196,13 @@ def test_train_writes_zoo_layout_and_model_loads(trained, algo: str) -> None:
     assert final["protocol"] == "ood" and set(final["fractional_success"]) == {"train", "test"}
     assert float(train_line.rsplit(":", 1)[1]) == pytest.approx(final["fractional_success"]["train"], abs=0.005)
     assert all(0.0 <= v <= 1.0 for v in final["fractional_success"].values())
+    # each final line's episode count is the one the file records for that group (20 in all for the default 10)
+    assert final["n_episodes_by_group"] == {"train": 3, "test": 3} and final["n_episodes"] == 6
+    for group, label in (("train", "training distribution"), ("test", "test distribution")):
+        assert any(
+            line.startswith(f"Final mean fractional success ({final['n_episodes_by_group'][group]} episodes, {label}): ")
+            for line in lines
+        )
 
 
 def test_enjoy_record_video_and_plots(trained) -> None:
@@ -287,7 +299,7 @@ def test_concurrent_runs_get_own_folders_with_tensorboard_and_quiet_progress(tmp
 
     quiet, verbose = (out.splitlines() for out, _ in outputs)
     assert not [line for line in quiet if line.startswith("| ")]  # the bar and the final lines
-    assert "400/400" in "\n".join(quiet) and quiet[-3].startswith("Final mean fractional success (1 episodes, training")
+    assert "400/400" in "\n".join(quiet) and quiet[-3].startswith("Final mean fractional success (1 episode, training")
     assert any(line.startswith("|    actor_loss") for line in verbose)  # SB3's tables, asked for
 
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
@@ -319,7 +331,7 @@ class NegatedReward(gym.Wrapper):
         return obs, -reward, terminated, truncated, info
 
 
-def test_eval_callback_keeps_the_best_model_by_fractional_success(tmp_path: Path) -> None:
+def test_eval_callback_keeps_the_best_model_by_fractional_success(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     from stable_baselines3.common.logger import configure
 
     from sb3_causaldyna.zoo.callbacks import FractionalSuccessEvalCallback
@@ -329,7 +341,7 @@ def test_eval_callback_keeps_the_best_model_by_fractional_success(tmp_path: Path
     model = SAC("MlpPolicy", gym.make(ENV_ID), policy_kwargs={"net_arch": [8]}, device="cpu")
     model.set_logger(configure(None, []))
     callback = FractionalSuccessEvalCallback(
-        eval_env, n_eval_episodes=4, eval_freq=1, log_path=str(tmp_path), best_model_save_path=str(tmp_path), verbose=0
+        eval_env, n_eval_episodes=4, eval_freq=1, log_path=str(tmp_path), best_model_save_path=str(tmp_path), verbose=1
     )
     callback.init_callback(model)
     best = tmp_path / "best_model.zip"
@@ -347,6 +359,10 @@ def test_eval_callback_keeps_the_best_model_by_fractional_success(tmp_path: Path
     assert not best.exists()  # the reward improved, the FSR did not: no new best model
     assert callback.best_score == pytest.approx(fsr[0])
     assert evaluations["successes"].shape == (2, 4)
+    # one kind of "New best" line, the one the best model follows (SB3's by reward was printed at both evaluations)
+    printed = [line for line in capsys.readouterr().out.splitlines() if line.startswith("New best")]
+    assert printed == ["New best mean fractional success!"]
+    assert callback.best_mean_reward == pytest.approx(reward[1])  # SB3's own record is kept (its stop callbacks read it)
 
 
 # ------------------------------------------------------------------------------------ hyperparameter files
@@ -612,6 +628,19 @@ def test_bad_model_settings_end_with_one_line_error(
     ]:
         assert shown in run_train_main([*base, "-params", param], capsys)
     assert not list((tmp_path / "logs" / "causaldyna").glob(f"{ENV_ID}_*"))
+
+
+def test_unknown_algo_is_one_line_not_argparse_usage(capsys: pytest.CaptureFixture) -> None:
+    """argparse printed its usage of all 40 rl-zoo3 options before the one useful line."""
+    err = run_train_main(["--algo", "causaldina", "--env", ENV_ID], capsys)
+    assert err.startswith("causaldyna-train: error: --algo 'causaldina': unknown (allowed are [")
+    assert err.endswith("did you mean 'causaldyna'?") and "'mbpo'" in err
+    for main, prog in ((enjoy_main, "causaldyna-enjoy"), (record_video_main, "causaldyna-record-video")):
+        with pytest.raises(SystemExit) as info:
+            main(["--algo", "nope", "--env", ENV_ID])
+        assert info.value.code == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and err.startswith(f"{prog}: error: --algo 'nope': unknown (allowed are ["), err
 
 
 def test_console_script_error_has_no_traceback(tmp_path: Path) -> None:

@@ -623,6 +623,9 @@ class MBPO(SAC):
 
     def _setup_learn(self, total_timesteps: int, *args: Any, **kwargs: Any) -> tuple[int, Any]:
         total_timesteps, callback = super()._setup_learn(total_timesteps, *args, **kwargs)
+        # SB3's time/time_elapsed and time/fps count from the start of this learn() call (also after load()):
+        # time/<part>_s too, while self.timings keeps the totals since construction (saved with the model)
+        self._timings_at_learn_start = dict(self.timings)
         # SB3 trains only once num_timesteps > learning_starts: a learn() that ends before says nothing.
         if total_timesteps <= self.learning_starts and not self._warned_learning_starts:
             warnings.warn(
@@ -683,8 +686,9 @@ class MBPO(SAC):
                 finally:
                     self.replay_buffer = real_buffer
         self.timings["policy_update"] += time.perf_counter() - start
+        at_start = getattr(self, "_timings_at_learn_start", {})  # train() called outside learn(): the totals
         for key, seconds in self.timings.items():
-            self.logger.record(f"time/{key}_s", seconds)
+            self.logger.record(f"time/{key}_s", seconds - at_start.get(key, 0.0))
 
     @property
     def compute_dtype(self) -> th.dtype | None:
@@ -879,6 +883,7 @@ class MBPO(SAC):
             "_reward_fn",
             "_termination",
             "_derive_fn",
+            "_timings_at_learn_start",
         ]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:

@@ -2,14 +2,48 @@
 
 from __future__ import annotations
 
+import contextlib
+import io
 import os
-from typing import Any
+import sys
+from collections.abc import Iterator
+from typing import Any, TextIO
 
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
 
 #: The ``info`` key of an episode's last step holding its fractional success (the paper's episode FSR).
 EPISODE_FSR_KEY = "episode_fractional_success"
+
+
+#: What SB3's ``EvalCallback`` prints when the mean reward beats its best (verbose >= 1).
+SB3_NEW_BEST_LINE = "New best mean reward!"
+
+
+class _DropLine(io.TextIOBase):
+    """Stands in for ``sys.stdout``: writes through everything but ``print(line)``."""
+
+    def __init__(self, target: TextIO, line: str):
+        self._target = target
+        self._line = line
+        self._dropping_newline = False
+
+    def write(self, text: str) -> int:
+        if text == self._line:  # print() writes its text, then the end ("\n") as a second write
+            self._dropping_newline = True
+            return len(text)
+        dropped, self._dropping_newline = self._dropping_newline and text == "\n", False
+        return len(text) if dropped else self._target.write(text)
+
+    def flush(self) -> None:
+        self._target.flush()
+
+
+@contextlib.contextmanager
+def _dropped_stdout_line(line: str) -> Iterator[None]:
+    """Within the block, ``print(line)`` prints nothing; all other output goes to ``sys.stdout`` as before."""
+    with contextlib.redirect_stdout(_DropLine(sys.stdout, line)):
+        yield
 
 
 class FractionalSuccessEvalCallback(EvalCallback):
@@ -25,7 +59,8 @@ class FractionalSuccessEvalCallback(EvalCallback):
       so that ``python -m rl_zoo3.plots.all_plots -k fractional_success`` (or ``-k successes``) plots it;
     - logs ``eval/fractional_success`` (and SB3 logs ``eval/success_rate``);
     - saves ``best_model.zip`` when the mean FSR beats the best so far (the reward when the env
-      reports no FSR), and only then calls ``callback_on_new_best``.
+      reports no FSR), and only then calls ``callback_on_new_best``; it prints "New best mean fractional
+      success!" then (verbose >= 1), and SB3's "New best mean reward!", which follows the reward, is not printed.
 
     It takes :class:`~stable_baselines3.common.callbacks.EvalCallback`'s arguments. :attr:`best_score` is
     the best mean FSR so far (the best mean reward for envs without FSR).
@@ -74,7 +109,9 @@ class FractionalSuccessEvalCallback(EvalCallback):
         evaluating = self.eval_freq > 0 and self.n_calls % self.eval_freq == 0
         if evaluating:
             self._fsr_buffer = []
-        continue_training = super()._on_step()
+        # SB3 prints "New best mean reward!" by reward; the best model here is kept by FSR, and this class says so
+        with _dropped_stdout_line(SB3_NEW_BEST_LINE):
+            continue_training = super()._on_step()
         if not evaluating:
             return continue_training
 

@@ -17,9 +17,11 @@ from typing import Any, NoReturn
 
 import rl_zoo3.enjoy
 import rl_zoo3.train
+from rl_zoo3.utils import ALGOS
 
 import sb3_causaldyna_envs  # noqa: F401  (registers the task ids with Gymnasium)
 from sb3_causaldyna.common.checks import check_budget
+from sb3_causaldyna.common.hyperparams import unknown_key_hint
 from sb3_causaldyna.zoo.exp_manager import (
     SETUP_ERRORS,
     CausalDynaExperimentManager,
@@ -130,6 +132,19 @@ class _SilentParser(argparse.ArgumentParser):
         raise argparse.ArgumentError(None, message)
 
 
+def _peek_option(args: Sequence[str], *names: str) -> str | None:
+    """The value of an option as rl-zoo3's parser will read it (``-n5``, ``--n-timesteps=5``, abbreviations), or ``None``.
+
+    Read ahead of rl-zoo3, silently: bad syntax (a missing value) is left to rl-zoo3's parser to report.
+    """
+    parser = _SilentParser(add_help=False)
+    parser.add_argument(*names, dest="value", default=None)
+    try:
+        return parser.parse_known_args(list(args))[0].value
+    except argparse.ArgumentError:
+        return None
+
+
 def _check_budget_option(args: Sequence[str]) -> None:
     """A ``-n`` / ``--n-timesteps`` on the command line must be a budget >= 1 (the package's one budget rule).
 
@@ -139,19 +154,27 @@ def _check_budget_option(args: Sequence[str]) -> None:
 
     :raises ConfigurationError: ``-n=<value> must be ...`` (:data:`~sb3_causaldyna.common.checks.BUDGET_RULE`).
     """
-    # parsed as rl-zoo3's parser will parse it (-n5, --n-timesteps=5, abbreviations), silently: rl-zoo3 reports bad syntax
-    parser = _SilentParser(add_help=False)
-    parser.add_argument("-n", "--n-timesteps", default=None)
+    text = _peek_option(args, "-n", "--n-timesteps")
     try:
-        text = parser.parse_known_args(args)[0].n_timesteps
         value = None if text is None else int(text)
-    except (argparse.ArgumentError, ValueError):
+    except ValueError:
         return
     if value is not None:
         try:
             check_budget("-n", value)
         except ValueError as exc:
             raise ConfigurationError(str(exc)) from exc
+
+
+def _check_algo_option(args: Sequence[str]) -> None:
+    """``--algo`` must name a registered algorithm: one line, not argparse's usage of every rl-zoo3 option first.
+
+    :raises ConfigurationError: naming the value, the closest algorithm and the allowed ones.
+    """
+    algo = _peek_option(args, "--algo")
+    if algo is not None and algo not in ALGOS:
+        allowed = sorted(ALGOS)
+        raise ConfigurationError(f"--algo {algo!r}: unknown (allowed are {allowed}){unknown_key_hint(algo, allowed)}")
 
 
 def _quiet_by_default(args: list[str]) -> list[str]:
@@ -177,13 +200,14 @@ def train_main(argv: Sequence[str] | None = None) -> None:
     try:
         args, final_eval_episodes = _int_option(args, "--final-eval-episodes", DEFAULT_FINAL_EVAL_EPISODES, 0)
         args, heartbeat_interval = _int_option(args, "--heartbeat-interval", DEFAULT_HEARTBEAT_INTERVAL, 1)
+        register_algorithms()
+        _check_algo_option(args)
         _check_budget_option(args)
     except ConfigurationError as exc:
         _fail(prog, str(exc))
     if "-h" in args or "--help" in args:
         print(TRAIN_HELP)
     args = _quiet_by_default(args)
-    register_algorithms()
     call = _TrainCall(final_eval_episodes=final_eval_episodes, heartbeat_interval=heartbeat_interval)
     # train() builds its ExperimentManager from a module-level name: point it at ours for this call.
     with _argv(prog, args), replaced(rl_zoo3.train, "ExperimentManager", call.make_manager):
@@ -201,6 +225,10 @@ def train_main(argv: Sequence[str] | None = None) -> None:
 
 def _run_tool(prog: str, args: Sequence[str], run: Callable[[], Any]) -> None:
     register_algorithms()
+    try:
+        _check_algo_option(args)
+    except ConfigurationError as exc:
+        _fail(prog, str(exc))
     with _argv(prog, _with_default_folder(list(args))):
         try:
             run()

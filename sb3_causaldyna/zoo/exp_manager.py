@@ -30,6 +30,7 @@
 from __future__ import annotations
 
 import contextlib
+import io
 import json
 import os
 import shutil
@@ -194,7 +195,11 @@ class CausalDynaExperimentManager(ExperimentManager):
         return f"{self.config} [{self.env_name.gym_id}]{extra}"
 
     def read_hyperparameters(self) -> tuple[dict[str, Any], dict[str, Any]]:
-        hyperparams, saved_hyperparams = super().read_hyperparameters()
+        # rl-zoo3 prints the file's name and the whole entry whatever the verbosity; with --verbose 0 (what
+        # --progress alone means) they stay in the run folder's config.yml and args.yml, off the console
+        quiet = contextlib.redirect_stdout(io.StringIO()) if self.verbose < 1 else contextlib.nullcontext()
+        with quiet:
+            hyperparams, saved_hyperparams = super().read_hyperparameters()
         check_hyperparameters(self.algo, hyperparams, self._entry_description)
         if self.n_timesteps <= 0 and "n_timesteps" not in hyperparams:
             raise ConfigurationError(f"{self._entry_description}: no n_timesteps; add it to the entry or pass -n")
@@ -437,10 +442,20 @@ class CausalDynaExperimentManager(ExperimentManager):
             fsr = evaluate_plan(model, env, plan, deterministic=self.deterministic_eval, seed=EVAL_SEED)
         finally:
             env.close()
+        by_group = {
+            group: sum(n for n, weight in zip(plan.episodes, plan.groups[group], strict=True) if weight > 0) for group in fsr
+        }
         for group, value in fsr.items():
-            n_episodes = sum(n for n, weight in zip(plan.episodes, plan.groups[group], strict=True) if weight > 0)
-            print(f"Final mean fractional success ({n_episodes} episodes, {GROUP_LABELS.get(group, group)}): {value:.2f}")
-        result = {"protocol": protocol, "n_episodes": plan.n_episodes, "seed": EVAL_SEED, "fractional_success": fsr}
+            episodes = f"{by_group[group]} episode{'s' * (by_group[group] != 1)}"
+            print(f"Final mean fractional success ({episodes}, {GROUP_LABELS.get(group, group)}): {value:.2f}")
+        # n_episodes: all the episodes run; n_episodes_by_group: those each printed mean is over (groups may share episodes)
+        result = {
+            "protocol": protocol,
+            "n_episodes": plan.n_episodes,
+            "n_episodes_by_group": by_group,
+            "seed": EVAL_SEED,
+            "fractional_success": fsr,
+        }
         with open(os.path.join(self.save_path, FINAL_EVAL_FILE), "w") as f:
             json.dump(result, f, indent=2)
         return fsr
