@@ -100,3 +100,22 @@ def test_causaldyna_experiment_refuses_a_non_positive_budget(tmp_path: Path, cap
     assert experiment_main([*base, "--hyperparams-dir", str(tmp_path / "conf"), "-f", str(tmp_path / "b")]) == 2
     assert f"[{ENV_ID}]: n_timesteps=-5 {BUDGET_RULE}" in _one_line_error("causaldyna-experiment", capsys)
     assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+
+
+def test_no_shipped_command_passes_a_non_positive_budget() -> None:
+    """The examples, docs and README follow the rule (the zoo example passed ``-n -1`` for "the YAML's budget")."""
+    root = Path(__file__).resolve().parents[1]
+    files = [
+        root / "README.md",
+        *(root / "docs").rglob("*.md"),
+        *(root / "examples").rglob("*.sh"),
+        *(root / "examples").rglob("*.py"),
+    ]
+    bad = re.compile(r"(?:^|\s)(?:-n|--n-timesteps|--timesteps)[ =]+[\"']?(?:-\d|0\b)|:--\d")
+    found = [
+        f"{path.relative_to(root)}: {line.strip()}"
+        for path in files
+        for line in path.read_text().splitlines()
+        if bad.search(line)
+    ]
+    assert not found, found

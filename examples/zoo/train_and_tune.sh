@@ -9,13 +9,15 @@
 set -euo pipefail
 
 conf="$(cd "$(dirname "$0")" && pwd)/causaldyna_puckmass.yml"
-steps="${CAUSALDYNA_EXAMPLE_TIMESTEPS:--1}"   # -1: rl-zoo3 takes n_timesteps from the YAML
+# no -n: the YAML's n_timesteps (a budget must be >= 1: causaldyna-train refuses -n <= 0, which rl-zoo3 reads as the YAML's)
+budget=()
+if [ -n "${CAUSALDYNA_EXAMPLE_TIMESTEPS:-}" ]; then budget=(-n "$CAUSALDYNA_EXAMPLE_TIMESTEPS"); fi
 trials="${CAUSALDYNA_EXAMPLE_TRIALS:-5}"
 logs="${CAUSALDYNA_EXAMPLE_LOGS:-logs}"
 
 # 1. One training run: evaluations every 2,000 steps (rl-zoo3's EvalCallback), the final fractional
 #    success on the training and the test distribution at the end (final_fractional_success.json).
-causaldyna-train --algo causaldyna --env PuckMass-v0 -conf "$conf" -n "$steps" --seed 0 --num-threads 1 \
+causaldyna-train --algo causaldyna --env PuckMass-v0 -conf "$conf" ${budget[@]+"${budget[@]}"} --seed 0 --num-threads 1 \
   -f "$logs" --eval-freq 2000 --eval-episodes 5 --final-eval-episodes 5
 
 # 2. Replay the model just trained (rl-zoo3's enjoy; --exp-id 0: the latest run) for 200 steps, without a window.
@@ -25,5 +27,5 @@ causaldyna-enjoy --algo causaldyna --env PuckMass-v0 -f "$logs" --exp-id 0 --no-
 #    and rollout_length (1 to 20); its score is the mean fractional success on the env's test
 #    distribution (masses from test_distributions), which is also what the median pruner compares.
 #    The study lives in an Optuna journal file under $logs/causaldyna/optuna/: rerunning resumes it.
-causaldyna-train --algo causaldyna --env PuckMass-v0 -conf "$conf" -n "$steps" --seed 0 --num-threads 1 \
+causaldyna-train --algo causaldyna --env PuckMass-v0 -conf "$conf" ${budget[@]+"${budget[@]}"} --seed 0 --num-threads 1 \
   -f "$logs" --optimize --n-trials "$trials" --n-evaluations 2 --eval-episodes 5 --sampler tpe --pruner median
