@@ -7,6 +7,8 @@ of the tiny configurations, as SB3's tests keep one per algorithm.
 from __future__ import annotations
 
 import copy
+from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -27,6 +29,30 @@ TINY_SAC: dict[str, Any] = {k: TINY[k] for k in ("learning_starts", "gradient_st
 
 #: The package's algorithms (SAC is SB3's own, the baseline where it applies).
 MODEL_BASED = [CausalDyna, MBPO]
+
+
+@pytest.fixture(autouse=True, scope="session")
+def mujoco_log_in_tmp(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path | None]:
+    """MuJoCo's warnings go to ``<pytest's tmp folder>/MUJOCO_LOG.TXT``, not to the working directory (the repo root).
+
+    Without a handler MuJoCo prints each warning and appends it to ``MUJOCO_LOG.TXT`` in the working directory
+    (``HalfCheetah-v5``'s model warns that ``settotalmass`` is deprecated); with one, it calls the handler instead.
+    """
+    try:
+        import mujoco
+    except ImportError:
+        yield None
+        return
+    log = tmp_path_factory.getbasetemp() / "MUJOCO_LOG.TXT"
+
+    def write(text: str) -> None:
+        with open(log, "a") as f:
+            f.write(f"WARNING: {text}\n")
+
+    previous = mujoco.get_mju_user_warning()
+    mujoco.set_mju_user_warning(write)
+    yield log
+    mujoco.set_mju_user_warning(previous)
 
 
 def tiny(cls: type = CausalDyna, env: Any = "PuckMass-v0", **kwargs: Any) -> Any:

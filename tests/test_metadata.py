@@ -52,3 +52,37 @@ def test_citation_and_changelog_name_the_current_version() -> None:
     changelog = (ROOT / "CHANGELOG.md").read_text()
     assert "## [Unreleased]" in changelog
     assert re.search(rf"^## \[{re.escape(sb3_causaldyna.__version__)}\] - \d{{4}}-\d{{2}}-\d{{2}}$", changelog, re.M)
+
+
+# ------------------------------------------------------------------------------------ docs that follow the code (issue 36, item 7)
+def test_installation_guide_names_what_the_test_extra_installs() -> None:
+    """installation.md said "pytest, ruff and the docs extra" of an extra that also brings postgresql, ray and mujoco."""
+    guide = (ROOT / "docs" / "guide" / "installation.md").read_text()
+    section = guide[guide.index('pip install -e ".[test]"') :]
+    for requirement in pyproject()["project"]["optional-dependencies"]["test"]:
+        nested = re.fullmatch(r"sb3-causaldyna\[(.*)\]", requirement)
+        if nested:  # the package's own extras, each named as `extra`
+            assert all(f"`{extra}`" in section for extra in nested[1].split(",")), (requirement, section[:400])
+        else:
+            assert re.search(rf"\b{re.split(r'[<>=[]', requirement)[0]}\b", section), (requirement, section[:400])
+    assert "initdb" in section and ".ci/run" in section  # the server binaries the extra cannot install
+
+
+def test_readme_test_command_is_the_one_ci_runs_and_says_what_ci_adds() -> None:
+    readme = (ROOT / "README.md").read_text()
+    intro, block = readme.split("Run the tests", 1)[1].split("```bash\n", 1)
+    command = block.split("\n```", 1)[0].strip()
+    ci = (ROOT / ".ci" / "run").read_text().strip().splitlines()
+    assert ci[-1] == command
+    assert "PostgreSQL" in intro and "postgresql" in (ROOT / ".ci" / "run").read_text()
+
+
+def test_docs_give_the_default_optuna_journal_path() -> None:
+    from sb3_causaldyna.zoo.exp_manager import default_storage
+    from sb3_causaldyna.zoo.tuning import default_study_name
+
+    assert "<algo>_<env>_<n_timesteps>-steps_<digest" in default_study_name.__doc__
+    path = default_storage("logs", "<algo>", "<algo>_<env>_<n_timesteps>-steps_<digest>")
+    for doc in (ROOT / "README.md", ROOT / "docs" / "guide" / "zoo.md"):
+        text = " ".join(doc.read_text().split())
+        assert f"`{path}`" in text and "optuna/<algo>_<env>.log" not in text, doc

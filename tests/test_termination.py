@@ -151,6 +151,15 @@ def test_builtin_mujoco_termination_equals_the_simulator(env_id, noise, kwargs):
     assert th.equal(fn(o, a, n), expected)
 
 
+def test_mujoco_warnings_leave_no_log_in_the_working_directory(mujoco_log_in_tmp, tmp_path, monkeypatch):
+    """conftest's handler: the tests left MuJoCo's MUJOCO_LOG.TXT in the repo root (issue 36, item 7)."""
+    pytest.importorskip("mujoco")
+    monkeypatch.chdir(tmp_path)
+    gym.make("HalfCheetah-v5").close()  # its model warns that settotalmass is deprecated
+    assert not (tmp_path / "MUJOCO_LOG.TXT").exists()
+    assert "settotalmass" in mujoco_log_in_tmp.read_text()
+
+
 def test_builtin_termination_is_matched_by_id_and_version():
     assert {name for name in MUJOCO_TASKS} >= {"Hopper", "Walker2d", "Ant", "Humanoid", "InvertedPendulum"}
     assert mujoco_termination_fn("Hopper-v5", lambda name: None) is not None
