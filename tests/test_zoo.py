@@ -643,6 +643,22 @@ def test_unknown_algo_is_one_line_not_argparse_usage(capsys: pytest.CaptureFixtu
         assert len(err.splitlines()) == 1 and err.startswith(f"{prog}: error: --algo 'nope': unknown (allowed are ["), err
 
 
+def test_rl_zoo3_train_refuses_causaldyna_and_causaldyna_train_runs_the_same_command(tmp_path: Path) -> None:
+    """rl-zoo3 builds --algo's choices before it imports --gym-packages (and has no plugin mechanism): the docs say
+    so and name causaldyna-train, which runs an rl-zoo3 user's command unchanged. If rl-zoo3 learns to take
+    algorithms from --gym-packages, this test fails: then make ``python -m rl_zoo3.train`` work and update the docs."""
+    args = train_args("causaldyna", "--gym-packages", "sb3_causaldyna", "--eval-freq", "-1", n=250)
+    refused = subprocess.run(
+        [sys.executable, "-m", "rl_zoo3.train", *args], cwd=tmp_path, capture_output=True, text=True, timeout=120, env=cli_env()
+    )
+    assert refused.returncode == 2 and "invalid choice: 'causaldyna'" in refused.stderr, refused.stderr[-1000:]
+    ours = cli("train", *args, cwd=tmp_path)
+    check_ok(ours)
+    assert ours.stdout.strip().splitlines()[-1] == f"Saved model: logs/causaldyna/{ENV_ID}_1/{ENV_ID}.zip"
+    for doc in (Path(__file__).resolve().parents[1] / name for name in ("README.md", "docs/guide/zoo.md")):
+        assert "Replace `python -m rl_zoo3.train` by `causaldyna-train`" in " ".join(doc.read_text().split()), doc
+
+
 def test_console_script_error_has_no_traceback(tmp_path: Path) -> None:
     result = cli("train", *train_args("causaldyna", "-conf", _conf_with(tmp_path, counterfactual_ratio=1.5)), cwd=tmp_path)
     assert result.returncode == 2

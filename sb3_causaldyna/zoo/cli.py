@@ -47,6 +47,8 @@ causaldyna-train: rl-zoo3's train (all its options below) with the algorithms ca
     so rerunning the same command resumes the study; a study with other settings is refused
   - -n N: the budget in env steps, N >= 1 (rl-zoo3 reads N <= 0 as the YAML's n_timesteps: refused here);
     without -n the YAML's n_timesteps, which must be >= 1 too
+  - python -m rl_zoo3.train cannot take --algo causaldyna / mbpo (rl-zoo3 fixes the choices before it imports
+    --gym-packages): this command takes the same options
   - --progress alone shows the progress bar and the final lines; add --verbose 1 for SB3's logger tables
 Extra options of causaldyna-train:
   --final-eval-episodes N   episodes per group of the final fractional-success evaluation
