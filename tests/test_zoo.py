@@ -365,6 +365,38 @@ def test_eval_callback_keeps_the_best_model_by_fractional_success(tmp_path: Path
     assert callback.best_mean_reward == pytest.approx(reward[1])  # SB3's own record is kept (its stop callbacks read it)
 
 
+def test_new_best_line_filter_under_rich_progress_bar_in_a_terminal(monkeypatch: pytest.MonkeyPatch) -> None:
+    """In a terminal, SB3's progress bar (rich) replaces sys.stdout by a FileProxy of its console: the filter must
+    neither loop through it nor lose the other lines."""
+    import io
+    import threading
+
+    from rich.console import Console
+    from rich.file_proxy import FileProxy
+
+    from sb3_causaldyna.zoo.callbacks import SB3_NEW_BEST_LINE, _dropped_stdout_line
+
+    terminal = io.StringIO()
+    console = Console(force_terminal=True)  # no file: it writes to sys.stdout's proxied file, as rich's Live does
+    monkeypatch.setattr(sys, "stdout", FileProxy(console, terminal))
+    seen: dict[str, bool] = {}
+
+    def evaluation_output() -> None:
+        with _dropped_stdout_line(SB3_NEW_BEST_LINE):
+            print("Eval num_timesteps=200, episode_reward=1.00 +/- 0.00")
+            print(SB3_NEW_BEST_LINE)
+            seen["isatty"] = sys.stdout.isatty()  # the rest is the target's
+        sys.stdout.flush()
+
+    # in a thread: a filter that the console writes back into loops forever
+    thread = threading.Thread(target=evaluation_output, daemon=True)
+    thread.start()
+    thread.join(timeout=30)
+    assert not thread.is_alive(), "the console's output went round through the filter"
+    assert terminal.getvalue().splitlines() == ["Eval num_timesteps=200, episode_reward=1.00 +/- 0.00"]
+    assert seen == {"isatty": terminal.isatty()}
+
+
 # ------------------------------------------------------------------------------------ hyperparameter files
 def _entries() -> list[tuple[str, str]]:
     return [(algo, env_id) for algo in ALGOS for env_id in yaml.safe_load((HYPERPARAMS_DIR / f"{algo}.yml").read_text())]

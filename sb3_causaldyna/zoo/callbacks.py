@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import contextlib
-import io
 import os
 import sys
 from collections.abc import Iterator
@@ -20,8 +19,13 @@ EPISODE_FSR_KEY = "episode_fractional_success"
 SB3_NEW_BEST_LINE = "New best mean reward!"
 
 
-class _DropLine(io.TextIOBase):
-    """Stands in for ``sys.stdout``: writes through everything but ``print(line)``."""
+class _DropLine:
+    """Stands in for ``sys.stdout``: writes through everything but ``print(line)``.
+
+    Every other attribute is the target's (``isatty``, ``encoding``, ...), ``rich_proxied_file`` included: under
+    SB3's progress bar in a terminal, ``sys.stdout`` is rich's ``FileProxy``, whose console finds the real file
+    through it (without it the console would write back into this object, and round again).
+    """
 
     def __init__(self, target: TextIO, line: str):
         self._target = target
@@ -37,6 +41,9 @@ class _DropLine(io.TextIOBase):
 
     def flush(self) -> None:
         self._target.flush()
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._target, name)
 
 
 @contextlib.contextmanager
