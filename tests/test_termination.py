@@ -15,7 +15,7 @@ from sb3_causaldyna import MBPO, CausalDyna
 from sb3_causaldyna.common.termination import MUJOCO_TASKS, mujoco_termination_fn
 
 #: Longer branches, so that they leave the track.
-TINY = {**BASE, "rollout_length": 8, "n_rollouts": 300, "model_first_fit_max_epochs": 10}
+TINY = {**BASE, "rollout_length": 8, "n_rollouts": 300, "model_kwargs": {**BASE["model_kwargs"], "first_fit_max_epochs": 10}}
 
 
 class LeavesTheTrackEnv(gym.Env):
@@ -149,6 +149,15 @@ def test_builtin_mujoco_termination_equals_the_simulator(env_id, noise, kwargs):
     else:
         assert int(expected.sum()) >= 10, "too few terminations to check the rule"
     assert th.equal(fn(o, a, n), expected)
+
+
+def test_mujoco_warnings_leave_no_log_in_the_working_directory(mujoco_log_in_tmp, tmp_path, monkeypatch):
+    """conftest's handler: the tests left MuJoCo's MUJOCO_LOG.TXT in the repo root (issue 36, item 7)."""
+    pytest.importorskip("mujoco")
+    monkeypatch.chdir(tmp_path)
+    gym.make("HalfCheetah-v5").close()  # its model warns that settotalmass is deprecated
+    assert not (tmp_path / "MUJOCO_LOG.TXT").exists()
+    assert "settotalmass" in mujoco_log_in_tmp.read_text()
 
 
 def test_builtin_termination_is_matched_by_id_and_version():

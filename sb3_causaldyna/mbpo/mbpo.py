@@ -29,7 +29,7 @@ from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_causaldyna.common.atomic import write_zip_atomically
 from sb3_causaldyna.common.batch_mix import MixedReplayView
-from sb3_causaldyna.common.checks import check_finite_transitions, check_int
+from sb3_causaldyna.common.checks import check_budget, check_finite_transitions, check_int
 from sb3_causaldyna.common.dynamics.model import DynamicsModel
 from sb3_causaldyna.common.dynamics.settings import (
     FLAT_MODEL_ARGUMENTS,
@@ -557,7 +557,16 @@ class MBPO(SAC):
         progress_bar: bool = False,
     ) -> SelfMBPO:
         """SAC's ``learn``; the TensorBoard run is named after the class (``CausalDyna_1``,
-        ``MBPO_1``) unless ``tb_log_name`` is given."""
+        ``MBPO_1``) unless ``tb_log_name`` is given.
+
+        Unlike SB3, which accepts 0 (and a negative number) and trains nothing, ``total_timesteps`` must be >= 1:
+        the budget rule of every front-end of the package (``causaldyna-train -n``, a YAML entry's ``n_timesteps``,
+        ``causaldyna-experiment --timesteps``).
+
+        :param total_timesteps: env steps to train for (counted from ``num_timesteps`` when ``reset_num_timesteps=False``).
+        :raises ValueError: for a budget that is not a whole number >= 1.
+        """
+        check_budget("total_timesteps", total_timesteps)
         return super().learn(
             total_timesteps=total_timesteps,
             callback=callback,
@@ -569,6 +578,9 @@ class MBPO(SAC):
 
     def _setup_learn(self, total_timesteps: int, *args: Any, **kwargs: Any) -> tuple[int, Any]:
         total_timesteps, callback = super()._setup_learn(total_timesteps, *args, **kwargs)
+        # SB3's time/time_elapsed and time/fps count from the start of this learn() call (also after load()):
+        # time/<part>_s too, while self.timings keeps the totals since construction (saved with the model)
+        self._timings_at_learn_start = dict(self.timings)
         # SB3 trains only once num_timesteps > learning_starts: a learn() that ends before says nothing.
         if total_timesteps <= self.learning_starts and not self._warned_learning_starts:
             warnings.warn(
@@ -641,8 +653,9 @@ class MBPO(SAC):
                     }
                     check_update(self, gradient_steps, [*logged.values(), float(parameter_screen(self))], logged)
         self.timings["policy_update"] += time.perf_counter() - start
+        at_start = getattr(self, "_timings_at_learn_start", {})  # train() called outside learn(): the totals
         for key, seconds in self.timings.items():
-            self.logger.record(f"time/{key}_s", seconds)
+            self.logger.record(f"time/{key}_s", seconds - at_start.get(key, 0.0))
 
     @property
     def compute_dtype(self) -> th.dtype | None:
@@ -866,6 +879,7 @@ class MBPO(SAC):
             "_reward_fn",
             "_termination",
             "_derive_fn",
+            "_timings_at_learn_start",
         ]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:

@@ -7,6 +7,7 @@ entry point with the remaining arguments, so every rl-zoo3 flag works as documen
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import os
 import runpy
@@ -16,8 +17,11 @@ from typing import Any, NoReturn
 
 import rl_zoo3.enjoy
 import rl_zoo3.train
+from rl_zoo3.utils import ALGOS
 
 import sb3_causaldyna_envs  # noqa: F401  (registers the task ids with Gymnasium)
+from sb3_causaldyna.common.checks import check_budget
+from sb3_causaldyna.common.hyperparams import unknown_key_hint
 from sb3_causaldyna.zoo.exp_manager import (
     SETUP_ERRORS,
     CausalDynaExperimentManager,
@@ -41,6 +45,10 @@ causaldyna-train: rl-zoo3's train (all its options below) with the algorithms ca
     default --storage <log-folder>/<algo>/optuna/<study>.log and
     --study-name <algo>_<env>_<n_timesteps>-steps_<digest of the other settings trials share>,
     so rerunning the same command resumes the study; a study with other settings is refused
+  - -n N: the budget in env steps, N >= 1 (rl-zoo3 reads N <= 0 as the YAML's n_timesteps: refused here);
+    without -n the YAML's n_timesteps, which must be >= 1 too
+  - python -m rl_zoo3.train cannot take --algo causaldyna / mbpo (rl-zoo3 fixes the choices before it imports
+    --gym-packages): this command takes the same options
   - --progress alone shows the progress bar and the final lines; add --verbose 1 for SB3's logger tables
 Extra options of causaldyna-train:
   --final-eval-episodes N   episodes per group of the final fractional-success evaluation
@@ -119,6 +127,58 @@ def _int_option(args: list[str], option: str, default: int, minimum: int) -> tup
     return args, value
 
 
+class _SilentParser(argparse.ArgumentParser):
+    """A parser that raises instead of printing a usage and exiting (for reading one option ahead of rl-zoo3)."""
+
+    def error(self, message: str) -> NoReturn:
+        raise argparse.ArgumentError(None, message)
+
+
+def _peek_option(args: Sequence[str], *names: str) -> str | None:
+    """The value of an option as rl-zoo3's parser will read it (``-n5``, ``--n-timesteps=5``, abbreviations), or ``None``.
+
+    Read ahead of rl-zoo3, silently: bad syntax (a missing value) is left to rl-zoo3's parser to report.
+    """
+    parser = _SilentParser(add_help=False)
+    parser.add_argument(*names, dest="value", default=None)
+    try:
+        return parser.parse_known_args(list(args))[0].value
+    except argparse.ArgumentError:
+        return None
+
+
+def _check_budget_option(args: Sequence[str]) -> None:
+    """A ``-n`` / ``--n-timesteps`` on the command line must be a budget >= 1 (the package's one budget rule).
+
+    rl-zoo3 reads ``-n`` <= 0 as "train the YAML's ``n_timesteps``", so ``-n -5`` would silently train the
+    full budget; its default (-1, no ``-n``) still means the YAML's. A value that is not an integer is left to
+    rl-zoo3's parser, which refuses it.
+
+    :raises ConfigurationError: ``-n=<value> must be ...`` (:data:`~sb3_causaldyna.common.checks.BUDGET_RULE`).
+    """
+    text = _peek_option(args, "-n", "--n-timesteps")
+    try:
+        value = None if text is None else int(text)
+    except ValueError:
+        return
+    if value is not None:
+        try:
+            check_budget("-n", value)
+        except ValueError as exc:
+            raise ConfigurationError(str(exc)) from exc
+
+
+def _check_algo_option(args: Sequence[str]) -> None:
+    """``--algo`` must name a registered algorithm: one line, not argparse's usage of every rl-zoo3 option first.
+
+    :raises ConfigurationError: naming the value, the closest algorithm and the allowed ones.
+    """
+    algo = _peek_option(args, "--algo")
+    if algo is not None and algo not in ALGOS:
+        allowed = sorted(ALGOS)
+        raise ConfigurationError(f"--algo {algo!r}: unknown (allowed are {allowed}){unknown_key_hint(algo, allowed)}")
+
+
 def _quiet_by_default(args: list[str]) -> list[str]:
     """``--progress`` without a verbosity: the bar and the final lines, not SB3's logger table at every log interval.
 
@@ -142,12 +202,14 @@ def train_main(argv: Sequence[str] | None = None) -> None:
     try:
         args, final_eval_episodes = _int_option(args, "--final-eval-episodes", DEFAULT_FINAL_EVAL_EPISODES, 0)
         args, heartbeat_interval = _int_option(args, "--heartbeat-interval", DEFAULT_HEARTBEAT_INTERVAL, 1)
+        register_algorithms()
+        _check_algo_option(args)
+        _check_budget_option(args)
     except ConfigurationError as exc:
         _fail(prog, str(exc))
     if "-h" in args or "--help" in args:
         print(TRAIN_HELP)
     args = _quiet_by_default(args)
-    register_algorithms()
     call = _TrainCall(final_eval_episodes=final_eval_episodes, heartbeat_interval=heartbeat_interval)
     # train() builds its ExperimentManager from a module-level name: point it at ours for this call.
     with _argv(prog, args), replaced(rl_zoo3.train, "ExperimentManager", call.make_manager):
@@ -165,6 +227,10 @@ def train_main(argv: Sequence[str] | None = None) -> None:
 
 def _run_tool(prog: str, args: Sequence[str], run: Callable[[], Any]) -> None:
     register_algorithms()
+    try:
+        _check_algo_option(args)
+    except ConfigurationError as exc:
+        _fail(prog, str(exc))
     with _argv(prog, _with_default_folder(list(args))):
         try:
             run()
@@ -210,15 +276,27 @@ def record_video_main(argv: Sequence[str] | None = None) -> None:
     )
 
 
+def plot_main(argv: Sequence[str] | None = None) -> None:
+    """``causaldyna-plot`` (:func:`sb3_causaldyna.zoo.plot.plot_main`).
+
+    Imported when called: ``python -m sb3_causaldyna.zoo.plot`` must find the module not yet imported by the package
+    (runpy warns otherwise).
+    """
+    from sb3_causaldyna.zoo import plot
+
+    plot.plot_main(argv)
+
+
 COMMANDS: dict[str, Callable[[Sequence[str] | None], None]] = {
     "train": train_main,
     "enjoy": enjoy_main,
     "record-video": record_video_main,
+    "plot": plot_main,
 }
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    """``python -m sb3_causaldyna.zoo {train,enjoy,record-video} ...``."""
+    """``python -m sb3_causaldyna.zoo {train,enjoy,record-video,plot} ...``."""
     args = list(sys.argv[1:] if argv is None else argv)
     if not args or args[0] not in COMMANDS:
         usage = "usage: python -m sb3_causaldyna.zoo {" + ",".join(COMMANDS) + "} [rl-zoo3 options]"

@@ -30,6 +30,7 @@
 from __future__ import annotations
 
 import contextlib
+import io
 import json
 import os
 import shutil
@@ -208,8 +209,12 @@ class CausalDynaExperimentManager(ExperimentManager):
         custom = self.custom_hyperparams
         if custom and "model_kwargs" in custom:
             self.custom_hyperparams = {k: v for k, v in custom.items() if k != "model_kwargs"}
+        # rl-zoo3 prints the file's name and the whole entry whatever the verbosity; with --verbose 0 (what
+        # --progress alone means) they stay in the run folder's config.yml and args.yml, off the console
+        quiet = contextlib.redirect_stdout(io.StringIO()) if self.verbose < 1 else contextlib.nullcontext()
         try:
-            hyperparams, saved_hyperparams = super().read_hyperparameters()
+            with quiet:
+                hyperparams, saved_hyperparams = super().read_hyperparameters()
         finally:
             self.custom_hyperparams = custom
         if custom and "model_kwargs" in custom:
@@ -474,10 +479,20 @@ class CausalDynaExperimentManager(ExperimentManager):
             fsr = evaluate_plan(model, env, plan, deterministic=self.deterministic_eval, seed=EVAL_SEED)
         finally:
             env.close()
+        by_group = {
+            group: sum(n for n, weight in zip(plan.episodes, plan.groups[group], strict=True) if weight > 0) for group in fsr
+        }
         for group, value in fsr.items():
-            n_episodes = sum(n for n, weight in zip(plan.episodes, plan.groups[group], strict=True) if weight > 0)
-            print(f"Final mean fractional success ({n_episodes} episodes, {GROUP_LABELS.get(group, group)}): {value:.2f}")
-        result = {"protocol": protocol, "n_episodes": plan.n_episodes, "seed": EVAL_SEED, "fractional_success": fsr}
+            episodes = f"{by_group[group]} episode{'s' * (by_group[group] != 1)}"
+            print(f"Final mean fractional success ({episodes}, {GROUP_LABELS.get(group, group)}): {value:.2f}")
+        # n_episodes: all the episodes run; n_episodes_by_group: those each printed mean is over (groups may share episodes)
+        result = {
+            "protocol": protocol,
+            "n_episodes": plan.n_episodes,
+            "n_episodes_by_group": by_group,
+            "seed": EVAL_SEED,
+            "fractional_success": fsr,
+        }
         with atomic_path(os.path.join(self.save_path, FINAL_EVAL_FILE)) as tmp, open(tmp, "w") as f:
             json.dump(result, f, indent=2)
         return fsr
