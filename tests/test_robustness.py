@@ -149,6 +149,61 @@ def test_bad_model_settings_fail_in_init_naming_them(cls, kwargs, match):
         cls("MlpPolicy", "PuckMass-v0", **kwargs)
 
 
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(gradient_steps=0), r"gradient_steps=0 must be an integer >= 1, or -1 \(as many updates as env steps"),
+        (dict(gradient_steps=-2), r"gradient_steps=-2 must be an integer >= 1, or -1"),
+        (dict(gradient_steps="5"), r"gradient_steps='5' must be an integer >= 1, or -1"),
+        (dict(gradient_steps=2.5), r"gradient_steps=2.5 must be"),
+        (dict(batch_size=0), r"batch_size=0 must be an integer >= 1"),
+        (dict(batch_size=-32), r"batch_size=-32 must be an integer >= 1"),
+        (dict(learning_starts=-5), r"learning_starts=-5 must be an integer >= 0"),
+        (dict(train_freq=0), r"train_freq=0 must be an integer >= 1, or a tuple \(n, 'step'\) or \(n, 'episode'\)"),
+        (dict(train_freq=(0, "step")), r"train_freq=\(0, 'step'\) must be an integer >= 1"),
+        (dict(train_freq=(-1, "episode")), r"train_freq=\(-1, 'episode'\) must be"),
+        (dict(tau=2), r"tau=2 must be in \(0, 1\]"),
+        (dict(tau=0.0), r"tau=0.0 must be in \(0, 1\]"),
+        (dict(tau=float("nan")), r"tau=nan must be in \(0, 1\]"),
+        (dict(gamma=1.5), r"gamma=1.5 must be in \[0, 1\]"),
+        (dict(gamma=-0.1), r"gamma=-0.1 must be in \[0, 1\]"),
+    ],
+)
+@pytest.mark.parametrize("cls", MODEL_BASED)
+def test_sac_settings_that_train_nothing_or_nonsense_fail_in_init(cls, kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        cls("MlpPolicy", "PuckMass-v0", **kwargs)
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        dict(gradient_steps=-1),  # SB3's: as many updates as env steps collected
+        dict(gamma=1.0),
+        dict(tau=1.0),
+        dict(learning_starts=0),
+        dict(train_freq=(2, "episode")),
+        dict(gradient_steps=np.int64(2), batch_size=np.int64(32)),
+    ],
+)
+@pytest.mark.parametrize("cls", MODEL_BASED)
+def test_sac_settings_sb3_accepts_are_accepted(cls, kwargs):
+    model = cls("MlpPolicy", "PuckMass-v0", **kwargs)
+    for name, value in kwargs.items():
+        assert getattr(model, name) == value or name == "train_freq"
+
+
+@pytest.mark.parametrize("ratio", [np.float32(0.5), np.float64(0.5), np.int64(1)])
+def test_a_numpy_counterfactual_ratio_is_accepted(ratio):
+    assert CausalDyna("MlpPolicy", "PuckMass-v0", counterfactual_ratio=ratio).counterfactual_ratio == float(ratio)
+
+
+@pytest.mark.parametrize("cls", MODEL_BASED)
+def test_a_non_finite_model_learning_rate_is_refused(cls):
+    with pytest.raises(ValueError, match=r"model_kwargs\['learning_rate'\]=inf"):
+        cls("MlpPolicy", "PuckMass-v0", model_kwargs=dict(learning_rate=float("inf")))
+
+
 def test_buffer_size_counts_every_env():
     from stable_baselines3.common.env_util import make_vec_env
 

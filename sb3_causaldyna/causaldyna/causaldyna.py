@@ -11,7 +11,7 @@ from typing import Any, ClassVar
 import torch as th
 
 from sb3_causaldyna.auto_space import auto_distribution, describe, logged_values
-from sb3_causaldyna.common.checks import check_int, check_range
+from sb3_causaldyna.common.checks import check_int, check_range, is_number
 from sb3_causaldyna.common.counterfactual import CounterfactualSpace
 from sb3_causaldyna.common.observation_roles import AUTO, FROM_ENV
 from sb3_causaldyna.common.real_buffer import real_episode_count, real_transitions
@@ -195,4 +195,4 @@ def _check_auto_options(space: Any, temperature: Any, extension: Any, max_distin
 
 
 def _finite_number(value: Any, minimum: float) -> bool:
-    return not isinstance(value, bool) and isinstance(value, (int, float)) and math.isfinite(value) and value >= minimum
+    return is_number(value) and math.isfinite(value) and value >= minimum

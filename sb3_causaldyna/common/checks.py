@@ -13,9 +13,16 @@ def check_int(name: str, value: Any, minimum: int) -> None:
         raise ValueError(f"{name}={value!r} must be an integer >= {minimum}")
 
 
-def check_range(name: str, value: Any, low: float, high: float, allowed: str) -> None:
-    """``value`` must be a number (not a bool) in ``[low, high]``; ``allowed`` says so in the message."""
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not low <= value <= high:
+def is_number(value: Any) -> bool:
+    """Whether ``value`` is a real number: a Python or numpy integer or float, not a bool."""
+    return not isinstance(value, (bool, np.bool_)) and isinstance(value, (int, float, np.integer, np.floating))
+
+
+def check_range(name: str, value: Any, low: float, high: float, allowed: str, low_open: bool = False) -> None:
+    """``value`` must be a number (not a bool; numpy numbers too) in ``[low, high]`` (``(low, high]`` with
+    ``low_open``); ``allowed`` says so in the message. NaN is outside every range."""
+    inside = is_number(value) and (low < value if low_open else low <= value) and value <= high
+    if not inside:
         raise ValueError(f"{name}={value!r} must be {allowed}")
 
 
@@ -55,4 +62,4 @@ def check_finite_transitions(owner: str, num_timesteps: int, **arrays: Any) -> N
     )
 
 
-__all__ = ["check_finite_transitions", "check_int", "check_range", "non_finite_entries"]
+__all__ = ["check_finite_transitions", "check_int", "check_range", "is_number", "non_finite_entries"]

@@ -29,7 +29,7 @@ from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_causaldyna.common.atomic import write_zip_atomically
 from sb3_causaldyna.common.batch_mix import MixedReplayView
-from sb3_causaldyna.common.checks import check_finite_transitions, check_int
+from sb3_causaldyna.common.checks import check_finite_transitions, check_int, check_range
 from sb3_causaldyna.common.dynamics.model import DynamicsModel
 from sb3_causaldyna.common.dynamics.settings import (
     FLAT_MODEL_ARGUMENTS,
@@ -264,8 +264,7 @@ class MBPO(SAC):
             raise ValueError(f"clock_indices={clock_indices!r}: expected a mapping observation index -> (step, end)")
         if n_rollouts is not None:
             check_int("n_rollouts", n_rollouts, 1)
-        if not (isinstance(real_ratio, (int, float)) and 0.0 < real_ratio <= 1.0):
-            raise ValueError(f"real_ratio={real_ratio!r} must be in (0, 1]")
+        check_range("real_ratio", real_ratio, 0.0, 1.0, "in (0, 1]", low_open=True)
         if precision not in PRECISIONS:
             raise ValueError(f"precision={precision!r} must be one of {sorted(PRECISIONS)}")
         if kwargs.get("optimize_memory_usage"):
@@ -319,6 +318,7 @@ class MBPO(SAC):
             **kwargs,
         )
         check_int("buffer_size", buffer_size, 1)
+        _check_sac_settings(self)
         # SB3's ReplayBuffer holds buffer_size // n_envs steps of every env; the model is fit once it
         # holds a minibatch (train()), so a smaller buffer would silently never fit a model.
         n_envs = getattr(self, "n_envs", None) or 1  # (no env: set by load() or set_env())
@@ -1075,6 +1075,34 @@ def _check_env_id(name: str, policy_aliases: Mapping[str, Any]) -> None:
         f"policy={name!r} with no env: neither a policy alias ({sorted(policy_aliases)}) nor a registered env id"
         + (f"; did you mean {close[0]!r}?" if close else "")
     )
+
+
+def _check_sac_settings(model: SAC) -> None:
+    """SAC's settings that SB3 takes as given: values that would train nothing (``gradient_steps=0``, ``train_freq=0``),
+    NaN losses (``batch_size=0``) or nonsense, or fail later inside SB3 (``gradient_steps="5"``), are refused.
+    What SB3 documents is accepted: ``gradient_steps=-1`` (as many updates as env steps collected), ``gamma=1``.
+
+    :param model: the algorithm, after SB3's ``__init__`` stored the settings (``train_freq`` not yet converted).
+    """
+    gradient_steps = model.gradient_steps
+    if not (isinstance(gradient_steps, (int, np.integer)) and not isinstance(gradient_steps, bool)) or not (
+        gradient_steps >= 1 or gradient_steps == -1
+    ):
+        raise ValueError(
+            f"gradient_steps={gradient_steps!r} must be an integer >= 1, or -1 (as many updates as env steps collected); "
+            "with 0 neither the world model nor the policy would ever be trained"
+        )
+    check_int("batch_size", model.batch_size, 1)
+    check_int("learning_starts", model.learning_starts, 0)
+    train_freq = model.train_freq
+    frequency = train_freq[0] if isinstance(train_freq, tuple) and train_freq else train_freq
+    if isinstance(frequency, bool) or not isinstance(frequency, (int, np.integer)) or frequency < 1:
+        raise ValueError(
+            f"train_freq={train_freq!r} must be an integer >= 1, or a tuple (n, 'step') or (n, 'episode') with an "
+            "integer n >= 1: train every n env steps or episodes"
+        )
+    check_range("tau", model.tau, 0.0, 1.0, "in (0, 1] (the soft update coefficient; 1: copy the critic)", low_open=True)
+    check_range("gamma", model.gamma, 0.0, 1.0, "in [0, 1] (the discount factor)")
 
 
 def _check_rollout_length(value: Any) -> int | tuple[int, int, int, int]:
