@@ -145,6 +145,18 @@ def test_env_without_metadata_trains_as_mbpo_with_a_warning():
     assert model.model_stats["counterfactual_share"] == 0.0
 
 
+def test_an_m_so_far_from_the_data_that_every_branch_is_invalid_warns_once_with_the_share(recwarn):
+    model = learned(tiny(counterfactual_space={"mass": 1e6}, counterfactual_ratio=0.5, seed=0), 450)
+    assert model.n_model_fits == 2 and model.model_stats["counterfactual_share"] == 0.0
+    found = [str(w.message) for w in recwarn if "counterfactual branches" in str(w.message)]
+    assert len(found) == 1, found
+    assert found[0].startswith("CausalDyna: 100% of the 100 counterfactual branches of the refit at num_timesteps=301")
+    assert "factual branches: 0%" in found[0] and "Fixed(value=1000000.0)" in found[0]
+    # an M within reach of the model says nothing
+    learned(tiny(counterfactual_space={"mass": 4.0}, counterfactual_ratio=0.5, seed=0), 350)
+    assert not [w for w in recwarn if "counterfactual branches" in str(w.message)][1:]
+
+
 def test_explicit_property_indices_and_space_on_a_plain_env():
     model = tiny(
         env=NoMetadataEnv(),

@@ -41,6 +41,10 @@ class RolloutCounts:
     truncated: int
     #: Planned steps not run because their branch had terminated or truncated before.
     ended_early: int
+    #: Branches whose first prediction was valid (stored); the others stored nothing.
+    started: int = 0
+    #: Of those, counterfactual branches.
+    started_counterfactual: int = 0
 
 
 def branched_rollouts(
@@ -72,6 +76,7 @@ def branched_rollouts(
     # Counted as tensors: no device synchronisation per step.
     zero = th.zeros((), dtype=th.long, device=device)
     stored, stored_cf, terminated, truncated, ended_early = zero, zero, zero, zero, zero
+    started, started_cf = zero, zero
     for lo in range(0, n, chunk_size):
         state = start_states[lo : lo + chunk_size]
         branch = th.arange(lo, lo + state.shape[0], device=device)
@@ -85,6 +90,8 @@ def branched_rollouts(
             store(RolloutStep(out, counterfactual, branch))
             stored = stored + out.obs.shape[0]
             stored_cf = stored_cf + counterfactual.sum()
+            if step == 0:
+                started, started_cf = started + out.obs.shape[0], started_cf + counterfactual.sum()
             ended = out.terminated | out.truncated
             terminated = terminated + out.terminated.sum()
             truncated = truncated + out.truncated.sum()
@@ -93,7 +100,9 @@ def branched_rollouts(
             state, branch = out.next_obs[alive], branch[alive]
             if state.shape[0] == 0:
                 break
-    return RolloutCounts(int(stored), int(stored_cf), int(terminated), int(truncated), int(ended_early))
+    return RolloutCounts(
+        int(stored), int(stored_cf), int(terminated), int(truncated), int(ended_early), int(started), int(started_cf)
+    )
 
 
 __all__ = ["RolloutCounts", "RolloutStep", "branched_rollouts"]

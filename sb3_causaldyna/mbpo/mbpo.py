@@ -52,7 +52,7 @@ from sb3_causaldyna.common.non_finite import (
 from sb3_causaldyna.common.observation_roles import ObservationRoles, resolve_observation_roles
 from sb3_causaldyna.common.precision import PRECISIONS, autocast, float32_layers, sac_output_layers
 from sb3_causaldyna.common.real_buffer import real_terminal_count, real_transitions
-from sb3_causaldyna.common.rollouts import RolloutStep, branched_rollouts
+from sb3_causaldyna.common.rollouts import RolloutCounts, RolloutStep, branched_rollouts
 from sb3_causaldyna.common.squashed_gaussian import actor_sample
 from sb3_causaldyna.common.termination import TerminationFn
 from sb3_causaldyna.common.transition_functions import (
@@ -302,6 +302,7 @@ class MBPO(SAC):
         self.current_rollout_length = rollout_length if isinstance(rollout_length, int) else rollout_length[2]
         self._warned_no_termination = False
         self._warned_learning_starts = False
+        self._warned_invalid_counterfactuals = False
         self._last_model_fit = -1
         self.n_model_fits = 0
         self.model_stats: dict[str, float] = {}
@@ -834,7 +835,30 @@ class MBPO(SAC):
         stats["counterfactual_share"] = counts.counterfactual / n_stored if n_stored else 0.0
         stats["terminated_share"] = counts.terminated / n_stored if n_stored else 0.0
         stats["truncated_share"] = counts.truncated / n_stored if n_stored else 0.0
+        if n_cf:
+            self._check_counterfactual_branches(counts, n, n_cf)
         return stats
+
+    def _check_counterfactual_branches(self, counts: RolloutCounts, n: int, n_cf: int) -> None:
+        """Log the share of counterfactual branches whose first prediction was invalid
+        (``model/counterfactual_invalid_share``), and warn once when it is half of them or more: ``M`` then lies
+        so far from the data the model was fit on that the run trains (nearly) as MBPO, without saying so."""
+        share = 1.0 - counts.started_counterfactual / n_cf
+        # Not in model_stats (whose keys the pinned behaviour fixes).
+        self.logger.record("model/counterfactual_invalid_share", share)
+        if share < 0.5 or getattr(self, "_warned_invalid_counterfactuals", False):
+            return
+        factual = 1.0 - (counts.started - counts.started_counterfactual) / (n - n_cf) if n > n_cf else float("nan")
+        space = getattr(self, "counterfactual_space", None)
+        warnings.warn(
+            f"{type(self).__name__}: {share:.0%} of the {n_cf} counterfactual branches of the refit at num_timesteps="
+            f"{self.num_timesteps} were invalid from their first step (a prediction non-finite or beyond the range of the "
+            f"data the model was fit on; factual branches: {factual:.0%}), so they add no transition: M "
+            f"({getattr(space, 'distributions', space)}) lies too far from the data, and the run trains (nearly) as MBPO. Bring M closer to the training properties, or see "
+            "model/counterfactual_invalid_share. (Warned once.)",
+            stacklevel=2,
+        )
+        self._warned_invalid_counterfactuals = True
 
     # ------------------------------------------------------------------------------ save / load
     def save(
