@@ -2,6 +2,8 @@
 model buffer refilled at each refit or kept FIFO, the rollout-length schedule, clocks, resumed runs,
 SB3's parameter contract."""
 
+import copy
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -236,3 +238,41 @@ def test_model_buffer_keeps_the_rollouts_of_several_refits():
     # The default empties it at each refit (the CausalDyna paper).
     default = learned(tiny(MBPO, seed=0), 401)
     assert default.model_buffer.size() == int(default.model_stats["transitions"])
+
+
+def _state(model):
+    """Copies of every tensor of the model's modules and optimisers (what set_parameters may change)."""
+    return {name: copy.deepcopy(state) for name, state in model.get_parameters().items()}
+
+
+def _same(a, b):
+    if isinstance(a, th.Tensor):
+        return isinstance(b, th.Tensor) and th.equal(a, b)
+    if isinstance(a, dict):
+        return isinstance(b, dict) and a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
+    if isinstance(a, (list, tuple)):
+        return isinstance(b, (list, tuple)) and len(a) == len(b) and all(map(_same, a, b))
+    return a == b
+
+
+@pytest.mark.parametrize("fault", ["ensemble shape", "missing part", "unknown part", "optimizer groups"])
+def test_set_parameters_that_fails_changes_nothing(fault):
+    """Validated first, applied after: a failing set_parameters leaves the policy, the ensemble, its
+    normalisers and the optimisers as they were (SB3 replaced the policy and the model's normalisers first)."""
+    model = learned(tiny(seed=0), 420)
+    before = _state(model)
+    params = {
+        name: state if "optim" in name else {key: th.rand_like(value) for key, value in state.items()}
+        for name, state in copy.deepcopy(before).items()
+    }
+    if fault == "ensemble shape":
+        params["dynamics_model"]["ensemble.head.weight"] = th.zeros(1, 2, 3)
+    elif fault == "missing part":
+        del params["model_optimizer"]
+    elif fault == "unknown part":
+        params["no_such_part"] = {}
+    else:
+        params["model_optimizer"]["param_groups"].append(dict(params["model_optimizer"]["param_groups"][0]))
+    with pytest.raises((RuntimeError, ValueError), match="nothing was changed"):
+        model.set_parameters(params, exact_match=True)
+    assert _same(_state(model), before)

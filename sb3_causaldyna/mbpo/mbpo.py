@@ -5,6 +5,7 @@ branches through one hook, :meth:`MBPO._branch_start_states`."""
 
 from __future__ import annotations
 
+import copy
 import difflib
 import errno
 import io
@@ -23,8 +24,8 @@ import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3 import SAC
-from stable_baselines3.common.save_util import open_path
-from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
+from stable_baselines3.common.save_util import load_from_zip_file, open_path, recursive_getattr
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule, TensorDict
 from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_causaldyna.common.atomic import write_zip_atomically
@@ -879,6 +880,51 @@ class MBPO(SAC):
         """
         refuse_non_finite_save(self, f"{type(self).__name__}.save({path!r})")
         write_zip_atomically(lambda target: super(MBPO, self).save(target, exclude=exclude, include=include), path)
+
+    def set_parameters(
+        self,
+        load_path_or_dict: str | pathlib.Path | io.BufferedIOBase | TensorDict,
+        exact_match: bool = True,
+        device: th.device | str = "auto",
+    ) -> None:
+        """SB3's ``set_parameters``, all or nothing: the names, and every state dict on a copy of its module or
+        optimiser, are checked before anything changes (SB3 replaced the policy and the ensemble's normalisers, then
+        raised at a later part that did not fit). A part that does not fit raises torch's error (``RuntimeError`` of
+        a module, ``ValueError`` of an optimiser) prefixed with its name, and the model is as before.
+
+        :param load_path_or_dict: a file saved by ``save()``, or a mapping part name -> state dict, as
+            ``get_parameters()`` returns.
+        :param exact_match: as SB3's: every part and every entry must be given (else only the given ones change).
+        :param device: where a file's tensors are loaded.
+        """
+        if isinstance(load_path_or_dict, dict):
+            params = load_path_or_dict
+        else:
+            params = load_from_zip_file(load_path_or_dict, device=device, load_data=False)[1]
+        name = f"{type(self).__name__}.set_parameters()"
+        expected = set(self._get_torch_save_params()[0])
+        if exact_match and set(params) != expected:
+            missing, unknown = sorted(expected - set(params)), sorted(set(params) - expected)
+            raise ValueError(
+                f"{name}: the parts given do not match the model's (missing: {missing}, unknown: {unknown}; expected "
+                f"{sorted(expected)}): nothing was changed"
+            )
+        objects = {}
+        for part in params:
+            try:
+                objects[part] = recursive_getattr(self, part)
+            except Exception as exc:
+                raise ValueError(f"{name}: {part!r} is not a part of the model: nothing was changed") from exc
+        # One copy with a shared memo: the optimisers' copies hold the copied modules' parameters.
+        for part, target in copy.deepcopy(objects).items():
+            try:
+                if isinstance(target, th.optim.Optimizer):
+                    target.load_state_dict(params[part])
+                else:
+                    target.load_state_dict(params[part], strict=exact_match)
+            except (RuntimeError, ValueError) as exc:
+                raise type(exc)(f"{name}: {part!r} does not fit the model, nothing was changed: {exc}") from exc
+        super().set_parameters(params, exact_match=exact_match, device=device)
 
     def _excluded_save_params(self) -> list[str]:
         # _reward_fn / _termination may hold the env's bound methods: resolved again at every refit.
