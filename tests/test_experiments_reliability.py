@@ -219,6 +219,8 @@ def test_out_that_is_a_file_or_holds_an_unreadable_record_is_refused(tmp_path, c
         (["-n", "abc"], "invalid integer"),
         (["--eval-freq", "0"], "--eval-freq=0 must be >= 1"),
         (["--gpus-per-cell", "0.5"], "apply to --backend ray"),
+        (["--seeds", "-1"], "--seeds [-1]: a seed must be an integer in [0, 2147483647]"),
+        (["-params", "gamma:0.9", "--hyperparams", "gamma=0.8"], "'gamma' is given twice"),
     ],
 )
 def test_input_errors_are_one_line_exit_2_and_write_nothing(tmp_path, capsys, extra, message):
@@ -228,6 +230,67 @@ def test_input_errors_are_one_line_exit_2_and_write_nothing(tmp_path, capsys, ex
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith("causaldyna-experiment") and message in err and "Traceback" not in err
     assert not out.exists()
+
+
+def test_hyperparams_given_twice_both_count():
+    args = build_parser().parse_args(["ood", "--env", "E", "--out", "x", "-params", "a:1", "b:2", "--hyperparams", "c=3"])
+    assert args.hyperparams == ["a:1", "b:2", "c=3"]
+
+
+def test_a_damaged_cell_result_json_is_one_line_naming_the_file_and_the_fix(tmp_path, capsys):
+    out = tmp_path / "exp"
+    args = ["ood", "--env", "PuckMass-v0", "--algos", "sac", "--seed", "0", "-n", "200", "-f", str(out), *EVAL_ARGS, "-q"]
+    assert main([*args, *TINY_ARGS]) == 0
+    result = out / "sac" / "seed_0" / "result.json"
+    result.write_text('{"status": "fini')  # e.g. edited by hand, or a copy cut short
+    before = snapshot(out)
+    capsys.readouterr()
+    for command in ([*args, "-n", "300", *TINY_ARGS], ["report", "--out", str(out)]):
+        assert main(command) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and "Traceback" not in err, err
+        assert f"{result} is unreadable (JSONDecodeError: " in err and "restore it from a copy" in err
+        assert "delete it and rerun: the cell resumes from its latest checkpoint" in err
+        assert snapshot(out) == before
+
+
+def test_a_value_error_in_a_nested_stop_signal_block_reaches_the_caller():
+    """(It became "RuntimeError: generator didn't stop after throw()", the third traceback of a damaged record.)"""
+    from sb3_causaldyna.experiments.control import handle_stop_signals
+
+    with handle_stop_signals(), pytest.raises(ValueError, match="bad record"), handle_stop_signals():
+        raise ValueError("bad record")
+
+
+def test_sigint_while_the_runner_starts_is_one_line_and_exit_130(tmp_path):
+    out = tmp_path / "exp"
+    proc = cli(["ood", "--env", "PuckMass-v0", "--algos", "sac", "--seed", "0", "-n", "200", "-f", str(out), *EVAL_ARGS])
+    time.sleep(0.5)  # importing torch and SB3 takes longer
+    proc.send_signal(signal.SIGINT)
+    err = proc.communicate(timeout=60)[1]
+    assert proc.returncode == 130 and "Traceback" not in err, err
+    assert err.count("\n") == 1 and "interrupted" in err and not out.exists()
+
+
+def test_sigint_while_starting_is_one_line_only_in_a_process_started_as_a_tool(monkeypatch, capsys):
+    from sb3_causaldyna import _startup
+
+    monkeypatch.setattr(sys, "argv", ["/usr/bin/python3", "x"])
+    monkeypatch.setattr(sys, "orig_argv", ["python3", "script.py"], raising=False)
+    _startup.quiet_interrupt_while_starting()  # a library import: nothing changes
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    monkeypatch.setattr(sys, "argv", ["/venv/bin/causaldyna-experiment", "ood"])
+    try:
+        _startup.quiet_interrupt_while_starting()
+        with pytest.raises(SystemExit) as info:
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(5)
+        assert info.value.code == 130
+        assert capsys.readouterr().err == "causaldyna-experiment: interrupted while starting; nothing was written\n"
+        _startup.started()  # main() has begun: Ctrl-C is a KeyboardInterrupt again
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    finally:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 def test_report_of_a_folder_that_is_not_an_experiment_is_one_line(tmp_path, capsys):

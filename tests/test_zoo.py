@@ -584,6 +584,18 @@ def _conf_with(tmp_path: Path, **changes) -> str:
     return str(path)
 
 
+def test_params_given_twice_both_count_and_a_key_given_twice_is_refused(
+    tmp_path: Path, capsys: pytest.CaptureFixture, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """rl-zoo3 keeps only the last -params' items, and the last value of a key given twice, silently."""
+    monkeypatch.chdir(tmp_path)
+    base = ["--algo", "causaldyna", "--env", ENV_ID, "-n", "100", "--num-threads", "1", "-f", "logs"]
+    err = run_train_main([*base, "-params", "counterfactual_ratio:1.5", "--hyperparams", "learning_starts:50"], capsys)
+    assert "counterfactual_ratio=1.5" in err  # the first -params counts
+    err = run_train_main([*base, "-params", "gamma:0.9", "-params", "learning_starts:50", "gamma:0.8"], capsys)
+    assert err == "causaldyna-train: error: -params: 'gamma' given twice; give each key once"
+
+
 def test_bad_values_end_with_one_line_error(
     tmp_path: Path, capsys: pytest.CaptureFixture, monkeypatch: pytest.MonkeyPatch
 ) -> None:

@@ -299,3 +299,31 @@ def test_a_journal_damaged_in_the_middle_is_refused_with_the_fix(tmp_path):
     path.write_bytes(b"".join([*lines[:2], b'{"op_code":5,"wor{"op_code":4}\n', *lines[2:]]))
     with pytest.raises(ValueError, match=r"line 3 is not a journal record .* sed -i '3d' .*study\.log"):
         tuning.open_storage(str(path))
+
+
+# ------------------------------------------------------------------------------------ Ctrl-C
+@pytest.mark.parametrize("finished", [0, 1])
+def test_ctrl_c_during_a_study_exits_130_saying_how_to_resume(
+    tmp_path: Path, capsys: pytest.CaptureFixture, monkeypatch: pytest.MonkeyPatch, finished: int
+) -> None:
+    """rl-zoo3 catches Ctrl-C in study.optimize, reports and returned as if the study had finished (exit 0)."""
+    from sb3_causaldyna.zoo import CausalDynaExperimentManager, train_main
+
+    calls = []
+
+    def objective(self, trial):  # a trial per call; Ctrl-C in trial number `finished`
+        calls.append(trial.number)
+        if len(calls) > finished:
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(5)  # (the handler interrupts this)
+        return 0.5
+
+    monkeypatch.setattr(CausalDynaExperimentManager, "objective", objective)
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit) as info:
+        train_main(optimize_args(3))
+    assert info.value.code == 130
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].startswith("causaldyna-train: interrupted (Ctrl-C): the study ") and "Traceback" not in "\n".join(err)
+    assert f"has {finished} finished trials; the same command resumes it" in err[-1]
+    assert calls == list(range(finished + 1))

@@ -26,7 +26,7 @@ import pandas as pd
 
 from sb3_causaldyna.common.hyperparams import get_algorithm_class, is_model_based
 from sb3_causaldyna.evaluation.metrics import mean_std
-from sb3_causaldyna.experiments.records import read_json, write_json
+from sb3_causaldyna.experiments.records import read_cell_record, read_json, write_json
 from sb3_causaldyna.experiments.report import load_cells
 
 #: Seed of the real episodes of :func:`model_error_by_property` (not the evaluation seed: other episodes
@@ -56,7 +56,7 @@ class AnalysisError(ValueError):
 # ------------------------------------------------------------------------------------ model error
 def _saved_model(cell_dir: Path) -> Path:
     """The cell's final model: ``result.json``'s ``model``, else its latest checkpoint's."""
-    result = read_json(cell_dir / "result.json") or {}
+    result = read_cell_record(cell_dir / "result.json") or {}
     if result.get("model") and (cell_dir / result["model"]).is_file():
         return cell_dir / result["model"]
     state = read_json(cell_dir / "checkpoint" / "state.json")

@@ -68,7 +68,9 @@ from sb3_causaldyna.experiments.control import (
     stop_requested,
 )
 from sb3_causaldyna.experiments.records import (
+    UnreadableRecord,
     machine_description,
+    read_cell_record,
     read_json,
     software_versions,
     source_commit,
@@ -489,7 +491,7 @@ class CellCheckpointCallback(BaseCallback):
 
 def identity_conflict(spec: CellSpec) -> str | None:
     """Why the cell folder of ``spec`` was trained with other settings (``None`` if it was not, or is new). Reads only."""
-    previous = read_json(spec.cell_dir / "config.json")
+    previous = read_cell_record(spec.cell_dir / "config.json")
     if previous is None:
         return None
     if isinstance(previous.get("hyperparams"), dict):
@@ -569,7 +571,7 @@ def run_cell(spec: CellSpec, verbose: int = 1) -> dict[str, Any]:
         with handle_stop_signals(first_signal):
             try:
                 check_identity(spec)
-                result = read_json(result_path) or {}
+                result = read_cell_record(result_path) or {}
                 if result.get("status") == "finished" and int(result["num_timesteps"]) >= spec.total_timesteps:
                     if verbose:
                         print(
@@ -578,6 +580,10 @@ def run_cell(spec: CellSpec, verbose: int = 1) -> dict[str, Any]:
                         )
                     return {**result, "cell": spec.name, "status": "skipped"}
                 return {**_train_and_record(spec, result, verbose), "cell": spec.name}
+            except UnreadableRecord as exc:  # (the runner refuses it up front: here only if it changed since)
+                if verbose:
+                    print(f"[{spec.name}] FAILED: {exc}", flush=True)
+                return {"cell": spec.name, "status": "failed", "error": str(exc)}
             except KeyboardInterrupt as exc:  # a second signal: stop now, keep the last checkpoint
                 result = read_json(result_path) or {}
                 latest = CheckpointStore(spec.cell_dir / "checkpoint").latest()

@@ -217,13 +217,12 @@ def handle_stop_signals(on_first: Callable[[str], None] | None = None) -> Iterat
     :param on_first: called with the signal's name on the first signal (e.g. to print and to write the stop file).
     :return: (as the context value) whether this call installed the handlers.
     """
-    installed = signal.getsignal(signal.SIGTERM) is _handle
-    try:
-        if installed:
-            yield False
-            return
-        previous = {num: signal.signal(num, _handle) for num in SIGNAL_NAMES}
-    except ValueError:  # not the main thread
+    previous = None
+    if signal.getsignal(signal.SIGTERM) is not _handle:
+        # (Not around the yield: a ValueError of the block must reach the caller, not this handler.)
+        with contextlib.suppress(ValueError):  # not the main thread
+            previous = {num: signal.signal(num, _handle) for num in SIGNAL_NAMES}
+    if previous is None:
         yield False
         return
     _STATE.on_first = on_first

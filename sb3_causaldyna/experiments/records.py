@@ -119,6 +119,35 @@ def read_json(path: str | os.PathLike) -> dict[str, Any] | None:
         return json.load(f)
 
 
+#: What to do about a cell record that cannot be read, per file name.
+_CELL_RECORD_FIX = {
+    "result.json": "delete it and rerun: the cell resumes from its latest checkpoint (the sessions it listed are lost)",
+    "config.json": "delete it and rerun: the cell's settings are recorded again from this run (unchecked against its earlier ones)",
+}
+
+
+class UnreadableRecord(RunnerError):
+    """A cell's record (``result.json``, ``config.json``) is not a JSON object; the message names the file and the fix."""
+
+
+def read_cell_record(path: str | os.PathLike) -> dict[str, Any] | None:
+    """:func:`read_json` of a cell's record; ``None`` if the file does not exist.
+
+    :raises UnreadableRecord: when the file is not a JSON object (cut short, edited, damaged), naming it and the fix.
+    """
+    path = Path(path)
+    try:
+        data = read_json(path)
+    except (ValueError, OSError) as exc:  # (json's errors and UnicodeDecodeError are ValueErrors)
+        problem = f"{type(exc).__name__}: {exc}"
+    else:
+        if data is None or isinstance(data, dict):
+            return data
+        problem = f"it holds a {type(data).__name__}, not a JSON object"
+    fix = _CELL_RECORD_FIX.get(path.name, "delete it and rerun")
+    raise UnreadableRecord(f"{path} is unreadable ({problem}): restore it from a copy (an export, a backup), or {fix}")
+
+
 def read_experiment_record(folder: str | os.PathLike, flag: str) -> dict[str, Any] | None:
     """The ``experiment.json`` of an experiment folder; ``None`` when the folder or the file does not exist.
 

@@ -31,7 +31,7 @@ from sb3_causaldyna.evaluation.metrics import (
     support_group_fsr,
 )
 from sb3_causaldyna.experiments import paper
-from sb3_causaldyna.experiments.records import read_json
+from sb3_causaldyna.experiments.records import read_cell_record, read_json
 
 #: Significance level of the report's sentences on what the comparison supports.
 ALPHA = 0.05
@@ -72,7 +72,7 @@ def load_cells(out_dir: str | Path) -> list[dict[str, Any]]:
                 "algo": cell_dir.parent.name,
                 "seed": int(cell_dir.name.removeprefix("seed_")),
                 "dir": cell_dir,
-                "result": read_json(result_path),
+                "result": read_cell_record(result_path),
                 "curve": pd.read_csv(curve_path) if curve_path.is_file() else None,
                 "sweep": pd.read_csv(sweep_path) if sweep_path.is_file() else None,
             }

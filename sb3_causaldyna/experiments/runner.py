@@ -38,6 +38,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, NoReturn
 
+from sb3_causaldyna._startup import started
 from sb3_causaldyna.common.hyperparams import ALGORITHMS, parse_overrides
 from sb3_causaldyna.evaluation.experimental_protocols import check_protocol, infer_protocol, training_support, varied_property
 from sb3_causaldyna.experiments.analysis import MODEL_ERROR_FILE, MODEL_ERROR_SEED, compare_arms, model_error_by_property
@@ -70,6 +71,7 @@ from sb3_causaldyna.experiments.export import export_experiment
 from sb3_causaldyna.experiments.records import (
     available_cores,
     command_line,
+    read_cell_record,
     read_experiment_record,
     read_json,
     source_commit,
@@ -78,6 +80,8 @@ from sb3_causaldyna.experiments.records import (
 from sb3_causaldyna.experiments.report import build_report
 
 PROG = "causaldyna-experiment"
+#: Seeds are below 2**31: numpy and the envs take [0, 2**32), and a resumed cell reseeds with seed + num_timesteps.
+MAX_SEED = 2**31
 #: Learning-curve evaluations per budget when ``--eval-freq`` is not given.
 DEFAULT_EVALUATIONS = 25
 #: Episodes per value / draws per group of a new experiment's evaluations and final sweep.
@@ -349,6 +353,8 @@ class ExperimentPlan:
                     raise RunnerError(
                         f"{self.out} holds a {record[key]!r} experiment ({key}), not {self.record[key]!r}; use another --out"
                     )
+        for spec in self.specs:  # a damaged record is named here, before anything is written
+            read_cell_record(spec.cell_dir / "result.json")
         conflicts = [c for c in map(identity_conflict, self.specs) if c]
         if conflicts:
             more = f" (and {len(conflicts) - 1} more cells)" if len(conflicts) > 1 else ""
@@ -455,6 +461,9 @@ def prepare_experiment(
     overrides = dict(hyperparams or {})
     if not algos or not seeds:
         raise ValueError("--algos and --seeds need at least one value each")
+    bad_seeds = [s for s in seeds if isinstance(s, bool) or not isinstance(s, int) or not 0 <= s < MAX_SEED]
+    if bad_seeds:
+        raise ValueError(f"--seeds {bad_seeds}: a seed must be an integer in [0, {MAX_SEED - 1}] (numpy's and the envs' range)")
     if len(set(seeds)) != len(seeds) or len(set(algos)) != len(algos):
         raise ValueError(f"duplicate values in --algos {list(algos)} or --seeds {list(seeds)}")
     unknown = [a for a in algos if a not in ALGORITHMS]
@@ -725,6 +734,7 @@ def build_parser() -> argparse.ArgumentParser:
             "--hyperparams",
             "-params",
             nargs="+",
+            action="extend",  # given twice, both lists count (a key given twice is refused)
             default=[],
             metavar="KEY=VALUE",
             help="overrides (key=value or key:value), applied to every method that has the key",
@@ -869,6 +879,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         2 for an error in the command, its values or the folder (one line, nothing written), and
         128 + the signal's number (130 for Ctrl-C) after a stop request.
     """
+    started()  # from here on Ctrl-C is handled below
     argv = list(sys.argv[1:] if argv is None else argv)
     command = command_line(argv)
     try:

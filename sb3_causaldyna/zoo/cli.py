@@ -18,10 +18,12 @@ import rl_zoo3.enjoy
 import rl_zoo3.train
 
 import sb3_causaldyna_envs  # noqa: F401  (registers the task ids with Gymnasium)
+from sb3_causaldyna._startup import EXIT_SIGINT, started
 from sb3_causaldyna.zoo.exp_manager import (
     SETUP_ERRORS,
     CausalDynaExperimentManager,
     ConfigurationError,
+    OptimizationInterrupted,
     one_line_message,
     replaced,
 )
@@ -88,6 +90,33 @@ def _pop_option(args: list[str], option: str, default: str) -> tuple[list[str], 
     return rest, value
 
 
+#: rl-zoo3's option for hyperparameter overrides (``key:value`` items).
+HYPERPARAMS_FLAGS = ("-params", "--hyperparams")
+
+
+def _merged_hyperparams(args: list[str]) -> list[str]:
+    """``-params`` given more than once as one ``-params`` (rl-zoo3 keeps only the last one's items, silently).
+
+    :raises ConfigurationError: for a key given twice (rl-zoo3 keeps the last value, silently), as the runner does.
+    """
+    rest, items, i = [], [], 0
+    while i < len(args):
+        if args[i] not in HYPERPARAMS_FLAGS:
+            rest.append(args[i])
+            i += 1
+            continue
+        i += 1
+        while i < len(args) and not args[i].startswith("-"):
+            items.append(args[i])
+            i += 1
+    keys = [item.split(":")[0] for item in items]
+    repeated = sorted({key for key in keys if keys.count(key) > 1})
+    if repeated:
+        raise ConfigurationError(f"-params: {', '.join(map(repr, repeated))} given twice; give each key once")
+    flags = sum(a in HYPERPARAMS_FLAGS for a in args)
+    return [*rest, "-params", *items] if flags > 1 else args
+
+
 def _with_default_folder(args: list[str]) -> list[str]:
     """enjoy / record_video read models from ``-f``: default to ``logs``, where train writes (rl-zoo3 defaults to its hub folder)."""
     if any(a in ("-f", "--folder") or a.startswith("--folder=") for a in args):
@@ -137,11 +166,13 @@ def train_main(argv: Sequence[str] | None = None) -> None:
     :param argv: the arguments (default: ``sys.argv[1:]``).
     :raises SystemExit: with status 2 and a one-line message for a configuration error.
     """
+    started()  # from here on Ctrl-C is handled below
     prog = "causaldyna-train"
     args = list(sys.argv[1:] if argv is None else argv)
     try:
         args, final_eval_episodes = _int_option(args, "--final-eval-episodes", DEFAULT_FINAL_EVAL_EPISODES, 0)
         args, heartbeat_interval = _int_option(args, "--heartbeat-interval", DEFAULT_HEARTBEAT_INTERVAL, 1)
+        args = _merged_hyperparams(args)
     except ConfigurationError as exc:
         _fail(prog, str(exc))
     if "-h" in args or "--help" in args:
@@ -161,9 +192,14 @@ def train_main(argv: Sequence[str] | None = None) -> None:
             if call.manager is not None:
                 raise
             _fail(prog, one_line_message(exc), exc)
+        except KeyboardInterrupt as exc:
+            # (rl-zoo3 catches Ctrl-C during training itself and saves the model; --optimize says how to resume)
+            print(f"{prog}: {exc if isinstance(exc, OptimizationInterrupted) else 'interrupted (Ctrl-C)'}", file=sys.stderr)
+            raise SystemExit(EXIT_SIGINT) from None
 
 
 def _run_tool(prog: str, args: Sequence[str], run: Callable[[], Any]) -> None:
+    started()  # Ctrl-C is rl-zoo3's from here on
     register_algorithms()
     with _argv(prog, _with_default_folder(list(args))):
         try:

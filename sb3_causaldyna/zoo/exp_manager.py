@@ -33,8 +33,10 @@ import contextlib
 import json
 import os
 import shutil
+import signal
 import socket
 import threading
+import types
 from collections.abc import Iterator, Mapping
 from typing import Any
 
@@ -108,6 +110,33 @@ def replaced(owner: Any, name: str, value: Any) -> Iterator[None]:
         yield
     finally:
         setattr(owner, name, saved)
+
+
+class OptimizationInterrupted(KeyboardInterrupt):
+    """``--optimize`` stopped by Ctrl-C (rl-zoo3 returns as if the study had finished); the message says how many
+    trials finished and how to resume."""
+
+
+@contextlib.contextmanager
+def _noting_sigint() -> Iterator[Any]:
+    """Within the block SIGINT raises ``KeyboardInterrupt`` (as Python's default handler does) and is noted in the
+    context value's ``received``: rl-zoo3 catches the interrupt of ``study.optimize`` and returns as if the study
+    had finished. (Outside the main thread, where no handler can be set, nothing is noted.)"""
+    note = types.SimpleNamespace(received=False)
+
+    def handler(signum: int, frame: Any) -> None:
+        note.received = True
+        raise KeyboardInterrupt
+
+    try:
+        previous = signal.signal(signal.SIGINT, handler)
+    except ValueError:  # not the main thread
+        previous = None
+    try:
+        yield note
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGINT, previous)
 
 
 class _OptunaInStorage:
@@ -423,8 +452,20 @@ class CausalDynaExperimentManager(ExperimentManager):
         print(
             f"Optuna study {self.study_name!r} in {self.storage}{resumed} (the same command resumes it); objective: {objective}"
         )
-        with replaced(rl_zoo3.exp_manager, "optuna", _OptunaInStorage(storage)):
-            super().hyperparameters_optimization()
+        with replaced(rl_zoo3.exp_manager, "optuna", _OptunaInStorage(storage)), _noting_sigint() as sigint:
+            try:
+                super().hyperparameters_optimization()
+            except ValueError:  # rl-zoo3 then reads study.best_trial, which an interrupted study may not have
+                if not sigint.received:
+                    raise
+        if sigint.received:
+            finished = optuna.load_study(storage=storage, study_name=self.study_name).get_trials(
+                deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,)
+            )
+            raise OptimizationInterrupted(
+                f"interrupted (Ctrl-C): the study {self.study_name!r} in {self.storage} has {len(finished)} finished "
+                "trials; the same command resumes it"
+            )
         best = optuna.load_study(storage=storage, study_name=self.study_name).best_trial
         print(f"Best trial {best.number}: objective {best.value:.3f} ({objective}); params {best.params}")
 
