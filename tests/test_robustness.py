@@ -13,6 +13,7 @@ import torch as th
 from conftest import MODEL_BASED, learned, tiny
 from gymnasium import spaces
 from stable_baselines3 import SAC
+from stable_baselines3.common.torch_layers import NatureCNN
 from torch import nn
 
 from sb3_causaldyna import MBPO, CausalDyna
@@ -202,6 +203,59 @@ def test_a_numpy_counterfactual_ratio_is_accepted(ratio):
 def test_a_non_finite_model_learning_rate_is_refused(cls):
     with pytest.raises(ValueError, match=r"model_kwargs\['learning_rate'\]=inf"):
         cls("MlpPolicy", "PuckMass-v0", model_kwargs=dict(learning_rate=float("inf")))
+
+
+@pytest.mark.parametrize("cls", MODEL_BASED)
+def test_predict_on_a_nan_observation_is_refused_naming_it(cls):
+    model = tiny(cls)
+    obs = model.observation_space.sample()
+    obs[2] = np.nan
+    with pytest.raises(
+        ValueError, match=rf"{cls.__name__}.predict\(\): the observation holds non-finite values \(observation\[2\]=nan;"
+    ):
+        model.predict(obs, deterministic=True)
+    batch = np.stack([model.observation_space.sample(), obs])
+    batch[0, 0] = np.inf
+    with pytest.raises(ValueError, match=r"\(observation\[0\]=inf, observation\[10\]=nan;"):
+        model.predict(batch)
+    assert model.predict(np.nan_to_num(batch))[0].shape == (2, *model.action_space.shape)
+
+
+@pytest.mark.skipif(th.cuda.is_available(), reason="CUDA is available here")
+@pytest.mark.parametrize("cls", MODEL_BASED)
+def test_cuda_without_cuda_is_refused_as_the_runner_refuses_it(cls, tmp_path):
+    """SB3 falls back to the CPU without a word; the runner refused it already."""
+    with pytest.raises(ValueError, match=rf"device='cuda': CUDA is not available here .*{cls.__name__} would run on the CPU"):
+        cls("MlpPolicy", "PuckMass-v0", device="cuda")
+    tiny(cls).save(tmp_path / "m.zip")
+    with pytest.raises(ValueError, match=r"device='cuda:1': CUDA is not available here"):
+        cls.load(tmp_path / "m.zip", device="cuda:1")
+    assert cls("MlpPolicy", "PuckMass-v0", device="auto").device.type == "cpu"
+
+
+@pytest.mark.skipif(not th.cuda.is_available(), reason="needs CUDA")
+@pytest.mark.parametrize("cls", MODEL_BASED)
+def test_a_cuda_device_that_is_not_there_is_refused(cls):
+    with pytest.raises(ValueError, match=rf"device='cuda:{th.cuda.device_count()}': this machine has"):
+        cls("MlpPolicy", "PuckMass-v0", device=f"cuda:{th.cuda.device_count()}")
+    assert cls("MlpPolicy", "PuckMass-v0", device="cuda").device.type == "cuda"
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(policy="CnnPolicy"), r"policy=CnnPolicy: (CausalDyna|MBPO) supports MlpPolicy"),
+        (dict(policy="MultiInputPolicy"), r"policy=MultiInputPolicy: (CausalDyna|MBPO) supports MlpPolicy"),
+        (
+            dict(policy="MlpPolicy", policy_kwargs=dict(features_extractor_class=NatureCNN)),
+            r"policy_kwargs\['features_extractor_class'\]=NatureCNN: (CausalDyna|MBPO) needs a features extractor",
+        ),
+    ],
+)
+@pytest.mark.parametrize("cls", MODEL_BASED)
+def test_a_cnn_policy_is_refused_before_a_conv_layer_fails(cls, kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        cls(env="PuckMass-v0", **kwargs)
 
 
 def test_buffer_size_counts_every_env():

@@ -26,6 +26,35 @@ def check_range(name: str, value: Any, low: float, high: float, allowed: str, lo
         raise ValueError(f"{name}={value!r} must be {allowed}")
 
 
+def check_device(owner: str, device: Any) -> None:
+    """Refuse a CUDA ``device`` that this machine does not have (SB3's ``get_device`` falls back to the CPU silently).
+
+    :param owner: who refuses (the class), for the message.
+    :param device: the ``device`` argument (``"auto"``, ``"cpu"``, ``"cuda"``, ``"cuda:1"``, a ``torch.device``).
+    :raises ValueError: for ``cuda`` without CUDA, or a CUDA index beyond the devices there are.
+    """
+    import torch as th
+
+    if isinstance(device, str) and device == "auto":
+        return
+    try:
+        wanted = th.device(device)
+    except (RuntimeError, TypeError) as exc:
+        raise ValueError(f"device={device!r}: not a torch device ({exc}); give 'auto', 'cpu' or 'cuda'") from None
+    if wanted.type != "cuda":
+        return
+    if not th.cuda.is_available():
+        raise ValueError(
+            f"device={device!r}: CUDA is not available here (torch {th.__version__}, CUDA build {th.version.cuda}); "
+            f"{owner} would run on the CPU without a word, as SB3 falls back: give device='cpu', or 'auto' (CUDA where "
+            "there is one)"
+        )
+    if wanted.index is not None and wanted.index >= th.cuda.device_count():
+        raise ValueError(
+            f"device={device!r}: this machine has {th.cuda.device_count()} CUDA device(s), 0 to {th.cuda.device_count() - 1}"
+        )
+
+
 def non_finite_entries(name: str, value: Any) -> list[str]:
     """``name=value`` (``name[i]=value`` for an array entry) of every non-finite entry of ``value``."""
     flat = np.asarray(value, dtype=np.float64)
@@ -62,4 +91,4 @@ def check_finite_transitions(owner: str, num_timesteps: int, **arrays: Any) -> N
     )
 
 
-__all__ = ["check_finite_transitions", "check_int", "check_range", "is_number", "non_finite_entries"]
+__all__ = ["check_device", "check_finite_transitions", "check_int", "check_range", "is_number", "non_finite_entries"]

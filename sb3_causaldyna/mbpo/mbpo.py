@@ -30,7 +30,7 @@ from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_causaldyna.common.atomic import write_zip_atomically
 from sb3_causaldyna.common.batch_mix import MixedReplayView
-from sb3_causaldyna.common.checks import check_finite_transitions, check_int, check_range
+from sb3_causaldyna.common.checks import check_device, check_finite_transitions, check_int, check_range, non_finite_entries
 from sb3_causaldyna.common.dynamics.model import DynamicsModel
 from sb3_causaldyna.common.dynamics.settings import (
     FLAT_MODEL_ARGUMENTS,
@@ -268,6 +268,7 @@ class MBPO(SAC):
         check_range("real_ratio", real_ratio, 0.0, 1.0, "in (0, 1]", low_open=True)
         if precision not in PRECISIONS:
             raise ValueError(f"precision={precision!r} must be one of {sorted(PRECISIONS)}")
+        check_device(type(self).__name__, kwargs.get("device", "auto"))
         if kwargs.get("optimize_memory_usage"):
             raise ValueError("optimize_memory_usage=True is not supported: the model is fit on (obs, next_obs) pairs")
 
@@ -353,12 +354,14 @@ class MBPO(SAC):
             # rollouts); load() has refused the files whose rollouts were counterfactual.
             for name in _COUNTERFACTUAL_ATTRIBUTES:
                 self.__dict__.pop(name, None)
-        super()._setup_model()
+        # Before SB3 builds the policy: a CNN (CnnPolicy, NatureCNN) fails inside a conv layer on a flat observation.
         name = type(self).__name__
         if not (isinstance(self.observation_space, spaces.Box) and len(self.observation_space.shape) == 1):
             raise ValueError(f"observation_space={self.observation_space}: {name} needs a flat Box observation space")
         if not isinstance(self.action_space, spaces.Box):
             raise ValueError(f"action_space={self.action_space}: {name} needs a Box action space")
+        _check_policy(name, self.policy_class, self.policy_kwargs)
+        super()._setup_model()
         if not self._metadata_resolved:
             self._resolve_env_metadata()
         elif self.env is not None:
@@ -861,6 +864,34 @@ class MBPO(SAC):
         )
         self._warned_invalid_counterfactuals = True
 
+    def predict(
+        self,
+        observation: np.ndarray | dict[str, np.ndarray],
+        state: tuple[np.ndarray, ...] | None = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = False,
+    ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
+        """SB3's ``predict``, refusing an observation with a NaN or inf (torch's ``Normal`` then raised an error naming
+        no cause).
+
+        :param observation: the observation (``[obs_dim]``) or a batch (``[n, obs_dim]``).
+        :param state: as SB3's (no recurrent state here).
+        :param episode_start: as SB3's.
+        :param deterministic: the mean action instead of a sample.
+        :raises ValueError: naming the non-finite entries.
+        """
+        if not isinstance(observation, dict):
+            values = np.asarray(observation)
+            if values.dtype.kind in "fc" and not np.isfinite(values).all():
+                entries = non_finite_entries("observation", values)
+                shown = ", ".join(entries[:5]) + (f", ... ({len(entries)} in all)" if len(entries) > 5 else "")
+                raise ValueError(
+                    f"{type(self).__name__}.predict(): the observation holds non-finite values ({shown}; entries of "
+                    "the flattened array): the policy cannot act on them. Wrap the env in "
+                    "stable_baselines3.common.vec_env.VecCheckNan to find where they come from"
+                )
+        return super().predict(observation, state, episode_start, deterministic)
+
     # ------------------------------------------------------------------------------ save / load
     def save(
         self,
@@ -1145,6 +1176,25 @@ def _check_env_id(name: str, policy_aliases: Mapping[str, Any]) -> None:
         f"policy={name!r} with no env: neither a policy alias ({sorted(policy_aliases)}) nor a registered env id"
         + (f"; did you mean {close[0]!r}?" if close else "")
     )
+
+
+def _check_policy(owner: str, policy_class: type, policy_kwargs: Mapping[str, Any]) -> None:
+    """Refuse a policy with a CNN or dict-observation features extractor, before SB3 builds it (a conv layer
+    fails on the flat observation): the world model predicts flat observation vectors, with ``MlpPolicy``."""
+    from stable_baselines3.common.torch_layers import CombinedExtractor, NatureCNN
+    from stable_baselines3.sac.policies import CnnPolicy, MultiInputPolicy
+
+    extractor = (policy_kwargs or {}).get("features_extractor_class")
+    if isinstance(policy_class, type) and issubclass(policy_class, (CnnPolicy, MultiInputPolicy)):
+        raise ValueError(
+            f"policy={policy_class.__name__}: {owner} supports MlpPolicy (or another policy on flat observations) only: "
+            "its world model predicts flat Box observations, which a CNN or a dict-observation policy cannot take"
+        )
+    if isinstance(extractor, type) and issubclass(extractor, (NatureCNN, CombinedExtractor)):
+        raise ValueError(
+            f"policy_kwargs['features_extractor_class']={extractor.__name__}: {owner} needs a features extractor for "
+            "flat Box observations (the default FlattenExtractor, or an MLP), not an image or dict-observation one"
+        )
 
 
 def _check_sac_settings(model: SAC) -> None:
