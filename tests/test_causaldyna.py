@@ -8,8 +8,10 @@ import pytest
 import torch as th
 from conftest import learned, tiny
 from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.logger import configure
 
 from sb3_causaldyna import CausalDyna
+from sb3_causaldyna.common.rollouts import RolloutCounts
 from sb3_causaldyna.evaluation import learning_curve_plan
 from sb3_causaldyna_envs import Choice, Uniform
 
@@ -151,9 +153,14 @@ def test_an_m_so_far_from_the_data_that_every_branch_is_invalid_warns_once_with_
     found = [str(w.message) for w in recwarn if "counterfactual branches" in str(w.message)]
     assert len(found) == 1, found
     assert found[0].startswith("CausalDyna: 100% of the 100 counterfactual branches of the refit at num_timesteps=301")
-    assert "factual branches: 0%" in found[0] and "Fixed(value=1000000.0)" in found[0]
+    assert "of the factual ones 0%" in found[0] and "Fixed(value=1000000.0)" in found[0]
     # an M within reach of the model says nothing
     learned(tiny(counterfactual_space={"mass": 4.0}, counterfactual_ratio=0.5, seed=0), 350)
+    assert not [w for w in recwarn if "counterfactual branches" in str(w.message)][1:]
+    # nor does a model whose factual branches fail as well (the model is at fault, not M: model/invalid_share)
+    fresh = tiny()
+    fresh.set_logger(configure(None, []))
+    fresh._check_counterfactual_branches(RolloutCounts(10, 0, 0, 0, 0, started=5, started_counterfactual=0), 100, 50)
     assert not [w for w in recwarn if "counterfactual branches" in str(w.message)][1:]
 
 

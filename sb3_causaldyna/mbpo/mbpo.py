@@ -845,21 +845,27 @@ class MBPO(SAC):
 
     def _check_counterfactual_branches(self, counts: RolloutCounts, n: int, n_cf: int) -> None:
         """Log the share of counterfactual branches whose first prediction was invalid
-        (``model/counterfactual_invalid_share``), and warn once when it is half of them or more: ``M`` then lies
-        so far from the data the model was fit on that the run trains (nearly) as MBPO, without saying so."""
+        (``model/counterfactual_invalid_share``), and warn once when it is half of them or more while most factual
+        branches are valid: ``M`` then lies so far from the data the model was fit on that the run trains (nearly)
+        as MBPO, without saying so. (Where the factual branches fail as well, the model is at fault, not ``M``:
+        ``model/invalid_share`` shows it.)"""
         share = 1.0 - counts.started_counterfactual / n_cf
         # Not in model_stats (whose keys the pinned behaviour fixes).
         self.logger.record("model/counterfactual_invalid_share", share)
-        if share < 0.5 or getattr(self, "_warned_invalid_counterfactuals", False):
+        factual = 1.0 - (counts.started - counts.started_counterfactual) / (n - n_cf) if n > n_cf else None
+        if share < 0.5 or (factual is not None and factual >= 0.5):
             return
-        factual = 1.0 - (counts.started - counts.started_counterfactual) / (n - n_cf) if n > n_cf else float("nan")
+        if getattr(self, "_warned_invalid_counterfactuals", False):
+            return
         space = getattr(self, "counterfactual_space", None)
+        compared = "" if factual is None else f"; of the factual ones {factual:.0%}"
         warnings.warn(
             f"{type(self).__name__}: {share:.0%} of the {n_cf} counterfactual branches of the refit at num_timesteps="
-            f"{self.num_timesteps} were invalid from their first step (a prediction non-finite or beyond the range of the "
-            f"data the model was fit on; factual branches: {factual:.0%}), so they add no transition: M "
-            f"({getattr(space, 'distributions', space)}) lies too far from the data, and the run trains (nearly) as MBPO. Bring M closer to the training properties, or see "
-            "model/counterfactual_invalid_share. (Warned once.)",
+            f"{self.num_timesteps} were invalid from their first step (a prediction non-finite or beyond the range of "
+            f"the data the model was fit on{compared}), so they add no transition: M "
+            f"({getattr(space, 'distributions', space)}) lies too far from the data, and the run trains (nearly) as "
+            "MBPO. Bring M closer to the training properties; model/counterfactual_invalid_share logs the share at "
+            "every refit. (Warned once.)",
             stacklevel=2,
         )
         self._warned_invalid_counterfactuals = True
