@@ -232,6 +232,23 @@ def test_input_errors_are_one_line_exit_2_and_write_nothing(tmp_path, capsys, ex
     assert not out.exists()
 
 
+def test_a_yaml_budget_below_one_step_is_refused(tmp_path, capsys):
+    import yaml
+
+    from sb3_causaldyna.common.hyperparams import HYPERPARAMS_DIR
+
+    entries = yaml.safe_load((HYPERPARAMS_DIR / "sac.yml").read_text())
+    entries["PuckMass-v0"]["n_timesteps"] = -5
+    (tmp_path / "yml").mkdir()
+    (tmp_path / "yml" / "sac.yml").write_text(yaml.safe_dump(entries))
+    out = tmp_path / "exp"
+    folder = ["-f", str(out), "--hyperparams-dir", str(tmp_path / "yml")]
+    args = ["ood", "--env", "PuckMass-v0", "--algos", "sac", "--seed", "0", *folder]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "n_timesteps=-5 must be >= 1" in err and not out.exists()
+
+
 def test_hyperparams_given_twice_both_count():
     args = build_parser().parse_args(["ood", "--env", "E", "--out", "x", "-params", "a:1", "b:2", "--hyperparams", "c=3"])
     assert args.hyperparams == ["a:1", "b:2", "c=3"]

@@ -596,6 +596,16 @@ def test_params_given_twice_both_count_and_a_key_given_twice_is_refused(
     assert err == "causaldyna-train: error: -params: 'gamma' given twice; give each key once"
 
 
+def test_a_yaml_budget_below_one_step_is_refused(
+    tmp_path: Path, capsys: pytest.CaptureFixture, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """rl-zoo3 learned for -5 steps (none), saved the untrained model and exited 0."""
+    monkeypatch.chdir(tmp_path)
+    base = ["--algo", "causaldyna", "--env", ENV_ID, "--num-threads", "1", "-f", "logs"]
+    err = run_train_main([*base, "-conf", _conf_with(tmp_path, n_timesteps=-5)], capsys)
+    assert "n_timesteps=-5 must be a number of env steps >= 1" in err and "bad.yml" in err
+
+
 def test_bad_values_end_with_one_line_error(
     tmp_path: Path, capsys: pytest.CaptureFixture, monkeypatch: pytest.MonkeyPatch
 ) -> None:

@@ -491,6 +491,8 @@ def prepare_experiment(
         if None in budgets.values() or len(set(budgets.values())) != 1:
             raise ValueError(f"the YAML budgets (n_timesteps) differ or are missing: {budgets}; give --timesteps")
         timesteps = next(iter(budgets.values()))
+        if timesteps < 1:
+            raise ValueError(f"the YAML budget n_timesteps={timesteps} must be >= 1; fix the entries or give --timesteps")
     for config in configs.values():  # the records show the budget actually used
         config.entry["n_timesteps"] = int(timesteps)
     env_kwargs = {algo: c.env_kwargs for algo, c in configs.items()}

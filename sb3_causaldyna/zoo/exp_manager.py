@@ -112,6 +112,14 @@ def replaced(owner: Any, name: str, value: Any) -> Iterator[None]:
         setattr(owner, name, saved)
 
 
+def _at_least_one_step(value: Any) -> bool:
+    """Whether an entry's ``n_timesteps`` is a number that rl-zoo3's ``int()`` turns into 1 step or more."""
+    try:
+        return not isinstance(value, bool) and int(float(value)) >= 1
+    except (TypeError, ValueError, OverflowError):
+        return False
+
+
 class OptimizationInterrupted(KeyboardInterrupt):
     """``--optimize`` stopped by Ctrl-C (rl-zoo3 returns as if the study had finished); the message says how many
     trials finished and how to resume."""
@@ -247,6 +255,12 @@ class CausalDynaExperimentManager(ExperimentManager):
         check_hyperparameters(self.algo, hyperparams, self._entry_description)
         if self.n_timesteps <= 0 and "n_timesteps" not in hyperparams:
             raise ConfigurationError(f"{self._entry_description}: no n_timesteps; add it to the entry or pass -n")
+        if self.n_timesteps <= 0 and not _at_least_one_step(hyperparams["n_timesteps"]):
+            # (rl-zoo3 would learn for int(n_timesteps) <= 0 steps, save an untrained model and exit 0)
+            raise ConfigurationError(
+                f"{self._entry_description}: n_timesteps={hyperparams['n_timesteps']!r} must be a number of env steps "
+                ">= 1; fix the entry or pass -n"
+            )
         self._saved_hyperparams = dict(saved_hyperparams)
         return hyperparams, saved_hyperparams
 
