@@ -11,6 +11,7 @@ library, the package changes no signal handler.
 from __future__ import annotations
 
 import contextlib
+import multiprocessing
 import os
 import signal
 import sys
@@ -26,11 +27,15 @@ EXIT_SIGINT = 128 + signal.SIGINT
 
 
 def command_name() -> str | None:
-    """The tool this process was started as (``causaldyna-train``, ``python -m sb3_causaldyna.zoo``), or ``None``."""
-    script = os.path.basename(sys.argv[0]) if sys.argv else ""
+    """The tool this process was started as (``causaldyna-train``, ``python -m sb3_causaldyna.zoo``), or ``None``.
+
+    Read from the process's own command line (``sys.orig_argv``: a worker started by ``multiprocessing`` inherits
+    its parent's ``sys.argv``, not its command line).
+    """
+    argv = list(getattr(sys, "orig_argv", []))
+    script = os.path.basename(argv[1]) if len(argv) > 1 else ""
     if script in COMMANDS:
         return script
-    argv = list(getattr(sys, "orig_argv", []))
     if "-m" in argv[:-1]:
         module = argv[argv.index("-m") + 1]
         if module in MODULES:
@@ -45,7 +50,9 @@ def _interrupted(signum: int, frame: FrameType | None) -> None:
 
 def quiet_interrupt_while_starting() -> None:
     """In a process started as one of the tools: until :func:`started`, SIGINT prints one line and exits 130."""
-    if threading.current_thread() is not threading.main_thread() or command_name() is None:
+    if threading.current_thread() is not threading.main_thread() or multiprocessing.parent_process() is not None:
+        return  # (a thread, or a worker process: its parent handles Ctrl-C)
+    if command_name() is None:
         return
     if signal.getsignal(signal.SIGINT) is signal.default_int_handler:
         with contextlib.suppress(ValueError, OSError):

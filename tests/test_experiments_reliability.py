@@ -292,11 +292,11 @@ def test_sigint_while_the_runner_starts_is_one_line_and_exit_130(tmp_path):
 def test_sigint_while_starting_is_one_line_only_in_a_process_started_as_a_tool(monkeypatch, capsys):
     from sb3_causaldyna import _startup
 
-    monkeypatch.setattr(sys, "argv", ["/usr/bin/python3", "x"])
-    monkeypatch.setattr(sys, "orig_argv", ["python3", "script.py"], raising=False)
-    _startup.quiet_interrupt_while_starting()  # a library import: nothing changes
+    monkeypatch.setattr(sys, "orig_argv", ["python3", "script.py"])
+    monkeypatch.setattr(sys, "argv", ["/venv/bin/causaldyna-experiment", "ood"])  # (as a worker inherits it)
+    _startup.quiet_interrupt_while_starting()  # a library import, or a worker process: nothing changes
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
-    monkeypatch.setattr(sys, "argv", ["/venv/bin/causaldyna-experiment", "ood"])
+    monkeypatch.setattr(sys, "orig_argv", ["/venv/bin/python3", "/venv/bin/causaldyna-experiment", "ood"])
     try:
         _startup.quiet_interrupt_while_starting()
         with pytest.raises(SystemExit) as info:
