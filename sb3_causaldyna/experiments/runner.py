@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import numbers
 import os
 import re
 import sys
@@ -461,7 +462,7 @@ def prepare_experiment(
     overrides = dict(hyperparams or {})
     if not algos or not seeds:
         raise ValueError("--algos and --seeds need at least one value each")
-    bad_seeds = [s for s in seeds if isinstance(s, bool) or not isinstance(s, int) or not 0 <= s < MAX_SEED]
+    bad_seeds = [s for s in seeds if isinstance(s, bool) or not isinstance(s, numbers.Integral) or not 0 <= s < MAX_SEED]
     if bad_seeds:
         raise ValueError(f"--seeds {bad_seeds}: a seed must be an integer in [0, {MAX_SEED - 1}] (numpy's and the envs' range)")
     if len(set(seeds)) != len(seeds) or len(set(algos)) != len(algos):
