@@ -13,6 +13,7 @@ import torch as th
 from conftest import MODEL_BASED, learned, tiny
 from gymnasium import spaces
 from stable_baselines3 import SAC
+from stable_baselines3.common.torch_layers import NatureCNN
 from torch import nn
 
 from sb3_causaldyna import MBPO, CausalDyna
@@ -147,6 +148,114 @@ def test_a_fit_never_steps_on_a_non_finite_loss():
 def test_bad_model_settings_fail_in_init_naming_them(cls, kwargs, match):
     with pytest.raises(ValueError, match=match):
         cls("MlpPolicy", "PuckMass-v0", **kwargs)
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(gradient_steps=0), r"gradient_steps=0 must be an integer >= 1, or -1 \(as many updates as env steps"),
+        (dict(gradient_steps=-2), r"gradient_steps=-2 must be an integer >= 1, or -1"),
+        (dict(gradient_steps="5"), r"gradient_steps='5' must be an integer >= 1, or -1"),
+        (dict(gradient_steps=2.5), r"gradient_steps=2.5 must be"),
+        (dict(batch_size=0), r"batch_size=0 must be an integer >= 1"),
+        (dict(batch_size=-32), r"batch_size=-32 must be an integer >= 1"),
+        (dict(learning_starts=-5), r"learning_starts=-5 must be an integer >= 0"),
+        (dict(train_freq=0), r"train_freq=0 must be an integer >= 1, or a tuple \(n, 'step'\) or \(n, 'episode'\)"),
+        (dict(train_freq=(0, "step")), r"train_freq=\(0, 'step'\) must be an integer >= 1"),
+        (dict(train_freq=(-1, "episode")), r"train_freq=\(-1, 'episode'\) must be"),
+        (dict(tau=2), r"tau=2 must be in \(0, 1\]"),
+        (dict(tau=0.0), r"tau=0.0 must be in \(0, 1\]"),
+        (dict(tau=float("nan")), r"tau=nan must be in \(0, 1\]"),
+        (dict(gamma=1.5), r"gamma=1.5 must be in \[0, 1\]"),
+        (dict(gamma=-0.1), r"gamma=-0.1 must be in \[0, 1\]"),
+    ],
+)
+@pytest.mark.parametrize("cls", MODEL_BASED)
+def test_sac_settings_that_train_nothing_or_nonsense_fail_in_init(cls, kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        cls("MlpPolicy", "PuckMass-v0", **kwargs)
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        dict(gradient_steps=-1),  # SB3's: as many updates as env steps collected
+        dict(gamma=1.0),
+        dict(tau=1.0),
+        dict(learning_starts=0),
+        dict(train_freq=(2, "episode")),
+        dict(gradient_steps=np.int64(2), batch_size=np.int64(32)),
+    ],
+)
+@pytest.mark.parametrize("cls", MODEL_BASED)
+def test_sac_settings_sb3_accepts_are_accepted(cls, kwargs):
+    model = cls("MlpPolicy", "PuckMass-v0", **kwargs)
+    for name, value in kwargs.items():
+        assert getattr(model, name) == value or name == "train_freq"
+
+
+@pytest.mark.parametrize("ratio", [np.float32(0.5), np.float64(0.5), np.int64(1)])
+def test_a_numpy_counterfactual_ratio_is_accepted(ratio):
+    assert CausalDyna("MlpPolicy", "PuckMass-v0", counterfactual_ratio=ratio).counterfactual_ratio == float(ratio)
+
+
+@pytest.mark.parametrize("cls", MODEL_BASED)
+def test_a_non_finite_model_learning_rate_is_refused(cls):
+    with pytest.raises(ValueError, match=r"model_kwargs\['learning_rate'\]=inf"):
+        cls("MlpPolicy", "PuckMass-v0", model_kwargs=dict(learning_rate=float("inf")))
+
+
+@pytest.mark.parametrize("cls", MODEL_BASED)
+def test_predict_on_a_nan_observation_is_refused_naming_it(cls):
+    model = tiny(cls)
+    obs = model.observation_space.sample()
+    obs[2] = np.nan
+    with pytest.raises(
+        ValueError, match=rf"{cls.__name__}.predict\(\): the observation holds non-finite values \(observation\[2\]=nan;"
+    ):
+        model.predict(obs, deterministic=True)
+    batch = np.stack([model.observation_space.sample(), obs])
+    batch[0, 0] = np.inf
+    with pytest.raises(ValueError, match=r"\(observation\[0\]=inf, observation\[10\]=nan;"):
+        model.predict(batch)
+    assert model.predict(np.nan_to_num(batch))[0].shape == (2, *model.action_space.shape)
+
+
+@pytest.mark.skipif(th.cuda.is_available(), reason="CUDA is available here")
+@pytest.mark.parametrize("cls", MODEL_BASED)
+def test_cuda_without_cuda_is_refused_as_the_runner_refuses_it(cls, tmp_path):
+    """SB3 falls back to the CPU without a word; the runner refused it already."""
+    with pytest.raises(ValueError, match=rf"device='cuda': CUDA is not available here .*{cls.__name__} would run on the CPU"):
+        cls("MlpPolicy", "PuckMass-v0", device="cuda")
+    tiny(cls).save(tmp_path / "m.zip")
+    with pytest.raises(ValueError, match=r"device='cuda:1': CUDA is not available here"):
+        cls.load(tmp_path / "m.zip", device="cuda:1")
+    assert cls("MlpPolicy", "PuckMass-v0", device="auto").device.type == "cpu"
+
+
+@pytest.mark.skipif(not th.cuda.is_available(), reason="needs CUDA")
+@pytest.mark.parametrize("cls", MODEL_BASED)
+def test_a_cuda_device_that_is_not_there_is_refused(cls):
+    with pytest.raises(ValueError, match=rf"device='cuda:{th.cuda.device_count()}': this machine has"):
+        cls("MlpPolicy", "PuckMass-v0", device=f"cuda:{th.cuda.device_count()}")
+    assert cls("MlpPolicy", "PuckMass-v0", device="cuda").device.type == "cuda"
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(policy="CnnPolicy"), r"policy=CnnPolicy: (CausalDyna|MBPO) supports MlpPolicy"),
+        (dict(policy="MultiInputPolicy"), r"policy=MultiInputPolicy: (CausalDyna|MBPO) supports MlpPolicy"),
+        (
+            dict(policy="MlpPolicy", policy_kwargs=dict(features_extractor_class=NatureCNN)),
+            r"policy_kwargs\['features_extractor_class'\]=NatureCNN: (CausalDyna|MBPO) needs a features extractor",
+        ),
+    ],
+)
+@pytest.mark.parametrize("cls", MODEL_BASED)
+def test_a_cnn_policy_is_refused_before_a_conv_layer_fails(cls, kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        cls(env="PuckMass-v0", **kwargs)
 
 
 def test_buffer_size_counts_every_env():

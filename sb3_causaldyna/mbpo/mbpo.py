@@ -5,6 +5,7 @@ branches through one hook, :meth:`MBPO._branch_start_states`."""
 
 from __future__ import annotations
 
+import copy
 import difflib
 import errno
 import io
@@ -23,13 +24,20 @@ import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3 import SAC
-from stable_baselines3.common.save_util import open_path
-from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
+from stable_baselines3.common.save_util import load_from_zip_file, open_path, recursive_getattr
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule, TensorDict
 from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_causaldyna.common.atomic import write_zip_atomically
 from sb3_causaldyna.common.batch_mix import MixedReplayView
-from sb3_causaldyna.common.checks import check_budget, check_finite_transitions, check_int
+from sb3_causaldyna.common.checks import (
+    check_budget,
+    check_device,
+    check_finite_transitions,
+    check_int,
+    check_range,
+    non_finite_entries,
+)
 from sb3_causaldyna.common.dynamics.model import DynamicsModel
 from sb3_causaldyna.common.dynamics.settings import (
     FLAT_MODEL_ARGUMENTS,
@@ -52,7 +60,7 @@ from sb3_causaldyna.common.non_finite import (
 from sb3_causaldyna.common.observation_roles import ObservationRoles, resolve_observation_roles
 from sb3_causaldyna.common.precision import PRECISIONS, autocast, float32_layers, sac_output_layers
 from sb3_causaldyna.common.real_buffer import real_terminal_count, real_transitions
-from sb3_causaldyna.common.rollouts import RolloutStep, branched_rollouts
+from sb3_causaldyna.common.rollouts import RolloutCounts, RolloutStep, branched_rollouts
 from sb3_causaldyna.common.squashed_gaussian import actor_sample
 from sb3_causaldyna.common.termination import TerminationFn
 from sb3_causaldyna.common.transition_functions import (
@@ -264,10 +272,10 @@ class MBPO(SAC):
             raise ValueError(f"clock_indices={clock_indices!r}: expected a mapping observation index -> (step, end)")
         if n_rollouts is not None:
             check_int("n_rollouts", n_rollouts, 1)
-        if not (isinstance(real_ratio, (int, float)) and 0.0 < real_ratio <= 1.0):
-            raise ValueError(f"real_ratio={real_ratio!r} must be in (0, 1]")
+        check_range("real_ratio", real_ratio, 0.0, 1.0, "in (0, 1]", low_open=True)
         if precision not in PRECISIONS:
             raise ValueError(f"precision={precision!r} must be one of {sorted(PRECISIONS)}")
+        check_device(type(self).__name__, kwargs.get("device", "auto"))
         if kwargs.get("optimize_memory_usage"):
             raise ValueError("optimize_memory_usage=True is not supported: the model is fit on (obs, next_obs) pairs")
 
@@ -303,6 +311,7 @@ class MBPO(SAC):
         self.current_rollout_length = rollout_length if isinstance(rollout_length, int) else rollout_length[2]
         self._warned_no_termination = False
         self._warned_learning_starts = False
+        self._warned_invalid_counterfactuals = False
         self._last_model_fit = -1
         self.n_model_fits = 0
         self.model_stats: dict[str, float] = {}
@@ -319,6 +328,7 @@ class MBPO(SAC):
             **kwargs,
         )
         check_int("buffer_size", buffer_size, 1)
+        _check_sac_settings(self)
         # SB3's ReplayBuffer holds buffer_size // n_envs steps of every env; the model is fit once it
         # holds a minibatch (train()), so a smaller buffer would silently never fit a model.
         n_envs = getattr(self, "n_envs", None) or 1  # (no env: set by load() or set_env())
@@ -351,12 +361,14 @@ class MBPO(SAC):
             # rollouts); load() has refused the files whose rollouts were counterfactual.
             for name in _COUNTERFACTUAL_ATTRIBUTES:
                 self.__dict__.pop(name, None)
-        super()._setup_model()
+        # Before SB3 builds the policy: a CNN (CnnPolicy, NatureCNN) fails inside a conv layer on a flat observation.
         name = type(self).__name__
         if not (isinstance(self.observation_space, spaces.Box) and len(self.observation_space.shape) == 1):
             raise ValueError(f"observation_space={self.observation_space}: {name} needs a flat Box observation space")
         if not isinstance(self.action_space, spaces.Box):
             raise ValueError(f"action_space={self.action_space}: {name} needs a Box action space")
+        _check_policy(name, self.policy_class, self.policy_kwargs)
+        super()._setup_model()
         if not self._metadata_resolved:
             self._resolve_env_metadata()
         elif self.env is not None:
@@ -847,7 +859,64 @@ class MBPO(SAC):
         stats["counterfactual_share"] = counts.counterfactual / n_stored if n_stored else 0.0
         stats["terminated_share"] = counts.terminated / n_stored if n_stored else 0.0
         stats["truncated_share"] = counts.truncated / n_stored if n_stored else 0.0
+        if n_cf:
+            self._check_counterfactual_branches(counts, n, n_cf)
         return stats
+
+    def _check_counterfactual_branches(self, counts: RolloutCounts, n: int, n_cf: int) -> None:
+        """Log the share of counterfactual branches whose first prediction was invalid
+        (``model/counterfactual_invalid_share``), and warn once when it is half of them or more while most factual
+        branches are valid: ``M`` then lies so far from the data the model was fit on that the run trains (nearly)
+        as MBPO, without saying so. (Where the factual branches fail as well, the model is at fault, not ``M``:
+        ``model/invalid_share`` shows it.)"""
+        share = 1.0 - counts.started_counterfactual / n_cf
+        # Not in model_stats (whose keys the pinned behaviour fixes).
+        self.logger.record("model/counterfactual_invalid_share", share)
+        factual = 1.0 - (counts.started - counts.started_counterfactual) / (n - n_cf) if n > n_cf else None
+        if share < 0.5 or (factual is not None and factual >= 0.5):
+            return
+        if getattr(self, "_warned_invalid_counterfactuals", False):
+            return
+        space = getattr(self, "counterfactual_space", None)
+        compared = "" if factual is None else f"; of the factual ones {factual:.0%}"
+        warnings.warn(
+            f"{type(self).__name__}: {share:.0%} of the {n_cf} counterfactual branches of the refit at num_timesteps="
+            f"{self.num_timesteps} were invalid from their first step (a prediction non-finite or beyond the range of "
+            f"the data the model was fit on{compared}), so they add no transition: M "
+            f"({getattr(space, 'distributions', space)}) lies too far from the data, and the run trains (nearly) as "
+            "MBPO. Bring M closer to the training properties; model/counterfactual_invalid_share logs the share at "
+            "every refit. (Warned once.)",
+            stacklevel=2,
+        )
+        self._warned_invalid_counterfactuals = True
+
+    def predict(
+        self,
+        observation: np.ndarray | dict[str, np.ndarray],
+        state: tuple[np.ndarray, ...] | None = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = False,
+    ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
+        """SB3's ``predict``, refusing an observation with a NaN or inf (torch's ``Normal`` then raised an error naming
+        no cause).
+
+        :param observation: the observation (``[obs_dim]``) or a batch (``[n, obs_dim]``).
+        :param state: as SB3's (no recurrent state here).
+        :param episode_start: as SB3's.
+        :param deterministic: the mean action instead of a sample.
+        :raises ValueError: naming the non-finite entries.
+        """
+        if not isinstance(observation, dict):
+            values = np.asarray(observation)
+            if values.dtype.kind in "fc" and not np.isfinite(values).all():
+                entries = non_finite_entries("observation", values)
+                shown = ", ".join(entries[:5]) + (f", ... ({len(entries)} in all)" if len(entries) > 5 else "")
+                raise ValueError(
+                    f"{type(self).__name__}.predict(): the observation holds non-finite values ({shown}; entries of "
+                    "the flattened array): the policy cannot act on them. Wrap the env in "
+                    "stable_baselines3.common.vec_env.VecCheckNan to find where they come from"
+                )
+        return super().predict(observation, state, episode_start, deterministic)
 
     # ------------------------------------------------------------------------------ save / load
     def save(
@@ -868,6 +937,51 @@ class MBPO(SAC):
         """
         refuse_non_finite_save(self, f"{type(self).__name__}.save({path!r})")
         write_zip_atomically(lambda target: super(MBPO, self).save(target, exclude=exclude, include=include), path)
+
+    def set_parameters(
+        self,
+        load_path_or_dict: str | pathlib.Path | io.BufferedIOBase | TensorDict,
+        exact_match: bool = True,
+        device: th.device | str = "auto",
+    ) -> None:
+        """SB3's ``set_parameters``, all or nothing: the names, and every state dict on a copy of its module or
+        optimiser, are checked before anything changes (SB3 replaced the policy and the ensemble's normalisers, then
+        raised at a later part that did not fit). A part that does not fit raises torch's error (``RuntimeError`` of
+        a module, ``ValueError`` of an optimiser) prefixed with its name, and the model is as before.
+
+        :param load_path_or_dict: a file saved by ``save()``, or a mapping part name -> state dict, as
+            ``get_parameters()`` returns.
+        :param exact_match: as SB3's: every part and every entry must be given (else only the given ones change).
+        :param device: where a file's tensors are loaded.
+        """
+        if isinstance(load_path_or_dict, dict):
+            params = load_path_or_dict
+        else:
+            params = load_from_zip_file(load_path_or_dict, device=device, load_data=False)[1]
+        name = f"{type(self).__name__}.set_parameters()"
+        expected = set(self._get_torch_save_params()[0])
+        if exact_match and set(params) != expected:
+            missing, unknown = sorted(expected - set(params)), sorted(set(params) - expected)
+            raise ValueError(
+                f"{name}: the parts given do not match the model's (missing: {missing}, unknown: {unknown}; expected "
+                f"{sorted(expected)}): nothing was changed"
+            )
+        objects = {}
+        for part in params:
+            try:
+                objects[part] = recursive_getattr(self, part)
+            except Exception as exc:
+                raise ValueError(f"{name}: {part!r} is not a part of the model: nothing was changed") from exc
+        # One copy with a shared memo: the optimisers' copies hold the copied modules' parameters.
+        for part, target in copy.deepcopy(objects).items():
+            try:
+                if isinstance(target, th.optim.Optimizer):
+                    target.load_state_dict(params[part])
+                else:
+                    target.load_state_dict(params[part], strict=exact_match)
+            except (RuntimeError, ValueError) as exc:
+                raise type(exc)(f"{name}: {part!r} does not fit the model, nothing was changed: {exc}") from exc
+        super().set_parameters(params, exact_match=exact_match, device=device)
 
     def _excluded_save_params(self) -> list[str]:
         # _reward_fn / _termination may hold the env's bound methods: resolved again at every refit.
@@ -1089,6 +1203,53 @@ def _check_env_id(name: str, policy_aliases: Mapping[str, Any]) -> None:
         f"policy={name!r} with no env: neither a policy alias ({sorted(policy_aliases)}) nor a registered env id"
         + (f"; did you mean {close[0]!r}?" if close else "")
     )
+
+
+def _check_policy(owner: str, policy_class: type, policy_kwargs: Mapping[str, Any]) -> None:
+    """Refuse a policy with a CNN or dict-observation features extractor, before SB3 builds it (a conv layer
+    fails on the flat observation): the world model predicts flat observation vectors, with ``MlpPolicy``."""
+    from stable_baselines3.common.torch_layers import CombinedExtractor, NatureCNN
+    from stable_baselines3.sac.policies import CnnPolicy, MultiInputPolicy
+
+    extractor = (policy_kwargs or {}).get("features_extractor_class")
+    if isinstance(policy_class, type) and issubclass(policy_class, (CnnPolicy, MultiInputPolicy)):
+        raise ValueError(
+            f"policy={policy_class.__name__}: {owner} supports MlpPolicy (or another policy on flat observations) only: "
+            "its world model predicts flat Box observations, which a CNN or a dict-observation policy cannot take"
+        )
+    if isinstance(extractor, type) and issubclass(extractor, (NatureCNN, CombinedExtractor)):
+        raise ValueError(
+            f"policy_kwargs['features_extractor_class']={extractor.__name__}: {owner} needs a features extractor for "
+            "flat Box observations (the default FlattenExtractor, or an MLP), not an image or dict-observation one"
+        )
+
+
+def _check_sac_settings(model: SAC) -> None:
+    """SAC's settings that SB3 takes as given: values that would train nothing (``gradient_steps=0``, ``train_freq=0``),
+    NaN losses (``batch_size=0``) or nonsense, or fail later inside SB3 (``gradient_steps="5"``), are refused.
+    What SB3 documents is accepted: ``gradient_steps=-1`` (as many updates as env steps collected), ``gamma=1``.
+
+    :param model: the algorithm, after SB3's ``__init__`` stored the settings (``train_freq`` not yet converted).
+    """
+    gradient_steps = model.gradient_steps
+    if not (isinstance(gradient_steps, (int, np.integer)) and not isinstance(gradient_steps, bool)) or not (
+        gradient_steps >= 1 or gradient_steps == -1
+    ):
+        raise ValueError(
+            f"gradient_steps={gradient_steps!r} must be an integer >= 1, or -1 (as many updates as env steps collected); "
+            "with 0 neither the world model nor the policy would ever be trained"
+        )
+    check_int("batch_size", model.batch_size, 1)
+    check_int("learning_starts", model.learning_starts, 0)
+    train_freq = model.train_freq
+    frequency = train_freq[0] if isinstance(train_freq, tuple) and train_freq else train_freq
+    if isinstance(frequency, bool) or not isinstance(frequency, (int, np.integer)) or frequency < 1:
+        raise ValueError(
+            f"train_freq={train_freq!r} must be an integer >= 1, or a tuple (n, 'step') or (n, 'episode') with an "
+            "integer n >= 1: train every n env steps or episodes"
+        )
+    check_range("tau", model.tau, 0.0, 1.0, "in (0, 1] (the soft update coefficient; 1: copy the critic)", low_open=True)
+    check_range("gamma", model.gamma, 0.0, 1.0, "in [0, 1] (the discount factor)")
 
 
 def _check_rollout_length(value: Any) -> int | tuple[int, int, int, int]:
