@@ -27,7 +27,7 @@ def test_a_short_run_writes_its_curve_and_record_and_a_rerun_skips_it(script, tm
         "n_rollouts=200",
         "model_train_freq=100",
     ]
-    argv += ["model_max_epochs=2", "model_first_fit_max_epochs=2", "ensemble_size=2", "n_elites=2", "model_holdout_eval_size=100"]
+    argv += ["model_kwargs=dict(max_epochs=2, first_fit_max_epochs=2, ensemble_size=2, n_elites=2, holdout_eval_size=100)"]
     script.main(argv)
     run_dir = tmp_path / "mbpo" / "seed_0"
     curve = pd.read_csv(run_dir / "curve.csv")

@@ -101,7 +101,7 @@ def captured_figures(monkeypatch):
         fig.savefig(out_path, dpi=40)  # as the report saves it, but left open
         return str(out_path)
 
-    monkeypatch.setattr(plots_module, "_save", keep)
+    monkeypatch.setattr(plots_module, "save_figure", keep)
     yield figures
     import matplotlib.pyplot as plt
 

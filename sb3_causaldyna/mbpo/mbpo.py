@@ -672,7 +672,7 @@ class MBPO(SAC):
     @property
     def compute_dtype(self) -> th.dtype | None:
         """The reduced-precision compute dtype of ``precision`` (``None`` for float32)."""
-        return PRECISIONS[getattr(self, "precision", "float32")]
+        return PRECISIONS[self.precision]
 
     def _autocast(self):
         """``torch.autocast`` to :attr:`compute_dtype`, or nothing for float32."""
@@ -694,7 +694,7 @@ class MBPO(SAC):
             patience=self.model_first_fit_patience if first else self.model_patience,
             max_seconds=self.model_max_seconds,
             compute_dtype=self.compute_dtype,
-            prefit_baseline=getattr(self, "model_prefit_baseline", True),
+            prefit_baseline=self.model_prefit_baseline,
         )
 
     def fit_model(self, obs: th.Tensor, actions: th.Tensor, next_obs: th.Tensor, rewards: th.Tensor) -> FitResult:
