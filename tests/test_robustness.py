@@ -438,3 +438,35 @@ def test_load_of_a_damaged_part_names_it_and_never_suggests_loading_unsafely(sav
     with pytest.raises(ValueError, match=r"garbage\.zip: its part 'policy\.pth' is not a tensor file saved by save\(\)") as info:
         MBPO.load(tmp_path / "garbage.zip")
     assert "will likely succeed" not in str(info.value)  # torch's hint to load it unsafely
+
+
+class _VectorReward(gym.Wrapper):
+    """A step that returns the reward as an array of shape (1,)."""
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        return obs, np.array([reward], dtype=np.float32), terminated, truncated, info
+
+
+class _ShortObservation(gym.Wrapper):
+    """A step whose observation has one entry fewer than the observation space."""
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        return obs[:-1], reward, terminated, truncated, info
+
+
+@pytest.mark.parametrize("cls", MODEL_BASED)
+@pytest.mark.parametrize(
+    "wrapper, match",
+    [
+        (_VectorReward, r"env.step\(\) returned reward=array\(\[.*\) of shape \(1,\): .*scalar reward"),
+        (_ShortObservation, r"env.step\(\) returned an observation of shape \(7,\), but the env's observation_space .*\(8,\)"),
+    ],
+)
+def test_an_env_breaking_the_step_contract_is_named_before_sb3s_wrappers_fail(cls, wrapper, match):
+    """SB3's Monitor raised 'only 0-dimensional arrays can be converted to Python scalars' and DummyVecEnv a numpy
+    broadcast error, naming neither the env's step nor what it returned."""
+    model = tiny(cls, wrapper(gym.make("PuckMass-v0")), learning_starts=10)
+    with pytest.raises(ValueError, match=match):
+        learned(model, 20)

@@ -62,6 +62,7 @@ from sb3_causaldyna.common.precision import PRECISIONS, autocast, float32_layers
 from sb3_causaldyna.common.real_buffer import real_terminal_count, real_transitions
 from sb3_causaldyna.common.rollouts import RolloutCounts, RolloutStep, branched_rollouts
 from sb3_causaldyna.common.squashed_gaussian import actor_sample
+from sb3_causaldyna.common.step_contract import StepContract
 from sb3_causaldyna.common.termination import TerminationFn
 from sb3_causaldyna.common.transition_functions import (
     DERIVED_METHOD,
@@ -346,7 +347,11 @@ class MBPO(SAC):
     @classmethod
     def _wrap_env(cls, env: GymEnv, verbose: int = 0, monitor_wrapper: bool = True) -> VecEnv:  # type: ignore[override]
         """SB3's ``_wrap_env`` (in ``__init__``, ``load`` and ``set_env``), refusing an action space that is
-        not a Box with a clear message before SB3's bare ``AssertionError``."""
+        not a Box with a clear message before SB3's bare ``AssertionError``. A single env (not a ``VecEnv``)
+        is first wrapped in :class:`~sb3_causaldyna.common.step_contract.StepContract`, so that a step that
+        returns a non-scalar reward or a wrongly shaped observation is named before SB3's wrappers fail on it."""
+        if isinstance(env, gym.Env) and not isinstance(env, VecEnv):
+            env = StepContract(env)
         env = super()._wrap_env(env, verbose, monitor_wrapper)
         if not isinstance(env.action_space, spaces.Box):
             raise ValueError(
