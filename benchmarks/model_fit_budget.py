@@ -110,18 +110,19 @@ def train_member(data: dict[str, th.Tensor], roles: Any, steps: list[int], lr: f
         value.backward()
         optimizer.step()
         if step in steps:
-            with th.no_grad():
-                mean = model.elite_means(data["obs"][test], data["act"][test])[0] * ens.target_std + ens.target_mean
-            nxt = data["obs"][test].clone()
-            nxt[:, model.dynamic_idx] += mean[:, : model.n_dynamic]
-            if model.clock_idx.numel():
-                nxt[:, model.clock_idx] = model.step_clocks(data["obs"][test])
-            predictions[step] = nxt.numpy()
+            predictions[step] = _member_next(model, data["obs"][test], data["act"][test])
     return predictions, (time.perf_counter() - start) / max(steps)
 
 
 def replay_refits(
-    data: dict[str, th.Tensor], roles: Any, lr: float, seed: int, every: int = 250, start: int = 5000, fit: dict | None = None
+    data: dict[str, th.Tensor],
+    roles: Any,
+    slices: dict[str, slice],
+    lr: float,
+    seed: int,
+    every: int = 250,
+    start: int = 5000,
+    fit: dict | None = None,
 ) -> tuple[np.ndarray, list[dict[str, float]], float]:
     """One member refit as a run refits its ensemble: on the fit rows seen so far (in the buffer's order),
     first at ``start`` transitions to convergence, then every ``every`` transitions warm-started with the
@@ -149,12 +150,14 @@ def replay_refits(
             **(first if k == 0 else warm),
         )
         if k % 10 == 0:
-            curve.append({"transitions": int(upto), "joint_positions": _joint_error(model, data, test)})
-    with th.no_grad():
-        return _member_next(model, data["obs"][test], data["act"][test]), curve, time.perf_counter() - t0
+            pred = _member_next(model, data["obs"][test], data["act"][test])
+            error = field_errors(pred, data["obs"][test].numpy(), data["next_obs"][test].numpy(), slices)["joint_positions"]
+            curve.append({"transitions": int(upto), "joint_positions": error})
+    return _member_next(model, data["obs"][test], data["act"][test]), curve, time.perf_counter() - t0
 
 
 def _member_next(model: Any, obs: th.Tensor, act: th.Tensor) -> np.ndarray:
+    """A ``DynamicsModel``'s next observations, the elites' mean prediction (clocks stepped exactly)."""
     ens = model.ensemble
     with th.no_grad():
         mean = model.elite_means(obs, act).mean(0) * ens.target_std + ens.target_mean
@@ -165,26 +168,11 @@ def _member_next(model: Any, obs: th.Tensor, act: th.Tensor) -> np.ndarray:
     return nxt.numpy()
 
 
-def _joint_error(model: Any, data: dict[str, th.Tensor], test: th.Tensor) -> float:
-    pred = _member_next(model, data["obs"][test], data["act"][test])
-    o, nx = data["obs"][test].numpy(), data["next_obs"][test].numpy()
-    return float(((pred[:, 1:10] - nx[:, 1:10]) ** 2).mean(0).__truediv__((nx[:, 1:10] - o[:, 1:10]).var(0)).mean())
-
-
 def run_model_next(model_path: str, obs: np.ndarray, act: np.ndarray) -> np.ndarray:
     """The run's own ensemble (elite mean) on ``obs, act``."""
     from sb3_causaldyna import MBPO
 
-    dm = MBPO.load(model_path, device="cpu").dynamics_model
-    o, a = th.as_tensor(obs), th.as_tensor(act)
-    with th.no_grad():
-        ens = dm.ensemble
-        mean = (dm.elite_means(o, a) * ens.target_std + ens.target_mean).mean(0)
-    nxt = o.clone()
-    nxt[:, dm.dynamic_idx] += mean[:, : dm.n_dynamic]
-    if dm.clock_idx.numel():
-        nxt[:, dm.clock_idx] = dm.step_clocks(o)
-    return nxt.numpy()
+    return _member_next(MBPO.load(model_path, device="cpu").dynamics_model, th.as_tensor(obs), th.as_tensor(act))
 
 
 def render(result: dict[str, Any]) -> str:
@@ -296,7 +284,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.replay:
         for lr in (3e-4, 1e-3):
             label = f"member refit as the run (200 minibatches / 250 steps), lr {lr:g}"
-            pred, curves[label], secs = replay_refits(data, roles, lr, args.seed, args.replay_every, args.replay_start)
+            pred, curves[label], secs = replay_refits(data, roles, slices, lr, args.seed, args.replay_every, args.replay_start)
             seconds[label + " (whole replay, s)"] = secs
             rows.append({"model": label, "updates": -2, "errors": field_errors(pred, obs[test], next_obs[test], slices)})
             print(label, curves[label][-3:], flush=True)

@@ -142,17 +142,7 @@ def test_a_fit_never_steps_on_a_non_finite_loss():
         ),
         (dict(buffer_size=100), r"buffer_size=100 must be >= model_kwargs\['batch_size'\]=256.*at most 100 transitions"),
         (dict(buffer_size=0), r"buffer_size=0 must be an integer >= 1"),
-    ],
-)
-@pytest.mark.parametrize("cls", MODEL_BASED)
-def test_bad_model_settings_fail_in_init_naming_them(cls, kwargs, match):
-    with pytest.raises(ValueError, match=match):
-        cls("MlpPolicy", "PuckMass-v0", **kwargs)
-
-
-@pytest.mark.parametrize(
-    "kwargs, match",
-    [
+        # SAC's own settings that would train nothing or nonsense
         (dict(gradient_steps=0), r"gradient_steps=0 must be an integer >= 1, or -1 \(as many updates as env steps"),
         (dict(gradient_steps=-2), r"gradient_steps=-2 must be an integer >= 1, or -1"),
         (dict(gradient_steps="5"), r"gradient_steps='5' must be an integer >= 1, or -1"),
@@ -171,7 +161,8 @@ def test_bad_model_settings_fail_in_init_naming_them(cls, kwargs, match):
     ],
 )
 @pytest.mark.parametrize("cls", MODEL_BASED)
-def test_sac_settings_that_train_nothing_or_nonsense_fail_in_init(cls, kwargs, match):
+def test_bad_settings_fail_in_init_naming_them(cls, kwargs, match):
+    """World-model settings that could never work, and SAC's that would train nothing or nonsense."""
     with pytest.raises(ValueError, match=match):
         cls("MlpPolicy", "PuckMass-v0", **kwargs)
 

@@ -106,15 +106,40 @@ def resolve_observation_roles(
         raise ValueError(
             "constant_indices: every observation entry is constant or a clock; nothing is left for the model to predict"
         )
+    check_model_options(property_features, derived_entries)
     features = _input_features(property_features, indices, full_layout)
-    if derived_entries not in (None, FROM_ENV):
-        raise ValueError(
-            f"model_kwargs['derived_entries']={derived_entries!r}: allowed are {FROM_ENV!r} (the env layout's derived entries) or None"
-        )
     derived = (
         [i for i in full_layout.derived_indices if not mask[i] and i not in clocks] if derived_entries and full_layout else []
     )
     return ObservationRoles(indices, mask, clocks, space, features, derived)
+
+
+def check_model_options(property_features: str | Mapping[str, str] | None, derived_entries: str | None) -> None:
+    """Refuse a ``property_features`` or ``derived_entries`` value that no env could accept (the property
+    names are checked against the env by :func:`resolve_observation_roles`).
+
+    :raises ValueError: naming the ``model_kwargs`` key, the value and what is allowed.
+    """
+    spec = property_features
+    if isinstance(spec, str) and spec != FROM_ENV:
+        raise ValueError(
+            f"model_kwargs['property_features']={spec!r}: allowed are {FROM_ENV!r} (the env layout's property_features), None "
+            f"or a mapping property name -> one of {list(PROPERTY_FEATURES)}"
+        )
+    if isinstance(spec, Mapping):
+        for name, kind in spec.items():
+            if kind not in PROPERTY_FEATURES:
+                raise ValueError(
+                    f"model_kwargs['property_features'][{str(name)!r}]={kind!r}: allowed are {list(PROPERTY_FEATURES)}"
+                )
+    elif not (spec is None or isinstance(spec, str)):
+        raise ValueError(
+            f"model_kwargs['property_features']={spec!r}: expected {FROM_ENV!r}, None or a mapping property name -> transform"
+        )
+    if derived_entries not in (None, FROM_ENV):
+        raise ValueError(
+            f"model_kwargs['derived_entries']={derived_entries!r}: allowed are {FROM_ENV!r} (the env layout's derived entries) or None"
+        )
 
 
 def _input_features(
@@ -123,26 +148,15 @@ def _input_features(
     """``property_features`` resolved to ``observation index -> (kind, scale, offset)`` of every property."""
     if spec is None:
         kinds = {}
-    elif isinstance(spec, str):
-        if spec != FROM_ENV:
-            raise ValueError(
-                f"model_kwargs['property_features']={spec!r}: allowed are {FROM_ENV!r} (the env layout's property_features), None "
-                f"or a mapping property name -> one of {list(PROPERTY_FEATURES)}"
-            )
+    elif isinstance(spec, str):  # FROM_ENV (check_model_options)
         kinds = {n: layout.property_feature(n) for n in indices} if layout is not None else {}
-    elif isinstance(spec, Mapping):
+    else:
         kinds = {str(n): k for n, k in spec.items()}
-        for name, kind in kinds.items():
+        for name in kinds:
             if name not in indices:
                 raise ValueError(
                     f"model_kwargs['property_features'] names {name!r}, which is not a known property; known are {sorted(indices)}"
                 )
-            if kind not in PROPERTY_FEATURES:
-                raise ValueError(f"model_kwargs['property_features'][{name!r}]={kind!r}: allowed are {list(PROPERTY_FEATURES)}")
-    else:
-        raise ValueError(
-            f"model_kwargs['property_features']={spec!r}: expected {FROM_ENV!r}, None or a mapping property name -> transform"
-        )
     out = {}
     for name in indices:
         kind, i = kinds.get(name, "identity"), indices[name]

@@ -24,10 +24,11 @@ class StepContract(gym.Wrapper):
 
     def __init__(self, env: gym.Env):
         super().__init__(env)
-        self._shape = getattr(env.observation_space, "shape", None)
+        #: the observation shape a Box space declares (other spaces are not checked)
+        self._shape = env.observation_space.shape if isinstance(env.observation_space, gym.spaces.Box) else None
 
     def _check_obs(self, obs: Any, where: str) -> None:
-        if self._shape is not None and isinstance(self.observation_space, gym.spaces.Box) and np.shape(obs) != self._shape:
+        if self._shape is not None and np.shape(obs) != self._shape:
             raise ValueError(
                 f"{where} returned an observation of shape {np.shape(obs)}, but the env's observation_space is "
                 f"{self.observation_space} (shape {self._shape}): the env breaks its own observation space"

@@ -39,12 +39,7 @@ from sb3_causaldyna.common.checks import (
     non_finite_entries,
 )
 from sb3_causaldyna.common.dynamics.model import DynamicsModel
-from sb3_causaldyna.common.dynamics.settings import (
-    FLAT_MODEL_ARGUMENTS,
-    attribute_name,
-    flat_argument_pointer,
-    resolve_model_kwargs,
-)
+from sb3_causaldyna.common.dynamics.settings import attribute_name, refuse_flat_model_arguments, resolve_model_kwargs
 from sb3_causaldyna.common.dynamics.trainer import FitResult
 from sb3_causaldyna.common.fused_sac import fast_path_supported, fused_sac_train, set_optimizer_impl
 from sb3_causaldyna.common.model_buffer import ModelReplayBuffer
@@ -259,8 +254,7 @@ class MBPO(SAC):
                 raise ValueError(
                     f"{name}={kwargs[name]!r}: {type(self).__name__} has no counterfactual rollouts; use CausalDyna for that"
                 )
-        for name in FLAT_MODEL_ARGUMENTS.keys() & kwargs.keys():
-            raise ValueError(flat_argument_pointer(name, kwargs[name]))
+        refuse_flat_model_arguments(kwargs)
         rollout_length = _check_rollout_length(rollout_length)
         model_settings = resolve_model_kwargs(model_kwargs)
         check_int("model_train_freq", model_train_freq, 1)
@@ -1033,8 +1027,7 @@ class MBPO(SAC):
         whose CRC does not match) or holds a part that is not a tensor file raises a ``FileNotFoundError`` /
         ``ValueError`` naming the file and the part, where SB3 reports ``<path>.zip.zip``, a bare
         ``AssertionError`` or torch's hint to load unsafely."""
-        for name in FLAT_MODEL_ARGUMENTS.keys() & kwargs.keys():
-            raise ValueError(flat_argument_pointer(name, kwargs[name]))
+        refuse_flat_model_arguments(kwargs)
         # model_kwargs=dict(...) sets those settings (SB3's load sets attributes by their names), the
         # others stay as saved.
         given = dict(kwargs.pop("model_kwargs", None) or {})

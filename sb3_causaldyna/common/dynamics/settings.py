@@ -9,15 +9,15 @@ each setting in the attribute of the flat constructor argument it replaced (``mo
 from __future__ import annotations
 
 import difflib
-import numbers
 from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
 from torch import nn
 
-from sb3_causaldyna.common.checks import check_int
+from sb3_causaldyna.common.checks import check_int, is_number
 from sb3_causaldyna.common.model_env import REWARD_FROM
+from sb3_causaldyna.common.observation_roles import check_model_options
 
 #: ``model_kwargs`` keys and their defaults: the paper's model, MBPO's ensemble sizes and the fit that
 #: ``results/benchmarks/model_refit_rules.md`` measured (see the MBPO docstring for each).
@@ -68,6 +68,13 @@ def flat_argument_pointer(name: str, value: Any) -> str:
     return f"{name}={value!r}: the world model's settings go in model_kwargs, e.g. model_kwargs=dict({key}={value!r})"
 
 
+def refuse_flat_model_arguments(kwargs: Mapping[str, Any]) -> None:
+    """Refuse the first former flat world-model argument in ``kwargs`` (constructor or ``load`` keywords)
+    with :func:`flat_argument_pointer`."""
+    for name in FLAT_MODEL_ARGUMENTS.keys() & kwargs.keys():
+        raise ValueError(flat_argument_pointer(name, kwargs[name]))
+
+
 def moved_to_model_kwargs(hyperparams: Mapping[str, Any]) -> dict[str, Any]:
     """``hyperparams`` as recorded before ``model_kwargs`` (flat world-model keys, e.g. a runner cell's
     ``config.json``) in today's form: the flat keys moved into ``model_kwargs``; anything else unchanged."""
@@ -92,7 +99,7 @@ def _check_bool(key: str, value: Any) -> None:
 def _check_positive_number(key: str, value: Any, or_none: bool = False) -> None:
     if or_none and value is None:
         return
-    if isinstance(value, bool) or not isinstance(value, numbers.Real) or not value > 0 or value == float("inf"):
+    if not is_number(value) or not value > 0 or value == float("inf"):
         raise ValueError(f"model_kwargs[{key!r}]={value!r} must be a finite number > 0" + (" or None" if or_none else ""))
 
 
@@ -155,29 +162,31 @@ def resolve_model_kwargs(model_kwargs: Mapping[str, Any] | None) -> dict[str, An
     _check_positive_number("learning_rate", s["learning_rate"])
     _check_positive_number("max_seconds", s["max_seconds"], or_none=True)
     wd = s["weight_decay"]
-    if isinstance(wd, bool) or not isinstance(wd, numbers.Real) or not 0 <= wd < float("inf"):
+    if not is_number(wd) or not 0 <= wd < float("inf"):
         raise ValueError(f"model_kwargs['weight_decay']={wd!r} must be a finite number >= 0")
     ratio = s["holdout_ratio"]
-    if isinstance(ratio, bool) or not (isinstance(ratio, numbers.Real) and 0.0 < ratio < 1.0):
+    if not (is_number(ratio) and 0.0 < ratio < 1.0):
         raise ValueError(f"model_kwargs['holdout_ratio']={ratio!r} must be in (0, 1)")
     for key in ("prefit_baseline", "deterministic_rollouts"):
         _check_bool(key, s[key])
     _check_choice("property_structure", s["property_structure"], PROPERTY_STRUCTURES)
-    _check_choice("derived_entries", s["derived_entries"], (None, "env"))
     _check_choice("reward_from", s["reward_from"], REWARD_FROM)
+    check_model_options(s["property_features"], s["derived_entries"])
     features = s["property_features"]
-    if not (features is None or isinstance(features, (str, Mapping))):
-        raise ValueError(
-            f"model_kwargs['property_features']={features!r}: expected 'env', None or a mapping property "
-            "name -> 'identity' | 'inverse' | 'log'"
-        )
     s["property_features"] = dict(features) if isinstance(features, Mapping) else features
     # Plain numbers (a numpy scalar, an int learning rate) stored as the types the fit expects.
     for key in ("learning_rate", "weight_decay", "holdout_ratio"):
         s[key] = float(s[key])
-    for key in ("ensemble_size", "n_elites", "batch_size", "max_epochs", "patience", "first_fit_max_epochs"):
+    for key in (
+        "ensemble_size",
+        "n_elites",
+        "batch_size",
+        "max_epochs",
+        "patience",
+        "first_fit_max_epochs",
+        "first_fit_patience",
+    ):
         s[key] = int(s[key])
-    s["first_fit_patience"] = int(s["first_fit_patience"])
     for key in ("epoch_size", "holdout_eval_size", "reinit_freq"):
         s[key] = None if s[key] is None else int(s[key])
     return s
@@ -190,5 +199,6 @@ __all__ = [
     "attribute_name",
     "flat_argument_pointer",
     "moved_to_model_kwargs",
+    "refuse_flat_model_arguments",
     "resolve_model_kwargs",
 ]
