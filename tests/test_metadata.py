@@ -86,3 +86,52 @@ def test_docs_give_the_default_optuna_journal_path() -> None:
     for doc in (ROOT / "README.md", ROOT / "docs" / "guide" / "zoo.md"):
         text = " ".join(doc.read_text().split())
         assert f"`{path}`" in text and "optuna/<algo>_<env>.log" not in text, doc
+
+
+# ------------------------------------------------------------------------------------ one source of prose (issues 35.6, 36.4)
+#: ``[text](target)`` and ``![alt](target)`` outside code blocks.
+MARKDOWN_LINK = re.compile(r"!?\[[^\]]*\]\(([^)\s]+)\)")
+
+
+def _heading_anchors(path: Path) -> set[str]:
+    """The anchors MyST (``myst_heading_anchors``) and GitHub give the headings of a Markdown file."""
+    text = re.sub(r"^```.*?^```", "", path.read_text(), flags=re.M | re.S)
+    headings = re.findall(r"^#{1,6} (.+)$", text, flags=re.M)
+    return {re.sub(r"[^\w\- ]", "", heading.strip().lower()).replace(" ", "-") for heading in headings}
+
+
+def _relative_links(path: Path) -> list[str]:
+    text = re.sub(r"^```.*?^```", "", path.read_text(), flags=re.M | re.S)
+    return [target for target in MARKDOWN_LINK.findall(text) if not re.match(r"[a-z]+:", target)]
+
+
+def test_readme_is_a_short_user_page_whose_links_and_figure_resolve() -> None:
+    """The README is the user's first page (at most ~300 lines, issue 35.6); its details live in docs/."""
+    readme = ROOT / "README.md"
+    assert len(readme.read_text().splitlines()) <= 300
+    links = _relative_links(readme)
+    images = [target for target in MARKDOWN_LINK.findall(readme.read_text()) if target.endswith(".png")]
+    assert images and all((ROOT / image).is_file() for image in images), images
+    for page in ("installation", "quickstart", "tasks", "algorithms", "evaluation", "zoo", "performance", "examples"):
+        assert f"docs/guide/{page}.md" in links, page
+    assert "docs/development.md" in links
+
+
+@pytest.mark.parametrize(
+    "doc", ["README.md", "CHANGELOG.md", *sorted(str(p.relative_to(ROOT)) for p in (ROOT / "docs").rglob("*.md"))]
+)
+def test_relative_links_resolve(doc: str) -> None:
+    """Every relative link names a file that exists and, with ``#anchor``, a heading of it; links in docs/ stay
+    inside docs/, where the Sphinx build can follow them."""
+    path = ROOT / doc
+    broken = []
+    for target in _relative_links(path):
+        file, _, anchor = target.partition("#")
+        dest = (path.parent / file).resolve() if file else path
+        if not dest.exists():
+            broken.append(f"{target}: no such file")
+        elif anchor and dest.suffix == ".md" and anchor not in _heading_anchors(dest):
+            broken.append(f"{target}: no heading with that anchor")
+        elif doc.startswith("docs/") and (ROOT / "docs") not in dest.parents:
+            broken.append(f"{target}: outside docs/")
+    assert not broken, broken
