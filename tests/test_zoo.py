@@ -741,3 +741,40 @@ def test_console_script_error_has_no_traceback(tmp_path: Path) -> None:
         .splitlines()[-1]
         .startswith("causaldyna-train: error: causaldyna on PuckMass-v0: counterfactual_ratio=1.5")
     )
+
+
+def test_evaluations_npz_is_replaced_atomically(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """An interrupt while evaluations.npz is written leaves the previous evaluations readable (SB3 writes the
+    file in place; its copy goes to a scratch file that is removed)."""
+    from stable_baselines3.common.logger import configure
+
+    from sb3_causaldyna.zoo.callbacks import FractionalSuccessEvalCallback
+
+    model = SAC("MlpPolicy", gym.make(ENV_ID), policy_kwargs={"net_arch": [8]}, device="cpu")
+    model.set_logger(configure(None, []))
+    eval_env = make_vec_env(ENV_ID, n_envs=1, seed=3)
+    callback = FractionalSuccessEvalCallback(eval_env, n_eval_episodes=2, eval_freq=1, log_path=str(tmp_path))
+    callback.init_callback(model)
+    model.predict = push_to_goal
+    callback.on_step()
+    path = tmp_path / "evaluations.npz"
+    first = dict(np.load(path))
+    assert set(first) == {"timesteps", "results", "ep_lengths", "fractional_success", "successes"}
+
+    real_savez = np.savez
+
+    def interrupted(file, **arrays):
+        if not isinstance(file, str):  # the package's write (to an open temporary file): half of it, then Ctrl-C
+            file.write(b"PK\x03\x04 partial")
+            raise KeyboardInterrupt
+        real_savez(file, **arrays)  # SB3's own write, to its scratch path
+
+    monkeypatch.setattr(np, "savez", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        callback.on_step()
+    monkeypatch.setattr(np, "savez", real_savez)
+    kept = dict(np.load(path))
+    assert kept.keys() == first.keys() and all(np.array_equal(kept[k], first[k]) for k in first)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["evaluations.npz"]  # no scratch, no temporary file left
+    callback.on_step()  # the next evaluation writes all three
+    assert len(np.load(path)["fractional_success"]) == 3

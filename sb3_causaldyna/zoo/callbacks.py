@@ -6,12 +6,13 @@ import contextlib
 import os
 import sys
 from collections.abc import Iterator
+from pathlib import Path
 from typing import Any, TextIO
 
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
 
-from sb3_causaldyna.common.atomic import save_atomically
+from sb3_causaldyna.common.atomic import atomic_path, save_atomically
 
 #: The ``info`` key of an episode's last step holding its fractional success (the paper's episode FSR).
 EPISODE_FSR_KEY = "episode_fractional_success"
@@ -19,6 +20,8 @@ EPISODE_FSR_KEY = "episode_fractional_success"
 
 #: What SB3's ``EvalCallback`` prints when the mean reward beats its best (verbose >= 1).
 SB3_NEW_BEST_LINE = "New best mean reward!"
+#: Where SB3's own (non-atomic) write of ``evaluations.npz`` goes instead: ``<log_path><suffix>.npz``, removed after it.
+SB3_SCRATCH_SUFFIX = ".sb3-scratch"
 
 
 class _DropLine:
@@ -118,9 +121,19 @@ class FractionalSuccessEvalCallback(EvalCallback):
         evaluating = self.eval_freq > 0 and self.n_calls % self.eval_freq == 0
         if evaluating:
             self._fsr_buffer = []
-        # SB3 prints "New best mean reward!" by reward; the best model here is kept by FSR, and this class says so
-        with _dropped_stdout_line(SB3_NEW_BEST_LINE):
-            continue_training = super()._on_step()
+        # SB3 writes evaluations.npz in place (np.savez on the final name: an interrupt mid-write leaves a
+        # truncated file); it writes a scratch copy here, and the file itself is replaced atomically below.
+        log_path = self.log_path
+        if evaluating and log_path is not None:
+            self.log_path = log_path + SB3_SCRATCH_SUFFIX
+        try:
+            # SB3 prints "New best mean reward!" by reward; the best model here is kept by FSR, and this class says so
+            with _dropped_stdout_line(SB3_NEW_BEST_LINE):
+                continue_training = super()._on_step()
+        finally:
+            self.log_path = log_path
+            if evaluating and log_path is not None:
+                Path(log_path + SB3_SCRATCH_SUFFIX + ".npz").unlink(missing_ok=True)
         if not evaluating:
             return continue_training
 
@@ -128,8 +141,9 @@ class FractionalSuccessEvalCallback(EvalCallback):
             score = float(np.mean(self._fsr_buffer))
             self.last_mean_fractional_success = score
             self.evaluations_fractional_success.append(list(self._fsr_buffer))
-            if self.log_path is not None:
-                self._save_evaluations()
+        if self.log_path is not None:
+            self._save_evaluations()
+        if self._fsr_buffer:
             if self.verbose >= 1:
                 print(f"Mean fractional success: {score:.2f}")
         else:
@@ -146,15 +160,20 @@ class FractionalSuccessEvalCallback(EvalCallback):
         return continue_training
 
     def _save_evaluations(self) -> None:
-        """``evaluations.npz`` as SB3 writes it, plus ``fractional_success``."""
+        """``evaluations.npz`` as SB3 writes it, plus ``fractional_success`` (when the env reports it),
+        replaced atomically: an interrupt mid-write leaves the previous evaluations readable."""
         assert self.log_path is not None
-        extra: dict[str, Any] = {"fractional_success": self.evaluations_fractional_success}
+        extra: dict[str, Any] = {}
+        if self.evaluations_fractional_success:
+            extra["fractional_success"] = self.evaluations_fractional_success
         if self.evaluations_successes:
             extra["successes"] = self.evaluations_successes
-        np.savez(
-            self.log_path,
-            timesteps=self.evaluations_timesteps,
-            results=self.evaluations_results,
-            ep_lengths=self.evaluations_length,
-            **extra,
-        )
+        # np.savez appends ".npz" to a name without it, as SB3's log_path is; a file object is written as given.
+        with atomic_path(self.log_path + ".npz") as tmp, open(tmp, "wb") as f:
+            np.savez(
+                f,
+                timesteps=self.evaluations_timesteps,
+                results=self.evaluations_results,
+                ep_lengths=self.evaluations_length,
+                **extra,
+            )
