@@ -30,8 +30,8 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 
 import sb3_causaldyna_envs  # noqa: F401  (registers the task ids)
 from sb3_causaldyna import MBPO, CausalDyna
-from sb3_causaldyna.common.hyperparams import EVAL_SEED
 from sb3_causaldyna.experiments.records import machine_description, source_commit
+from sb3_causaldyna.hyperparams.schema import EVAL_SEED
 
 
 def load_any(path: str) -> BaseAlgorithm:

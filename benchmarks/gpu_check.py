@@ -8,7 +8,7 @@ Usage::
 It runs three checks on ``--device`` and writes ``--out`` + ``.json`` and ``.md`` (default
 ``results/benchmarks/gpu_check``) with the command, commit, machine (GPU included), versions and date:
 
-1. **fused update**: :func:`~sb3_causaldyna.common.fused_sac.equivalence.compare_with_sb3` on the device
+1. **fused update**: :func:`~sb3_causaldyna.testing.fused_sac_equivalence.compare_with_sb3` on the device
    (the comparison ``tests/test_fast_update.py`` runs on the CPU): for every case of its ``CASES``, 100
    (``--equivalence-calls`` x 5) fused updates against SB3's ``SAC.train`` from identical weights, batches and noise, within
    ``rtol=1e-4, atol=1e-5``; one case first steps SB3's default Adam (whose step counters torch keeps on
@@ -17,7 +17,7 @@ It runs three checks on ``--device`` and writes ``--out`` + ``.json`` and ``.md`
    CausalDyna on ``--env`` (default ``PushingMass-v0``) at the package's defaults (``--tiny``: small
    networks and batches); every tensor it holds and every model-based path's output (mixed batch,
    counterfactual start states, rollout actions, a model step with rewards and terminations) must be
-   on the device (:func:`~sb3_causaldyna.common.devices.device_mismatches`), counterfactual branches
+   on the device (:func:`~sb3_causaldyna.testing.devices.device_mismatches`), counterfactual branches
    must have been stored, and the model's statistics must be finite. Then the save/load round trip:
    saved on the device, loaded with ``device="cpu"`` (parameters and optimiser states equal, the same
    deterministic actions), trained on for ``--resume-steps`` (a refit included) on the CPU, saved,
@@ -53,10 +53,10 @@ from stable_baselines3.common.logger import configure
 from stable_baselines3.common.utils import get_device
 
 from sb3_causaldyna import CausalDyna
-from sb3_causaldyna.common.devices import device_mismatches
-from sb3_causaldyna.common.fused_sac.equivalence import CASES, compare_with_sb3
-from sb3_causaldyna.common.hyperparams import TINY_MODEL_BASED
 from sb3_causaldyna.experiments.records import machine_description, software_versions, source_commit, write_json
+from sb3_causaldyna.hyperparams.schema import TINY_MODEL_BASED
+from sb3_causaldyna.testing.devices import device_mismatches
+from sb3_causaldyna.testing.fused_sac_equivalence import CASES, compare_with_sb3
 
 ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_OUT = ROOT / "results" / "benchmarks" / "gpu_check"

@@ -46,7 +46,6 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.monitor import Monitor
 
-from sb3_causaldyna.common.hyperparams import HYPERPARAMS_DIR, parse_overrides
 from sb3_causaldyna.experiments.cell import (
     DEFAULT_CHECKPOINT_INTERVAL_S,
     CellCheckpointCallback,
@@ -56,6 +55,7 @@ from sb3_causaldyna.experiments.cell import (
 )
 from sb3_causaldyna.experiments.config import load_config, split_overrides
 from sb3_causaldyna.experiments.records import machine_description, software_versions, source_commit, write_csv, write_json
+from sb3_causaldyna.hyperparams.schema import HYPERPARAMS_DIR, parse_overrides
 
 MUJOCO_HYPERPARAMS = HYPERPARAMS_DIR / "mujoco"
 CURVE_FIELDS = ["timesteps", "mean_return", "std_return", "episodes", "wall_s"]

@@ -17,7 +17,7 @@ from stable_baselines3 import SAC
 from stable_baselines3.common.logger import configure
 
 from sb3_causaldyna import MBPO, CausalDyna
-from sb3_causaldyna.common.hyperparams import TINY_MODEL_BASED, merge_overrides
+from sb3_causaldyna.hyperparams.schema import TINY_MODEL_BASED, merge_overrides
 
 th.set_num_threads(1)
 

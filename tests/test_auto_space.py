@@ -16,12 +16,12 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.logger import configure
 
 from sb3_causaldyna import MBPO, CausalDyna
-from sb3_causaldyna.auto_space import RangeExtension, auto_distribution, describe
-from sb3_causaldyna.common.hyperparams import parse_overrides
+from sb3_causaldyna.causaldyna.auto_space import RangeExtension, auto_distribution, describe
 from sb3_causaldyna.common.real_buffer import real_episode_count
 from sb3_causaldyna.experiments.cell import build_model
 from sb3_causaldyna.experiments.config import load_config
 from sb3_causaldyna.experiments.runner import prepare_experiment
+from sb3_causaldyna.hyperparams.schema import parse_overrides
 from sb3_causaldyna_envs import Choice
 
 

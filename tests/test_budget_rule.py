@@ -16,8 +16,8 @@ import yaml
 
 from sb3_causaldyna import MBPO, CausalDyna
 from sb3_causaldyna.common.checks import BUDGET_RULE, check_budget
-from sb3_causaldyna.common.hyperparams import HYPERPARAMS_DIR
 from sb3_causaldyna.experiments.runner import main as experiment_main
+from sb3_causaldyna.hyperparams.schema import HYPERPARAMS_DIR
 from sb3_causaldyna.zoo import train_main
 
 th.set_num_threads(1)

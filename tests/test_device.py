@@ -16,7 +16,7 @@ from conftest import learned, tiny
 from stable_baselines3.common.utils import get_device
 
 from sb3_causaldyna import MBPO, CausalDyna
-from sb3_causaldyna.common.devices import device_mismatches, model_tensors, path_outputs
+from sb3_causaldyna.testing.devices import device_mismatches, model_tensors, path_outputs
 
 
 @pytest.fixture(scope="module")

@@ -21,10 +21,10 @@ from runner_helpers import EVAL, EVAL_ARGS, TINY, TINY_ARGS, checkpoint_counts, 
 
 import sb3_causaldyna_envs  # noqa: F401
 from sb3_causaldyna import CausalDyna
-from sb3_causaldyna.common.hyperparams import EVAL_SEED
 from sb3_causaldyna.evaluation.fractional_success import sweep_fractional_success
 from sb3_causaldyna.experiments import prepare_experiment, run_experiment
 from sb3_causaldyna.experiments.runner import build_parser, main
+from sb3_causaldyna.hyperparams.schema import EVAL_SEED
 
 FIXTURE = Path(__file__).parent / "fixtures" / "old_runner_experiment"
 
@@ -235,7 +235,7 @@ def test_input_errors_are_one_line_exit_2_and_write_nothing(tmp_path, capsys, ex
 def test_a_yaml_budget_below_one_step_is_refused(tmp_path, capsys):
     import yaml
 
-    from sb3_causaldyna.common.hyperparams import HYPERPARAMS_DIR
+    from sb3_causaldyna.hyperparams.schema import HYPERPARAMS_DIR
 
     entries = yaml.safe_load((HYPERPARAMS_DIR / "sac.yml").read_text())
     entries["PuckMass-v0"]["n_timesteps"] = -5

@@ -11,7 +11,7 @@ from stable_baselines3.common.logger import configure
 
 from sb3_causaldyna import CausalDyna
 from sb3_causaldyna.common.fused_sac import fused_sac_train, sample_batches
-from sb3_causaldyna.common.fused_sac.equivalence import (
+from sb3_causaldyna.testing.fused_sac_equivalence import (
     BATCH,
     CASES,
     OBS_DIM,

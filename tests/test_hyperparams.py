@@ -1,4 +1,4 @@
-"""The hyperparameter schema both front-ends share (sb3_causaldyna.common.hyperparams).
+"""The hyperparameter schema both front-ends share (sb3_causaldyna.hyperparams.schema).
 
 ``causaldyna-train`` (rl-zoo3) and ``causaldyna-experiment`` read the same YAML entries, check them by
 the same key table, convert them with rl-zoo3's own preprocessing, and evaluate on the same episodes;
@@ -19,12 +19,12 @@ import yaml
 from stable_baselines3 import SAC
 from stable_baselines3.common.logger import configure
 
-from sb3_causaldyna.common import hyperparams as schema
 from sb3_causaldyna.evaluation import FractionalSuccessCallback, evaluate_plan, learning_curve_plan
 from sb3_causaldyna.experiments import cell
 from sb3_causaldyna.experiments.config import load_config, split_overrides
 from sb3_causaldyna.experiments.control import RunnerError
 from sb3_causaldyna.experiments.runner import main, prepare_experiment
+from sb3_causaldyna.hyperparams import schema
 from sb3_causaldyna.zoo import CausalDynaExperimentManager, ConfigurationError, check_hyperparameters, register_algorithms
 
 RECORDED = Path(__file__).parent / "fixtures" / "recorded_cells"

@@ -13,9 +13,9 @@ import sb3_causaldyna_envs  # noqa: F401
 from sb3_causaldyna import MBPO, CausalDyna
 from sb3_causaldyna.common.dynamics.features import InputFeatures
 from sb3_causaldyna.common.dynamics.model import DynamicsModel
-from sb3_causaldyna.common.hyperparams import merge_overrides
 from sb3_causaldyna.common.model_env import ModelEnv
 from sb3_causaldyna.common.observation_roles import resolve_observation_roles
+from sb3_causaldyna.hyperparams.schema import merge_overrides
 from sb3_causaldyna_envs.layout import ObservationLayout
 
 # [position, velocity, mass]: v' = v + 0.1 (2 a / m - 0.5 v), p' = p + 0.1 v' (the puck's law, one axis)

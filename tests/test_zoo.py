@@ -28,8 +28,8 @@ from stable_baselines3.common.evaluation import evaluate_policy
 
 import sb3_causaldyna_envs
 from sb3_causaldyna import MBPO, CausalDyna
-from sb3_causaldyna.common.hyperparams import HYPERPARAMS_DIR
 from sb3_causaldyna.evaluation import episode_fractional_success
+from sb3_causaldyna.hyperparams.schema import HYPERPARAMS_DIR
 from sb3_causaldyna.zoo import (
     CausalDynaExperimentManager,
     CounterfactualFSRWrapper,

@@ -10,7 +10,7 @@ from typing import Any, ClassVar
 
 import torch as th
 
-from sb3_causaldyna.auto_space import auto_distribution, describe, logged_values
+from sb3_causaldyna.causaldyna.auto_space import auto_distribution, describe, logged_values
 from sb3_causaldyna.common.checks import check_int, check_range, is_number
 from sb3_causaldyna.common.counterfactual import CounterfactualSpace
 from sb3_causaldyna.common.observation_roles import AUTO, FROM_ENV
@@ -30,7 +30,7 @@ class CausalDyna(MBPO):
     ``M`` defaults to the env's test distributions (``env.unwrapped.test_distributions``: the unseen
     range, or the tail values, of its preset) and can differ from them. With
     ``counterfactual_space="auto"`` it is built from the data instead: at every refit, from the
-    property values the real replay buffer holds (:mod:`sb3_causaldyna.auto_space`), logged under
+    property values the real replay buffer holds (:mod:`sb3_causaldyna.causaldyna.auto_space`), logged under
     ``counterfactual/`` and saved with the model.
 
     :param policy: policy or env id (see :class:`~sb3_causaldyna.MBPO`): ``CausalDyna("PickingMass-v0")`` works.
@@ -42,7 +42,7 @@ class CausalDyna(MBPO):
         (the env's test distributions), ``"auto"`` (every property's ``M`` rebuilt at every refit from
         the values in the real replay buffer, mapped to physical units where the env observes them
         normalised: a value-weighted ``Choice`` over recurring values, otherwise the range beyond the
-        observed one; see :func:`~sb3_causaldyna.auto_space.auto_distribution`), ``None`` (no
+        observed one; see :func:`~sb3_causaldyna.causaldyna.auto_space.auto_distribution`), ``None`` (no
         intervention) or a mapping property name -> distribution (``Uniform``, ``Choice``, ``Fixed``, a
         number, or the dict forms of :func:`~sb3_causaldyna_envs.as_distribution`).
     :param counterfactual_temperature: with ``"auto"`` only: a recurring value is drawn with

@@ -1,5 +1,9 @@
 """Parts MBPO and CausalDyna share (as ``sb3_contrib.common`` holds those of sb3-contrib's algorithms).
 
+Only what the algorithms use lives here: the front-ends' hyperparameter schema is
+:mod:`sb3_causaldyna.hyperparams.schema`, the checks only tests and benchmarks run are
+:mod:`sb3_causaldyna.testing`, and CausalDyna's own parts are under :mod:`sb3_causaldyna.causaldyna`.
+
 - :mod:`~sb3_causaldyna.common.dynamics`: the probabilistic ensemble, its fit, and the world model
   as the paper's structural causal model;
 - :mod:`~sb3_causaldyna.common.model_env` and :mod:`~sb3_causaldyna.common.rollouts`: the fitted
@@ -16,6 +20,5 @@
 - :mod:`~sb3_causaldyna.common.fused_sac`: the fused SAC update, and
   :mod:`~sb3_causaldyna.common.squashed_gaussian`: SAC's actor sampling it (and the rollouts) use;
 - :mod:`~sb3_causaldyna.common.precision`: ``precision="bfloat16"``;
-- :mod:`~sb3_causaldyna.common.hyperparams`: the one hyperparameter schema of both front-ends;
 - :mod:`~sb3_causaldyna.common.checks`: argument checks with SB3-like messages.
 """

@@ -22,7 +22,7 @@ from sb3_causaldyna_envs.properties import DistributionLike, PropertyDistributio
 
 #: ``counterfactual_space="env"``: M is the env's test distributions.
 FROM_ENV = "env"
-#: ``counterfactual_space="auto"``: M is built from the real data at every refit (:mod:`sb3_causaldyna.auto_space`).
+#: ``counterfactual_space="auto"``: M is built from the real data at every refit (:mod:`sb3_causaldyna.causaldyna.auto_space`).
 AUTO = "auto"
 
 

@@ -1,7 +1,7 @@
 """The paper's experiments: configuration, resumable cells, parallel runner and report.
 
 - :mod:`~sb3_causaldyna.experiments.config` -- the rl-zoo3 YAML entries resolved for a cell (the rules, shared with
-  ``causaldyna-train``, are :mod:`sb3_causaldyna.common.hyperparams`);
+  ``causaldyna-train``, are :mod:`sb3_causaldyna.hyperparams.schema`);
 - :mod:`~sb3_causaldyna.experiments.cell` -- one (method, seed) cell: checkpoints, resume, records;
 - :mod:`~sb3_causaldyna.experiments.runner` -- ``causaldyna-experiment`` (``python -m sb3_causaldyna.experiments``): validation, local and Ray backends;
 - :mod:`~sb3_causaldyna.experiments.control` -- folder locks, stop requests (SIGINT / SIGTERM / stop file);
@@ -10,10 +10,10 @@
   ``export``, an experiment's records copied out of its run folder.
 """
 
-from sb3_causaldyna.common.hyperparams import ALGORITHMS, get_algorithm_class, parse_overrides
 from sb3_causaldyna.experiments.config import AlgoConfig, load_config
 from sb3_causaldyna.experiments.report import build_report
 from sb3_causaldyna.experiments.runner import main, prepare_experiment, resolve_env_id, run_experiment
+from sb3_causaldyna.hyperparams.schema import ALGORITHMS, get_algorithm_class, parse_overrides
 
 __all__ = [
     "ALGORITHMS",

@@ -24,10 +24,10 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from sb3_causaldyna.common.hyperparams import get_algorithm_class, is_model_based
 from sb3_causaldyna.evaluation.metrics import mean_std
 from sb3_causaldyna.experiments.records import read_cell_record, read_json, write_json
 from sb3_causaldyna.experiments.report import load_cells
+from sb3_causaldyna.hyperparams.schema import get_algorithm_class, is_model_based
 
 #: Seed of the real episodes of :func:`model_error_by_property` (not the evaluation seed: other episodes
 #: than the ones the policies were scored on).

@@ -54,7 +54,6 @@ from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_causaldyna.common.atomic import fsync_path
 from sb3_causaldyna.common.dynamics.settings import moved_to_model_kwargs
-from sb3_causaldyna.common.hyperparams import EVAL_SEED
 from sb3_causaldyna.common.non_finite import refuse_non_finite_save
 from sb3_causaldyna.evaluation.callbacks import FractionalSuccessCallback
 from sb3_causaldyna.evaluation.fractional_success import sweep_fractional_success
@@ -78,6 +77,7 @@ from sb3_causaldyna.experiments.records import (
     write_csv,
     write_json,
 )
+from sb3_causaldyna.hyperparams.schema import EVAL_SEED
 
 THREAD_ENV_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "NUMEXPR_NUM_THREADS")
 

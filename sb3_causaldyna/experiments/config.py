@@ -1,7 +1,7 @@
 """Hyperparameters of the experiments: the package's rl-zoo3 YAML entries, resolved for the runner.
 
 The rules (which keys an entry may hold, which ones the runner refuses and why, how values are
-converted) are those of ``causaldyna-train`` too and live in :mod:`sb3_causaldyna.common.hyperparams`;
+converted) are those of ``causaldyna-train`` too and live in :mod:`sb3_causaldyna.hyperparams.schema`;
 this module applies them to one experiment: it reads an entry, applies the command line's
 overrides to the methods that have the key, and keeps the entry as the cells record it.
 """
@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from sb3_causaldyna.common.hyperparams import (
+from sb3_causaldyna.hyperparams.schema import (
     ALGORITHMS,
     ENTRY_KEYS,
     RUNNER,
@@ -60,7 +60,7 @@ def split_overrides(overrides: Mapping[str, Any], algos: Sequence[str]) -> dict[
 class AlgoConfig:
     """Everything needed to build one algorithm for one env, resolved from YAML and overrides.
 
-    :param algo: name in :data:`~sb3_causaldyna.common.hyperparams.ALGORITHMS`.
+    :param algo: name in :data:`~sb3_causaldyna.hyperparams.schema.ALGORITHMS`.
     :param env_id: the env id (the YAML entry's key).
     :param entry: the YAML entry after overrides (JSON-friendly: what the records store).
     :param overrides: the overrides that were applied.
@@ -93,7 +93,7 @@ class AlgoConfig:
 
     def model_kwargs(self) -> dict[str, Any]:
         """Constructor kwargs, ``policy`` included (default ``"MlpPolicy"``), converted by rl-zoo3's preprocessing
-        (:func:`~sb3_causaldyna.common.hyperparams.preprocess_entry`)."""
+        (:func:`~sb3_causaldyna.hyperparams.schema.preprocess_entry`)."""
         return {"policy": "MlpPolicy", **preprocess_entry(self.algo, self.env_id, self.entry)}
 
 
@@ -105,7 +105,7 @@ def load_config(
 ) -> AlgoConfig:
     """Read and validate the entry of ``env_id`` for ``algo``, with ``overrides`` applied on top.
 
-    :param algo: name in :data:`~sb3_causaldyna.common.hyperparams.ALGORITHMS` (the class is imported to check the keys).
+    :param algo: name in :data:`~sb3_causaldyna.hyperparams.schema.ALGORITHMS` (the class is imported to check the keys).
     :param env_id: the YAML entry key.
     :param overrides: key -> value, applied as given (filter them first with :func:`split_overrides`).
     :param directory: folder of the YAML files (default: the package's).

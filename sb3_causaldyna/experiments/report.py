@@ -21,7 +21,6 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from sb3_causaldyna.common.hyperparams import GROUP_LABELS
 from sb3_causaldyna.evaluation.metrics import (
     MIN_SEEDS_FOR_COMPARISON,
     SeedComparison,
@@ -32,6 +31,7 @@ from sb3_causaldyna.evaluation.metrics import (
 )
 from sb3_causaldyna.experiments import paper
 from sb3_causaldyna.experiments.records import read_cell_record, read_json
+from sb3_causaldyna.hyperparams.schema import GROUP_LABELS
 
 #: Significance level of the report's sentences on what the comparison supports.
 ALPHA = 0.05

@@ -15,7 +15,7 @@ its ``...Unbalanced-v0`` variant; an id that already names a setting is taken as
 match the protocol (the env's preset is checked), so ``ood --env PuckMassUnbalanced-v0`` is refused.
 
 Every cell (method x seed) gets the same budget, evaluation and checkpoint settings; hyperparameters
-come from ``sb3_causaldyna/hyperparams/<algo>.yml`` (see :mod:`sb3_causaldyna.common.hyperparams`),
+come from ``sb3_causaldyna/hyperparams/<algo>.yml`` (see :mod:`sb3_causaldyna.hyperparams.schema`),
 with ``--hyperparams key=value`` (or rl-zoo3's ``-params key:value``) applied to every method that has
 the key. Everything is checked before anything is written: the arguments, the env, every method's
 hyperparameters (each model is built once), the folder and every existing cell. Cells run in parallel
@@ -41,7 +41,6 @@ from typing import Any, NoReturn
 
 from sb3_causaldyna._startup import started
 from sb3_causaldyna.common.checks import check_budget
-from sb3_causaldyna.common.hyperparams import ALGORITHMS, parse_overrides
 from sb3_causaldyna.evaluation.experimental_protocols import check_protocol, infer_protocol, training_support, varied_property
 from sb3_causaldyna.experiments.analysis import MODEL_ERROR_FILE, MODEL_ERROR_SEED, compare_arms, model_error_by_property
 from sb3_causaldyna.experiments.cell import (
@@ -80,6 +79,7 @@ from sb3_causaldyna.experiments.records import (
     write_json,
 )
 from sb3_causaldyna.experiments.report import build_report
+from sb3_causaldyna.hyperparams.schema import ALGORITHMS, parse_overrides
 
 PROG = "causaldyna-experiment"
 #: Seeds are below 2**31: numpy and the envs take [0, 2**32), and a resumed cell reseeds with seed + num_timesteps.
@@ -629,7 +629,7 @@ def run_experiment(
     :param protocol: ``"ood"`` or ``"unbalanced"``.
     :param env_id: the env id (resolved by :func:`resolve_env_id`).
     :param out: the experiment folder: new, empty, or one this runner wrote.
-    :param algos: method names of :data:`~sb3_causaldyna.common.hyperparams.ALGORITHMS`.
+    :param algos: method names of :data:`~sb3_causaldyna.hyperparams.schema.ALGORITHMS`.
     :param seeds: training seeds.
     :param timesteps: the budget of every cell (default: the YAML's ``n_timesteps``, which must then agree between methods).
     :param hyperparams: overrides, applied to every method that has the key.

@@ -22,7 +22,7 @@ from rl_zoo3.utils import ALGOS
 import sb3_causaldyna_envs  # noqa: F401  (registers the task ids with Gymnasium)
 from sb3_causaldyna._startup import EXIT_SIGINT, started
 from sb3_causaldyna.common.checks import check_budget
-from sb3_causaldyna.common.hyperparams import unknown_key_hint
+from sb3_causaldyna.hyperparams.schema import unknown_key_hint
 from sb3_causaldyna.zoo.exp_manager import (
     SETUP_ERRORS,
     CausalDynaExperimentManager,

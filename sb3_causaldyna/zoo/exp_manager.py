@@ -5,7 +5,7 @@
 
 - the default ``--conf-file`` is the package's ``hyperparams/<algo>.yml`` when it has one;
 - hyperparameter entries are checked before anything is built, by the rules the experiment runner
-  shares (:mod:`sb3_causaldyna.common.hyperparams`: unknown keys, keys rl-zoo3 sets itself, settings
+  shares (:mod:`sb3_causaldyna.hyperparams.schema`: unknown keys, keys rl-zoo3 sets itself, settings
   the model-based algorithms cannot honour), and errors raised while setting up
   (bad values, a missing entry, ...) become a :class:`ConfigurationError` with a one-line message;
 - ``--optimize`` persists by default in an Optuna journal file in the log folder, with a study name
@@ -24,7 +24,7 @@
 - after training, the final model is evaluated with :mod:`sb3_causaldyna.evaluation` and the mean
   fractional success is printed and written to ``final_fractional_success.json``, on the episodes of the
   experiment runner's evaluations (the same seed,
-  :data:`~sb3_causaldyna.common.hyperparams.EVAL_SEED`), so that the numbers are comparable.
+  :data:`~sb3_causaldyna.hyperparams.schema.EVAL_SEED`), so that the numbers are comparable.
 """
 
 from __future__ import annotations
@@ -53,7 +53,8 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_causaldyna.common.atomic import atomic_path, save_atomically
-from sb3_causaldyna.common.hyperparams import (
+from sb3_causaldyna.evaluation import evaluate_plan, infer_protocol, learning_curve_plan, make_eval_env
+from sb3_causaldyna.hyperparams.schema import (
     EVAL_SEED,
     GROUP_LABELS,
     ZOO,
@@ -62,7 +63,6 @@ from sb3_causaldyna.common.hyperparams import (
     hyperparams_file,
     merge_overrides,
 )
-from sb3_causaldyna.evaluation import evaluate_plan, infer_protocol, learning_curve_plan, make_eval_env
 from sb3_causaldyna.zoo import tuning
 from sb3_causaldyna.zoo.callbacks import FractionalSuccessEvalCallback
 from sb3_causaldyna.zoo.wrappers import CounterfactualFSRWrapper
@@ -161,7 +161,7 @@ class _OptunaInStorage:
 def check_hyperparameters(algo: str, hyperparams: Mapping[str, Any], where: str) -> None:
     """Check the keys of an rl-zoo3 entry (after ``-params`` and ``--trial-id`` were merged in).
 
-    The rules are :func:`~sb3_causaldyna.common.hyperparams.check_entry`'s for ``causaldyna-train``,
+    The rules are :func:`~sb3_causaldyna.hyperparams.schema.check_entry`'s for ``causaldyna-train``,
     the same as the experiment runner's except for what only the runner refuses (wrappers, callbacks, ...).
 
     :param algo: the rl-zoo3 algorithm name (``ALGOS[algo]`` is the class).

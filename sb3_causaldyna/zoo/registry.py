@@ -16,10 +16,10 @@ import optuna
 import rl_zoo3
 from rl_zoo3 import hyperparams_opt
 
-from sb3_causaldyna.common.hyperparams import ALGORITHMS, get_algorithm_class
+from sb3_causaldyna.hyperparams.schema import ALGORITHMS, get_algorithm_class
 
 #: rl-zoo3 name -> algorithm class, for the algorithms this package adds: the model-based ones of
-#: :data:`~sb3_causaldyna.common.hyperparams.ALGORITHMS` (``sac`` is rl-zoo3's own).
+#: :data:`~sb3_causaldyna.hyperparams.schema.ALGORITHMS` (``sac`` is rl-zoo3's own).
 ZOO_ALGOS: dict[str, type] = {name: get_algorithm_class(name) for name, algorithm in ALGORITHMS.items() if algorithm.model_based}
 
 #: Ranges searched by ``--optimize``. The ratio spans MBPO (0) to "every rollout counterfactual" (1);

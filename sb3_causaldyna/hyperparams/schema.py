@@ -1,6 +1,6 @@
 """The hyperparameter schema of both front-ends: ``causaldyna-train`` (rl-zoo3) and ``causaldyna-experiment``.
 
-Both read the package's rl-zoo3 YAML files (``sb3_causaldyna/hyperparams/<algo>.yml``: env id -> entry)
+Both read the rl-zoo3 YAML files beside this module (``sb3_causaldyna/hyperparams/<algo>.yml``: env id -> entry)
 and follow the rules kept here, once:
 
 - :data:`ALGORITHMS`: the algorithm names and their classes (imported on first use, so that a file
@@ -88,7 +88,7 @@ def is_model_based(name: str) -> bool:
 # ------------------------------------------------------------------------------------ the files
 
 #: The package's hyperparameter files, ``<algo>.yml``.
-HYPERPARAMS_DIR = Path(__file__).resolve().parent.parent / "hyperparams"
+HYPERPARAMS_DIR = Path(__file__).resolve().parent
 
 
 def hyperparams_file(algo: str, directory: str | Path | None = None) -> Path:
