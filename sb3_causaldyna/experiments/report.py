@@ -15,6 +15,7 @@ seeds per method, where the report says that the comparison is not meaningful.
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -243,99 +244,253 @@ def paper_head_tail(env_id: str) -> dict[str, dict[str, float | tuple[float, flo
     return out
 
 
-def _figures(
-    out_dir: Path,
-    done: list[dict[str, Any]],
-    table: pd.DataFrame,
-    protocol: str,
-    env_id: str,
-    support: tuple[float, float],
-    steps: list[int],
-    comparisons: dict[str, SeedComparison],
-) -> list[str]:
-    """The paper's plot forms for this folder, with the paper's numbers drawn where its text gives them."""
-    from sb3_causaldyna.evaluation.plots import plot_fsr_sweep, plot_head_tail, plot_learning_curves, property_axis_label
+@dataclass(frozen=True)
+class _Folder:
+    """What the report reads from an experiment folder, once.
 
-    view = PROTOCOL_VIEWS[protocol]
-    task = paper.paper_task(env_id)
-    paper_steps = paper.paper_budget(protocol, env_id)
-    paper_seeds = paper.PAPER_SEEDS[protocol]
-    budget = ", ".join(f"{s:,}" for s in steps)
-    paper_label = f"paper, {paper_steps:,} env steps" if task else "paper"
-    sweeps = pd.concat([c["sweep"].assign(method=c["algo"], seed=c["seed"]) for c in done], ignore_index=True)
-    curves = pd.concat([c["curve"].assign(method=c["algo"], seed=c["seed"]) for c in done], ignore_index=True)
+    :param out_dir: the experiment folder.
+    :param experiment: its ``experiment.json``.
+    :param cells: every cell (:func:`load_cells`), in the experiment's method order, then by seed.
+    """
+
+    out_dir: Path
+    experiment: dict[str, Any]
+    cells: list[dict[str, Any]]
+
+    @property
+    def protocol(self) -> str:
+        return self.experiment["protocol"]
+
+    @property
+    def env_id(self) -> str:
+        return self.experiment["env_id"]
+
+    @property
+    def view(self) -> dict[str, Any]:
+        return PROTOCOL_VIEWS[self.protocol]
+
+    @property
+    def support(self) -> tuple[float, float]:
+        low, high = (float(v) for v in self.experiment["training_support"])
+        return low, high
+
+    @property
+    def done(self) -> list[dict[str, Any]]:
+        """The finished cells: only they enter the tables and the plots."""
+        return [c for c in self.cells if c["result"].get("status") == "finished"]
+
+    @property
+    def unfinished(self) -> list[dict[str, Any]]:
+        return [c for c in self.cells if c["result"].get("status") != "finished"]
+
+    @property
+    def methods(self) -> list[str]:
+        """The methods with a finished cell."""
+        return list(dict.fromkeys(c["algo"] for c in self.done))
+
+    @property
+    def task(self) -> str | None:
+        """The paper task of the env (``None``: not a paper task)."""
+        return paper.paper_task(self.env_id)
+
+    @property
+    def paper_steps(self) -> int | None:
+        return paper.paper_budget(self.protocol, self.env_id)
+
+    @property
+    def paper_seeds(self) -> int:
+        return paper.PAPER_SEEDS[self.protocol]
+
+    @property
+    def paper_section(self) -> int:
+        """The paper's section of the protocol: 5.2 or 5.3."""
+        return 2 if self.protocol == "ood" else 3
+
+
+def _read_folder(out_dir: Path) -> _Folder:
+    """The experiment record and the cells of a folder.
+
+    :raises FileNotFoundError: without ``experiment.json``.
+    """
+    experiment = read_json(out_dir / "experiment.json")
+    if experiment is None:
+        raise FileNotFoundError(f"{out_dir / 'experiment.json'} is missing: not an experiment folder")
+    order = {algo: i for i, algo in enumerate(experiment.get("algos", []))}
+    cells = sorted(load_cells(out_dir), key=lambda c: (order.get(c["algo"], len(order)), c["algo"], c["seed"]))
+    return _Folder(out_dir, experiment, cells)
+
+
+@dataclass(frozen=True)
+class _Results:
+    """The finished cells' numbers, which the report's sections share.
+
+    :param table: :func:`per_seed_table`.
+    :param titles: :func:`measure_titles`.
+    :param measures: the protocol's FSR measures that have values (e.g. none below the training range).
+    :param auc_keys: the table's AUCRatio columns.
+    :param steps: the budgets of the finished cells, sorted.
+    :param n_by_method: finished cells per method.
+    :param stats: mean and SD over seeds per (method, measure).
+    :param comparisons: CausalDyna against MBPO on the headline and the AUCRatios (empty without both).
+    """
+
+    table: pd.DataFrame
+    titles: dict[str, str]
+    measures: list[str]
+    auc_keys: list[str]
+    steps: list[int]
+    n_by_method: dict[str, int]
+    stats: dict[tuple[str, str], Any]
+    comparisons: dict[str, SeedComparison]
+
+    @property
+    def keys(self) -> tuple[str, ...]:
+        """The measures of the tables: the FSR measures, then the AUCRatios."""
+        return (*self.measures, *self.auc_keys)
+
+    @property
+    def compared(self) -> bool:
+        """Whether CausalDyna and MBPO both have finished cells."""
+        return bool(self.comparisons)
+
+    @property
+    def budget(self) -> str:
+        """The budgets, as the report prints them."""
+        return ", ".join(f"{s:,}" for s in self.steps)
+
+
+def _results(folder: _Folder) -> _Results:
+    """The per-seed table of the finished cells and the statistics computed from it."""
+    view, methods = folder.view, folder.methods
+    table = per_seed_table(folder.done, folder.protocol, folder.support)
+    measures = [m for m in view["measures"] if table[m].notna().any()]
+    auc_keys = [f"auc:{c}" for c in view["auc"]]
+    compared = "causaldyna" in methods and "mbpo" in methods
+    return _Results(
+        table=table,
+        titles=measure_titles(folder.protocol, folder.support),
+        measures=measures,
+        auc_keys=auc_keys,
+        steps=sorted(table["env_steps"].unique().tolist()),
+        n_by_method={m: int((table["method"] == m).sum()) for m in methods},
+        stats={(m, k): seed_statistics(_values(table, m, k)) for m in methods for k in (*measures, *auc_keys)},
+        comparisons={
+            k: compare_seeds(_values(table, "causaldyna", k), _values(table, "mbpo", k))
+            for k in (view["headline"], *auc_keys)
+            if compared
+        },
+    )
+
+
+def _frames(cells: list[dict[str, Any]], key: str) -> pd.DataFrame:
+    """The cells' ``curve`` or ``sweep`` frames in one, each row with its method and seed."""
+    return pd.concat([c[key].assign(method=c["algo"], seed=c["seed"]) for c in cells], ignore_index=True)
+
+
+def _paper_label(folder: _Folder) -> str:
+    return f"paper, {folder.paper_steps:,} env steps" if folder.task else "paper"
+
+
+def _paper_lines(folder: _Folder) -> dict[str, float]:
+    """The paper's headline FSR per method, where its text gives one number (drawn dashed on the sweep)."""
+    metric = PAPER_METRICS[folder.view["headline"]]
+    return {
+        m: v
+        for m in ("causaldyna", "mbpo")
+        if isinstance(v := paper.paper_number(folder.protocol, folder.env_id, metric, m), float)
+    }
+
+
+def _paper_note(folder: _Folder, res: _Results) -> str:
+    """What the figures draw of the paper (or why they draw nothing of it)."""
+    paper_metric = PAPER_METRICS[folder.view["headline"]]
+    if folder.task is None:
+        return f"{folder.env_id} is not a paper task: no paper numbers to draw."
+    if _paper_lines(folder):
+        return (
+            f"Dashed: the paper's {paper_metric} FSR from its text (section 5.{folder.paper_section}), "
+            f"{folder.paper_steps:,} env steps, {folder.paper_seeds} seeds; ours: {res.budget} env steps."
+        )
+    return (
+        f"Paper ({folder.paper_steps:,} env steps), no number in its text: "
+        + paper.paper_notes(folder.protocol, folder.env_id)[0]
+    )
+
+
+def _sweep_figure(folder: _Folder, res: _Results) -> str:
+    """``fsr_sweep.png``: FSR per property value, the training range shaded, the paper's headline dashed."""
+    from sb3_causaldyna.evaluation.plots import plot_fsr_sweep, property_axis_label
+
+    sweeps = _frames(folder.done, "sweep")
     prop = str(sweeps["property"].iloc[0]) if "property" in sweeps else "property value"
     # the TriFinger tasks observe SI units; other envs (the puck) have their own scale
-    x_label = property_axis_label(prop) if task else f"{prop} ({env_id} units)"
-    headline = view["headline"]
-    legend_name = f"unseen > {_g(support[1])}" if protocol == "ood" else "tail"
-    legend = {m: seed_statistics(_values(table, m, headline)).mean for m in dict.fromkeys(table["method"])}
-    paper_metric = PAPER_METRICS[headline]
-    paper_lines = {
-        m: v for m in ("causaldyna", "mbpo") if isinstance(v := paper.paper_number(protocol, env_id, paper_metric, m), float)
-    }
-    if task is None:
-        note = f"{env_id} is not a paper task: no paper numbers to draw."
-    elif paper_lines:
-        note = (
-            f"Dashed: the paper's {paper_metric} FSR from its text (section 5.{2 if protocol == 'ood' else 3}), "
-            f"{paper_steps:,} env steps, {paper_seeds} seeds; ours: {budget} env steps."
-        )
-    else:
-        note = f"Paper ({paper_steps:,} env steps), no number in its text: " + paper.paper_notes(protocol, env_id)[0]
-    figures = [
-        plot_fsr_sweep(
-            sweeps,
-            out_dir / "fsr_sweep.png",
-            seen_range=support if protocol == "ood" else None,
-            legend_values=legend,
-            legend_name=legend_name,
-            property_name=x_label,
-            title=f"{env_id}: FSR per property value after {budget} env steps",
-            paper_values=paper_lines,
-            paper_span=(support[1], float(sweeps["value"].max())) if protocol == "ood" else None,
-            paper_label=f"{paper_label}, {paper_metric} FSR",
-            note=note,
-        )
-    ]
-    auc_column = view["auc"][0]
-    auc_note = _ratio_note(comparisons.get(f"auc:{auc_column}"))
-    if task is not None:
-        auc_note = (
-            f"paper ({paper_steps:,} steps): CausalDyna's AUCRatio about {100 * paper.PAPER_AUC_GAIN_UNBALANCED:.0f}% above "
-            f"MBPO's, about {paper.PAPER_FEWER_STEPS_UNBALANCED // 1000}k fewer env steps to converge\n"
-            if protocol == "unbalanced"
-            else f"paper ({paper_steps:,} steps): CausalDyna converges as fast as MBPO (no number)\n"
-        ) + auc_note
-    figures.append(
-        plot_learning_curves(
-            curves,
-            out_dir / "learning_curves.png",
-            view["curves"],
-            n_steps=steps[-1] if len(steps) == 1 else None,  # the budget, as in the table
-            titles=CURVE_TITLES,
-            suptitle=f"{env_id}: FSR during training",
-            notes={auc_column: auc_note},
-        )
+    x_label = property_axis_label(prop) if folder.task else f"{prop} ({folder.env_id} units)"
+    headline, ood = folder.view["headline"], folder.protocol == "ood"
+    return plot_fsr_sweep(
+        sweeps,
+        folder.out_dir / "fsr_sweep.png",
+        seen_range=folder.support if ood else None,
+        legend_values={m: seed_statistics(_values(res.table, m, headline)).mean for m in dict.fromkeys(res.table["method"])},
+        legend_name=f"unseen > {_g(folder.support[1])}" if ood else "tail",
+        property_name=x_label,
+        title=f"{folder.env_id}: FSR per property value after {res.budget} env steps",
+        paper_values=_paper_lines(folder),
+        paper_span=(folder.support[1], float(sweeps["value"].max())) if ood else None,
+        paper_label=f"{_paper_label(folder)}, {PAPER_METRICS[headline]} FSR",
+        note=_paper_note(folder, res),
     )
-    if protocol == "unbalanced":
-        head_tail_note = note
-        if task is not None and paper_head_tail(env_id):
-            head_tail_note = (
-                f"Black: the paper's text (section 5.3, {paper_steps:,} env steps, {paper_seeds} seeds): diamonds at its tail FSR "
-                "and at the head FSR its head-tail gap implies; a range where the gap is a range. Ours: "
-                f"{budget} env steps."
-            )
-        figures.append(
-            plot_head_tail(
-                table[["method", "seed", "head", "tail"]],
-                out_dir / "head_tail.png",
-                title=f"{env_id}: head vs tail FSR after {budget} env steps",
-                paper_values=paper_head_tail(env_id),
-                paper_label=f"{paper_label} (head: tail + the text's gap)",
-                note=head_tail_note,
-            )
+
+
+def _curves_figure(folder: _Folder, res: _Results) -> str:
+    """``learning_curves.png``: FSR during training, with our AUCRatio comparison and what the paper says of it."""
+    from sb3_causaldyna.evaluation.plots import plot_learning_curves
+
+    auc_column = folder.view["auc"][0]
+    auc_note = _ratio_note(res.comparisons.get(f"auc:{auc_column}"))
+    if folder.task is not None:
+        auc_note = (
+            f"paper ({folder.paper_steps:,} steps): CausalDyna's AUCRatio about {100 * paper.PAPER_AUC_GAIN_UNBALANCED:.0f}% above "
+            f"MBPO's, about {paper.PAPER_FEWER_STEPS_UNBALANCED // 1000}k fewer env steps to converge\n"
+            if folder.protocol == "unbalanced"
+            else f"paper ({folder.paper_steps:,} steps): CausalDyna converges as fast as MBPO (no number)\n"
+        ) + auc_note
+    return plot_learning_curves(
+        _frames(folder.done, "curve"),
+        folder.out_dir / "learning_curves.png",
+        folder.view["curves"],
+        n_steps=res.steps[-1] if len(res.steps) == 1 else None,  # the budget, as in the table
+        titles=CURVE_TITLES,
+        suptitle=f"{folder.env_id}: FSR during training",
+        notes={auc_column: auc_note},
+    )
+
+
+def _head_tail_figure(folder: _Folder, res: _Results) -> str:
+    """``head_tail.png`` (unbalanced): head against tail FSR per seed, the paper's text drawn where it gives them."""
+    from sb3_causaldyna.evaluation.plots import plot_head_tail
+
+    note = _paper_note(folder, res)
+    if folder.task is not None and paper_head_tail(folder.env_id):
+        note = (
+            f"Black: the paper's text (section 5.3, {folder.paper_steps:,} env steps, {folder.paper_seeds} seeds): diamonds at its tail FSR "
+            "and at the head FSR its head-tail gap implies; a range where the gap is a range. Ours: "
+            f"{res.budget} env steps."
         )
+    return plot_head_tail(
+        res.table[["method", "seed", "head", "tail"]],
+        folder.out_dir / "head_tail.png",
+        title=f"{folder.env_id}: head vs tail FSR after {res.budget} env steps",
+        paper_values=paper_head_tail(folder.env_id),
+        paper_label=f"{_paper_label(folder)} (head: tail + the text's gap)",
+        note=note,
+    )
+
+
+def _figures(folder: _Folder, res: _Results) -> list[str]:
+    """The paper's plot forms for this folder, with the paper's numbers drawn where its text gives them."""
+    figures = [_sweep_figure(folder, res), _curves_figure(folder, res)]
+    if folder.protocol == "unbalanced":
+        figures.append(_head_tail_figure(folder, res))
     return figures
 
 
@@ -502,215 +657,171 @@ def machines_line(cells: Sequence[Mapping[str, Any]]) -> str:
     )
 
 
-def build_report(out_dir: str | Path) -> Path:
-    """Write the plots and ``report.md`` of an experiment folder; return the path of ``report.md``.
-
-    :param out_dir: a folder written by :func:`sb3_causaldyna.experiments.runner.run_experiment`.
-    """
-    out_dir = Path(out_dir)
-    experiment = read_json(out_dir / "experiment.json")
-    if experiment is None:
-        raise FileNotFoundError(f"{out_dir / 'experiment.json'} is missing: not an experiment folder")
-    protocol, env_id = experiment["protocol"], experiment["env_id"]
-    view = PROTOCOL_VIEWS[protocol]
-    support = tuple(float(v) for v in experiment["training_support"])
-    order = {algo: i for i, algo in enumerate(experiment.get("algos", []))}
-    cells = sorted(load_cells(out_dir), key=lambda c: (order.get(c["algo"], len(order)), c["algo"], c["seed"]))
-    done = [c for c in cells if c["result"].get("status") == "finished"]
-    methods = list(dict.fromkeys(c["algo"] for c in done))
-    task = paper.paper_task(env_id)
-    paper_steps = paper.paper_budget(protocol, env_id)
-    paper_seeds = paper.PAPER_SEEDS[protocol]
-    section = 2 if protocol == "ood" else 3
-
-    lines = [f"# {protocol} experiment on {env_id}", ""]
+def _title_section(folder: _Folder) -> list[str]:
+    """The title, the paper task (or that there is none) and how many cells finished."""
+    experiment, cells = folder.experiment, folder.cells
+    lines = [f"# {folder.protocol} experiment on {folder.env_id}", ""]
     lines.append(
-        f"Paper task: {paper.PAPER_TASK_NAMES[task]} (paper section 5.{section}; its budget {paper_steps:,} env steps, {paper_seeds} seeds per method)."
-        if task
-        else f"{env_id}: {paper.NO_COUNTERPART} (it is this package's fast test env)."
+        f"Paper task: {paper.PAPER_TASK_NAMES[folder.task]} (paper section 5.{folder.paper_section}; its budget "
+        f"{folder.paper_steps:,} env steps, {folder.paper_seeds} seeds per method)."
+        if folder.task
+        else f"{folder.env_id}: {paper.NO_COUNTERPART} (it is this package's fast test env)."
     )
     # the grid the runner was asked for (every invocation's methods x seeds) and any cell found beyond it
     planned = {(a, int(s)) for a in experiment.get("algos", []) for s in experiment.get("seeds", [])}
     planned |= {(c["algo"], c["seed"]) for c in cells}
     started = f" ({len(cells)} started)" if len(cells) < len(planned) else ""
-    lines += ["", f"Cells finished: {len(done)} of {len(planned)}{started}.", ""]
+    return [*lines, "", f"Cells finished: {len(folder.done)} of {len(planned)}{started}.", ""]
 
-    figures = []
-    if done:
-        table = per_seed_table(done, protocol, support)
-        titles = measure_titles(protocol, support)
-        measures = [m for m in view["measures"] if table[m].notna().any()]  # e.g. no values below the training range
-        auc_keys = [f"auc:{c}" for c in view["auc"]]
-        headline = view["headline"]
-        steps = sorted(table["env_steps"].unique().tolist())
-        n_by_method = {m: int((table["method"] == m).sum()) for m in methods}
-        stats = {(m, k): seed_statistics(_values(table, m, k)) for m in methods for k in (*measures, *auc_keys)}
-        compared = "causaldyna" in methods and "mbpo" in methods
-        comparisons = {
-            k: compare_seeds(_values(table, "causaldyna", k), _values(table, "mbpo", k))
-            for k in (headline, *auc_keys)
-            if compared
-        }
 
-        # --- what the folder shows, in plain sentences ---
-        lines += ["## What this shows", ""]
-        if compared:
-            for key, comp in comparisons.items():
-                lines.append(f"- {_verdict(titles[key], comp)}")
-        else:
-            lines.append("- CausalDyna and MBPO are not both in this folder: no comparison between them.")
-        no_learning = [
-            m
-            for m in methods
-            if seed_statistics(_values(table, m, "curve_last")).mean <= seed_statistics(_values(table, m, "curve_first")).mean
-        ]
-        if no_learning:
-            lines.append(
-                f"- {', '.join(no_learning)}: the final learning-curve FSR ({CURVE_TITLES[view['learning']]}) is not above the "
-                "untrained policy's at the first evaluation: no learning is visible at this budget."
-            )
-        if compared and all(v == 0 for m in ("causaldyna", "mbpo") for v in _values(table, m, headline)):
-            lines.append(
-                f"- {titles[headline]} is 0 in every CausalDyna and MBPO cell: the test above compares zeros, and nothing "
-                "about the paper's claim can be read from it at this budget."
-            )
-        returns = return_table(done)
-        return_lines, return_comparisons = return_section(returns, methods) if returns is not None else ([], {})
-        if "return_last" in return_comparisons:
-            lines.append(
-                "- "
-                + _verdict(
-                    "Evaluation return at the last evaluation (not the paper's measure)", return_comparisons["return_last"]
-                )
-            )
-        lines.append(f"- {_budget_sentence(steps, paper_steps, paper_seeds, n_by_method)}")
-        if task is None:
-            lines.append(
-                "- The paper has no such env: this folder can show whether the mechanism helps here, not whether the "
-                "paper's TriFinger numbers hold."
-            )
-        lines.append("")
-        if len(steps) > 1:
-            lines += ["**Warning: the finished cells have different budgets; their AUCRatios are not comparable.**", ""]
-
-        # --- per-method summary ---
-        header = ["method", "n", *(titles[k] for k in (*measures, *auc_keys)), f"curve FSR first -> last ({view['learning']})"]
-        lines += [
-            "## Results: mean ± sample SD over seeds (ddof=1)",
-            "",
-            "| " + " | ".join(header) + " |",
-            "|" + "---|" * len(header),
-        ]
-        for m in methods:
-            first, last = (seed_statistics(_values(table, m, k)).mean for k in ("curve_first", "curve_last"))
-            row = [
-                m,
-                str(n_by_method[m]),
-                *(stats[(m, k)].format() for k in (*measures, *auc_keys)),
-                f"{first:.3f} -> {last:.3f}",
-            ]
-            lines.append("| " + " | ".join(row) + " |")
-        lines += [
-            "",
-            "FSR of an episode: mean fractional success over its last 20 steps. Group FSR: final sweep, mean over the "
-            "group's values of the per-value mean (each value counts the same). "
-            + (
-                "Out of distribution the headline is the unseen FSR above the training range: the paper's test range "
-                "(heavier objects, higher friction); values below the training range are reported apart. "
-                if protocol == "ood"
-                else "Head-tail gap: head FSR minus tail FSR, per seed. "
-            )
-            + f"AUCRatio: paper Eq. 2 over env steps 1..N with N = the cell's budget ({', '.join(f'{s:,}' for s in steps)}), "
-            "piecewise-constant curve (each evaluation holds until the next). The last column is the learning curve's "
-            f"first evaluation (step {int(table['curve_first_step'].min()):,}, the untrained policy) and last one.",
-            "",
-        ]
-
-        # --- the tests ---
-        lines += ["## CausalDyna vs MBPO", ""]
-        if not compared:
-            lines += ["Not both methods in this folder.", ""]
-        elif not all(c.meaningful for c in comparisons.values()):
-            lines += [
-                f"CausalDyna n = {n_by_method['causaldyna']}, MBPO n = {n_by_method['mbpo']}: fewer than "
-                f"{MIN_SEEDS_FOR_COMPARISON} seeds per method, **the comparison is not meaningful**. No test, interval or "
-                "percentage is given; the per-seed values are below.",
-                "",
-            ]
-        else:
-            lines += [
-                *COMPARISON_HEADER,
-                *(_comparison_row(titles[k], comp) for k, comp in comparisons.items()),
-                "",
-                f"The headline measure is {titles[headline]}, the paper's; the AUCRatio rows are "
-                "further measures on the same cells, not separate evidence. The exact test's p accounts for ties "
-                "(the permutation distribution of U with midranks); 'smallest possible' is the p of a complete "
-                "separation of the two methods' seeds at these seed counts. The relative change is the difference "
-                "over MBPO's mean; read it with the interval and the test beside it.",
-                "",
-            ]
-
-        lines += return_lines
-
-        # --- the paper beside ours ---
-        lines += ["## The paper's numbers beside ours", ""]
-        if task is None:
-            lines += [
-                f"{env_id} is not a paper task. For reference, what the paper reports for this protocol on its TriFinger "
-                f"tasks (section 5.{section}):",
-                "",
-                *(f"- {paper.PAPER_TASK_NAMES[t]}: {' '.join(paper.PAPER_NOTES[protocol][t])}" for t in paper.PAPER_TASKS),
-                "",
-            ]
-        else:
-            lines += [
-                f"| measure | method | ours at {', '.join(f'{s:,}' for s in steps)} env steps (mean ± SD, n) | "
-                f"paper at our budget | paper at {paper_steps:,} env steps ({paper_seeds} seeds) |",
-                "|---|---|---|---|---|",
-            ]
-            for key in (k for k in (*measures, *auc_keys) if k in PAPER_METRICS or k == auc_keys[0]):
-                metric = PAPER_METRICS.get(key, "auc_ratio")
-                for m in methods:
-                    st = stats[(m, key)]
-                    ours = st.format() if st.n == 1 else f"{st.format()} (n={st.n})"  # format() names n=1 itself
-                    lines.append(
-                        f"| {titles[key]} | {m} | {ours} | not in the text (figures only) | {paper.paper_value(protocol, env_id, metric, m)} |"
-                    )
-            lines += ["", *(f"- Paper: {note}" for note in paper.paper_notes(protocol, env_id)), ""]
-
-        # --- per seed ---
-        keys = (*measures, *auc_keys)
-        lines += [
-            "## Per-seed values",
-            "",
-            "| method | seed | env steps | "
-            + " | ".join(titles[k] for k in keys)
-            + f" | curve first -> last ({view['learning']}) |",
-            "|" + "---|" * (len(keys) + 4),
-        ]
-        for _, r in table.iterrows():
-            values = " | ".join("n/a" if pd.isna(r[k]) else f"{r[k]:.3f}" for k in keys)
-            lines.append(
-                f"| {r['method']} | {r['seed']} | {r['env_steps']:,} | {values} | {r['curve_first']:.3f} -> {r['curve_last']:.3f} |"
-            )
-        lines.append("")
-
-        figures += _figures(out_dir, done, table, protocol, env_id, support, steps, comparisons)
+def _findings_section(folder: _Folder, res: _Results, return_comparisons: dict[str, SeedComparison]) -> list[str]:
+    """``What this shows``: what the folder supports, in plain sentences."""
+    table, view, headline = res.table, folder.view, folder.view["headline"]
+    lines = ["## What this shows", ""]
+    if res.compared:
+        lines += [f"- {_verdict(res.titles[key], comp)}" for key, comp in res.comparisons.items()]
     else:
-        lines += ["No finished cell yet.", ""]
+        lines.append("- CausalDyna and MBPO are not both in this folder: no comparison between them.")
+    no_learning = [
+        m
+        for m in folder.methods
+        if seed_statistics(_values(table, m, "curve_last")).mean <= seed_statistics(_values(table, m, "curve_first")).mean
+    ]
+    if no_learning:
+        lines.append(
+            f"- {', '.join(no_learning)}: the final learning-curve FSR ({CURVE_TITLES[view['learning']]}) is not above the "
+            "untrained policy's at the first evaluation: no learning is visible at this budget."
+        )
+    if res.compared and all(v == 0 for m in ("causaldyna", "mbpo") for v in _values(table, m, headline)):
+        lines.append(
+            f"- {res.titles[headline]} is 0 in every CausalDyna and MBPO cell: the test above compares zeros, and nothing "
+            "about the paper's claim can be read from it at this budget."
+        )
+    if "return_last" in return_comparisons:
+        title = "Evaluation return at the last evaluation (not the paper's measure)"
+        lines.append("- " + _verdict(title, return_comparisons["return_last"]))
+    lines.append(f"- {_budget_sentence(res.steps, folder.paper_steps, folder.paper_seeds, res.n_by_method)}")
+    if folder.task is None:
+        lines.append(
+            "- The paper has no such env: this folder can show whether the mechanism helps here, not whether the "
+            "paper's TriFinger numbers hold."
+        )
+    lines.append("")
+    if len(res.steps) > 1:
+        lines += ["**Warning: the finished cells have different budgets; their AUCRatios are not comparable.**", ""]
+    return lines
 
-    unfinished = [c for c in cells if c["result"].get("status") != "finished"]
-    progress_lines, progress_figures = progress_section(out_dir, unfinished, env_id)
-    figures += progress_figures
-    lines += ["## Figures", ""] + [f"![{Path(f).stem}]({Path(f).name})" for f in figures] + [""]
-    lines += progress_lines
-    if unfinished:
-        lines += ["## Unfinished cells", ""]
-        lines += [_unfinished_line(c) for c in unfinished]
-        lines.append("")
 
-    lines += ["## Setup", ""]
-    lines.append(f"Overrides (`--hyperparams`): {experiment.get('overrides') or 'none'}.")
+def _summary_section(folder: _Folder, res: _Results) -> list[str]:
+    """``Results``: mean ± SD over seeds per method, and what the measures are."""
+    learning = folder.view["learning"]
+    header = ["method", "n", *(res.titles[k] for k in res.keys), f"curve FSR first -> last ({learning})"]
+    lines = [
+        "## Results: mean ± sample SD over seeds (ddof=1)",
+        "",
+        "| " + " | ".join(header) + " |",
+        "|" + "---|" * len(header),
+    ]
+    for m in folder.methods:
+        first, last = (seed_statistics(_values(res.table, m, k)).mean for k in ("curve_first", "curve_last"))
+        row = [m, str(res.n_by_method[m]), *(res.stats[(m, k)].format() for k in res.keys), f"{first:.3f} -> {last:.3f}"]
+        lines.append("| " + " | ".join(row) + " |")
+    protocol_note = (
+        "Out of distribution the headline is the unseen FSR above the training range: the paper's test range "
+        "(heavier objects, higher friction); values below the training range are reported apart. "
+        if folder.protocol == "ood"
+        else "Head-tail gap: head FSR minus tail FSR, per seed. "
+    )
+    return [
+        *lines,
+        "",
+        "FSR of an episode: mean fractional success over its last 20 steps. Group FSR: final sweep, mean over the "
+        "group's values of the per-value mean (each value counts the same). "
+        + protocol_note
+        + f"AUCRatio: paper Eq. 2 over env steps 1..N with N = the cell's budget ({res.budget}), "
+        "piecewise-constant curve (each evaluation holds until the next). The last column is the learning curve's "
+        f"first evaluation (step {int(res.table['curve_first_step'].min()):,}, the untrained policy) and last one.",
+        "",
+    ]
+
+
+def _comparison_section(folder: _Folder, res: _Results) -> list[str]:
+    """``CausalDyna vs MBPO``: the tests, or why there are none."""
+    lines = ["## CausalDyna vs MBPO", ""]
+    if not res.compared:
+        return [*lines, "Not both methods in this folder.", ""]
+    if not all(c.meaningful for c in res.comparisons.values()):
+        return [
+            *lines,
+            f"CausalDyna n = {res.n_by_method['causaldyna']}, MBPO n = {res.n_by_method['mbpo']}: fewer than "
+            f"{MIN_SEEDS_FOR_COMPARISON} seeds per method, **the comparison is not meaningful**. No test, interval or "
+            "percentage is given; the per-seed values are below.",
+            "",
+        ]
+    return [
+        *lines,
+        *COMPARISON_HEADER,
+        *(_comparison_row(res.titles[k], comp) for k, comp in res.comparisons.items()),
+        "",
+        f"The headline measure is {res.titles[folder.view['headline']]}, the paper's; the AUCRatio rows are "
+        "further measures on the same cells, not separate evidence. The exact test's p accounts for ties "
+        "(the permutation distribution of U with midranks); 'smallest possible' is the p of a complete "
+        "separation of the two methods' seeds at these seed counts. The relative change is the difference "
+        "over MBPO's mean; read it with the interval and the test beside it.",
+        "",
+    ]
+
+
+def _paper_section(folder: _Folder, res: _Results) -> list[str]:
+    """``The paper's numbers beside ours`` (for an env that is no paper task: what the paper reports on its tasks)."""
+    protocol, env_id = folder.protocol, folder.env_id
+    lines = ["## The paper's numbers beside ours", ""]
+    if folder.task is None:
+        return [
+            *lines,
+            f"{env_id} is not a paper task. For reference, what the paper reports for this protocol on its TriFinger "
+            f"tasks (section 5.{folder.paper_section}):",
+            "",
+            *(f"- {paper.PAPER_TASK_NAMES[t]}: {' '.join(paper.PAPER_NOTES[protocol][t])}" for t in paper.PAPER_TASKS),
+            "",
+        ]
+    lines += [
+        f"| measure | method | ours at {res.budget} env steps (mean ± SD, n) | "
+        f"paper at our budget | paper at {folder.paper_steps:,} env steps ({folder.paper_seeds} seeds) |",
+        "|---|---|---|---|---|",
+    ]
+    for key in (k for k in res.keys if k in PAPER_METRICS or k == res.auc_keys[0]):
+        metric = PAPER_METRICS.get(key, "auc_ratio")
+        for m in folder.methods:
+            st = res.stats[(m, key)]
+            ours = st.format() if st.n == 1 else f"{st.format()} (n={st.n})"  # format() names n=1 itself
+            lines.append(
+                f"| {res.titles[key]} | {m} | {ours} | not in the text (figures only) | {paper.paper_value(protocol, env_id, metric, m)} |"
+            )
+    return [*lines, "", *(f"- Paper: {note}" for note in paper.paper_notes(protocol, env_id)), ""]
+
+
+def _per_seed_section(folder: _Folder, res: _Results) -> list[str]:
+    """``Per-seed values``: one row per finished cell."""
+    keys, learning = res.keys, folder.view["learning"]
+    lines = [
+        "## Per-seed values",
+        "",
+        "| method | seed | env steps | " + " | ".join(res.titles[k] for k in keys) + f" | curve first -> last ({learning}) |",
+        "|" + "---|" * (len(keys) + 4),
+    ]
+    for _, r in res.table.iterrows():
+        values = " | ".join("n/a" if pd.isna(r[k]) else f"{r[k]:.3f}" for k in keys)
+        lines.append(
+            f"| {r['method']} | {r['seed']} | {r['env_steps']:,} | {values} | {r['curve_first']:.3f} -> {r['curve_last']:.3f} |"
+        )
+    return [*lines, ""]
+
+
+def _setup_section(folder: _Folder) -> list[str]:
+    """``Setup``: the overrides, each method's hyperparameters, versions, machines, wall times and the commands run."""
+    experiment, done = folder.experiment, folder.done
+    lines = ["## Setup", "", f"Overrides (`--hyperparams`): {experiment.get('overrides') or 'none'}."]
     for algo, applied in (experiment.get("overrides_applied") or {}).items():
         lines.append(f"- applied to {algo}: {applied or 'none'}")
     lines.append("")
@@ -719,14 +830,9 @@ def build_report(out_dir: str | Path) -> Path:
             lines.append(f"- {c['algo']} hyperparameters: `{c['result']['hyperparams']}`")
     lines.append("")
     if done:
-        first = done[0]["result"]
-        lines.append(f"Versions: {first['versions']}. {machines_line(cells)}")
-        lines.append(
-            "Wall time per cell (s): "
-            + ", ".join(f"{c['algo']}/seed_{c['seed']} {c['result']['wall_time_s']:.0f}" for c in done)
-            + "."
-        )
-        lines.append("")
+        lines.append(f"Versions: {done[0]['result']['versions']}. {machines_line(folder.cells)}")
+        walls = ", ".join(f"{c['algo']}/seed_{c['seed']} {c['result']['wall_time_s']:.0f}" for c in done)
+        lines += [f"Wall time per cell (s): {walls}.", ""]
     lines += ["Commands run in this folder (a resume repeats the command):", ""]
     starts: dict[str, list[str]] = {}
     for inv in experiment.get("invocations", []):
@@ -734,6 +840,46 @@ def build_report(out_dir: str | Path) -> Path:
     for command, times in starts.items():
         when = f"started {times[0]}" if len(times) == 1 else f"{len(times)} times, {times[0]} to {times[-1]}"
         lines += [f"    {command}", "", f"  ({when})", ""]
-    report = out_dir / "report.md"
+    return lines
+
+
+def _results_sections(folder: _Folder) -> tuple[list[str], list[str]]:
+    """The sections on the finished cells, and their figures.
+
+    :return: the markdown lines and the figure paths.
+    """
+    if not folder.done:
+        return ["No finished cell yet.", ""], []
+    res = _results(folder)
+    returns = return_table(folder.done)
+    return_lines, return_comparisons = return_section(returns, folder.methods) if returns is not None else ([], {})
+    lines = [
+        *_findings_section(folder, res, return_comparisons),
+        *_summary_section(folder, res),
+        *_comparison_section(folder, res),
+        *return_lines,
+        *_paper_section(folder, res),
+        *_per_seed_section(folder, res),
+    ]
+    return lines, _figures(folder, res)
+
+
+def build_report(out_dir: str | Path) -> Path:
+    """Write the plots and ``report.md`` of an experiment folder; return the path of ``report.md``.
+
+    :param out_dir: a folder written by :func:`sb3_causaldyna.experiments.runner.run_experiment`.
+    """
+    folder = _read_folder(Path(out_dir))
+    result_lines, figures = _results_sections(folder)
+    unfinished = folder.unfinished
+    progress_lines, progress_figures = progress_section(folder.out_dir, unfinished, folder.env_id)
+    figures += progress_figures
+    lines = [*_title_section(folder), *result_lines]
+    lines += ["## Figures", ""] + [f"![{Path(f).stem}]({Path(f).name})" for f in figures] + [""]
+    lines += progress_lines
+    if unfinished:
+        lines += ["## Unfinished cells", "", *(_unfinished_line(c) for c in unfinished), ""]
+    lines += _setup_section(folder)
+    report = folder.out_dir / "report.md"
     report.write_text("\n".join(lines))
     return report
