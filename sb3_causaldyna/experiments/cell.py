@@ -604,135 +604,213 @@ def run_cell(spec: CellSpec, verbose: int = 1) -> dict[str, Any]:
         lock.release()
 
 
+@dataclass
+class _Start:
+    """Where a session of a cell starts: a new model, or the one of the latest usable checkpoint.
+
+    :param model: the algorithm, on the training env.
+    :param checkpoint: the checkpoint it was loaded from (``None``: a new model).
+    :param curve_rows: the learning curve so far.
+    :param wall_time_before: the cell's wall time before this session (seconds).
+    :param notes: what was said about checkpoints that failed to load.
+    :param steps: the model's env steps at the start.
+    """
+
+    model: Any
+    checkpoint: Checkpoint | None
+    curve_rows: list[dict[str, Any]]
+    wall_time_before: float
+    notes: list[str]
+    steps: int
+
+
+def _start_model(spec: CellSpec, store: CheckpointStore, env: Any) -> _Start:
+    """A new model, or the latest usable checkpoint's (the damaged ones before it are named in a warning)."""
+    if store.latest() is None:
+        model = build_model(spec.config, env, spec.seed, spec.device)
+        return _Start(model, None, [], 0.0, [], int(model.num_timesteps))
+    model, resumed, curve_rows, notes = store.load(spec.config.algorithm_class, env, spec.device)
+    for note in notes:
+        warnings.warn(f"[{spec.name}] {note}", stacklevel=3)
+        print(f"[{spec.name}] WARNING: {note}", flush=True)
+    # a fresh stream for the continued part (the saved RNG states are not restored by load)
+    model.set_random_seed(spec.seed + int(model.num_timesteps))
+    return _Start(model, resumed, curve_rows, resumed.wall_time_s, notes, int(model.num_timesteps))
+
+
+def _callbacks(
+    spec: CellSpec, store: CheckpointStore, start: _Start, eval_env: Any
+) -> tuple[FractionalSuccessCallback, CellCheckpointCallback]:
+    """The learning-curve evaluations and the checkpoints of a session."""
+    curve = FractionalSuccessCallback(
+        eval_env,
+        spec.eval_freq,
+        spec.eval_episodes,
+        protocol=spec.protocol,
+        seed=EVAL_SEED,
+        csv_path=spec.cell_dir / "learning_curve.csv",
+        curve=start.curve_rows,
+    )
+    checkpoint = CellCheckpointCallback(
+        store,
+        curve,
+        start.wall_time_before,
+        save_freq=spec.checkpoint_freq,
+        save_interval_s=spec.checkpoint_interval_s,
+        previous=start.checkpoint,
+        stop_file=Path(spec.out_dir) / STOP_FILE,
+    )
+    return curve, checkpoint
+
+
+def _record_start(spec: CellSpec, result: dict[str, Any], start: _Start, verbose: int) -> dict[str, Any]:
+    """Record a new session in ``result.json`` (status ``running``); return the session's entry, which the end updates."""
+    session = {
+        "command": spec.command,
+        "started": time.strftime("%Y-%m-%dT%H:%M:%S"),
+        "from_timesteps": start.steps,
+        "pid": os.getpid(),
+        "host": platform.node(),
+        # Exact float results hold on one CPU model only: a cell resumed on another machine says so here.
+        "cpu_model": machine_description()["cpu_model"],
+        # The code that ran this stretch (None outside a git checkout): a resumed cell may span commits.
+        "commit": source_commit(),
+        "resumed": start.checkpoint is not None,
+    }
+    if start.checkpoint is not None:
+        session["checkpoint"] = start.checkpoint.directory.name
+    if start.notes:
+        session["checkpoint_fallbacks"] = start.notes
+    sessions = [*result.get("sessions", []), session]
+    result.update(status="running", total_timesteps=spec.total_timesteps, num_timesteps=start.steps, sessions=sessions)
+    for key in ("error", "traceback", "interrupted_by", "resumes_from"):
+        result.pop(key, None)
+    write_json(spec.cell_dir / "result.json", result)
+    if verbose:
+        where = "resuming at" if start.checkpoint else "starting at"
+        print(f"[{spec.name}] {where} {start.steps} -> {spec.total_timesteps} steps", flush=True)
+    return session
+
+
+def _train(
+    model: Any, curve: FractionalSuccessCallback, checkpoint: CellCheckpointCallback, remaining: int, resumed: bool
+) -> None:
+    """Train ``remaining`` env steps; then the curve reaches the end and the final model is checkpointed.
+
+    :raises CellInterrupted: on a stop request (the checkpoint is written).
+    """
+    if remaining > 0:
+        model.learn(remaining, callback=[curve, checkpoint], reset_num_timesteps=not resumed, progress_bar=False)
+    n_steps = int(model.num_timesteps)
+    added_point = not curve.curve or int(curve.curve[-1]["timesteps"]) < n_steps
+    if added_point:  # the curve reaches the end of training
+        curve.init_callback(model)
+        curve.evaluate(n_steps)
+    if remaining > 0 or added_point:
+        checkpoint.save(model)  # the final model: after the last update, with the whole curve
+    reason = stop_requested(checkpoint.stop_file)
+    if reason:
+        raise CellInterrupted(reason)
+
+
+def _end_session(session: dict[str, Any], to_timesteps: int, checkpoint: CellCheckpointCallback, wall_before: float) -> None:
+    session.update(
+        ended=time.strftime("%Y-%m-%dT%H:%M:%S"), to_timesteps=to_timesteps, wall_time_s=checkpoint.wall_time_s - wall_before
+    )
+
+
+def _record_interrupted(
+    spec: CellSpec,
+    result: dict[str, Any],
+    session: dict[str, Any],
+    checkpoint: CellCheckpointCallback,
+    start: _Start,
+    stop: CellInterrupted,
+    verbose: int,
+) -> dict[str, Any]:
+    """Record a session stopped on request: the cell resumes from its last checkpoint."""
+    at = checkpoint.last_saved
+    _end_session(session, at, checkpoint, start.wall_time_before)
+    result.update(
+        status="interrupted", interrupted_by=stop.reason, num_timesteps=at, resumes_from=at, wall_time_s=checkpoint.wall_time_s
+    )
+    write_json(spec.cell_dir / "result.json", result)
+    if verbose:
+        print(f"[{spec.name}] interrupted ({stop.reason}): checkpoint at step {at}", flush=True)
+    return result
+
+
+def _record_finished(
+    spec: CellSpec,
+    result: dict[str, Any],
+    session: dict[str, Any],
+    checkpoint: CellCheckpointCallback,
+    start: _Start,
+    evaluation: dict[str, Any],
+    verbose: int,
+) -> dict[str, Any]:
+    """Record a finished cell: its final evaluation, versions, machine, command, hyperparameters and final model."""
+    n_steps = int(start.model.num_timesteps)
+    _end_session(session, n_steps, checkpoint, start.wall_time_before)
+    result.update(
+        status="finished",
+        num_timesteps=n_steps,
+        wall_time_s=checkpoint.wall_time_s,
+        **evaluation,
+        versions=software_versions(),
+        machine=machine_description(),
+        command=spec.command,
+        hyperparams=spec.config.entry,
+        overrides=spec.config.overrides,
+        model=str((checkpoint.latest.directory / "model.zip").relative_to(spec.cell_dir)),
+    )
+    write_json(spec.cell_dir / "result.json", result)
+    if verbose:
+        print(f"[{spec.name}] finished at {n_steps} steps in {result['wall_time_s']:.0f} s", flush=True)
+    return result
+
+
+def _evaluate(spec: CellSpec, model: Any, eval_env: Any, curve: FractionalSuccessCallback) -> dict[str, Any]:
+    """The final evaluation: write the learning curve and the final sweep; return their summaries for ``result.json``."""
+    n_steps = int(model.num_timesteps)
+    write_csv(spec.cell_dir / "learning_curve.csv", curve.curve_frame())
+    sweep = sweep_fractional_success(model, eval_env, n_episodes=spec.sweep_episodes, seed=EVAL_SEED)
+    write_csv(spec.cell_dir / "sweep.csv", sweep)
+    frame = curve.curve_frame()
+    return {
+        "sweep_summary": summarize_sweep(sweep, eval_env, spec.protocol),
+        "auc_ratio": {c: auc_ratio(frame["timesteps"], frame[c], n_steps) for c in curve.columns},
+    }
+
+
 def _train_and_record(spec: CellSpec, result: dict[str, Any], verbose: int) -> dict[str, Any]:
+    """One session of a cell: start (new or resumed), record it, train to the budget, evaluate, record the end.
+
+    :param spec: the cell.
+    :param result: the cell's ``result.json`` so far (``{}`` for a new cell); updated and written.
+    :param verbose: 1 prints a line when the session starts and ends.
+    :return: the updated result.
+    """
     import gymnasium as gym
     from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.logger import configure
 
     config = spec.config
     store = CheckpointStore(spec.cell_dir / "checkpoint")
-    sessions = list(result.get("sessions", []))
     env = make_vec_env(spec.env_id, n_envs=config.n_envs, seed=spec.seed, env_kwargs=config.env_kwargs)
     eval_env = gym.make(spec.env_id, **config.env_kwargs)
     try:
-        resumed: Checkpoint | None = None
-        notes: list[str] = []
-        if store.latest() is None:
-            model = build_model(config, env, spec.seed, spec.device)
-            curve_rows: list[dict[str, Any]] = []
-            wall_before = 0.0
-        else:
-            model, resumed, curve_rows, notes = store.load(config.algorithm_class, env, spec.device)
-            for note in notes:
-                warnings.warn(f"[{spec.name}] {note}", stacklevel=2)
-                print(f"[{spec.name}] WARNING: {note}", flush=True)
-            # a fresh stream for the continued part (the saved RNG states are not restored by load)
-            model.set_random_seed(spec.seed + int(model.num_timesteps))
-            wall_before = resumed.wall_time_s
-
-        start_steps = int(model.num_timesteps)
-        model.set_logger(configure(str(spec.cell_dir / "logs" / f"session_{len(sessions)}"), ["csv", "log"]))
-        curve = FractionalSuccessCallback(
-            eval_env,
-            spec.eval_freq,
-            spec.eval_episodes,
-            protocol=spec.protocol,
-            seed=EVAL_SEED,
-            csv_path=spec.cell_dir / "learning_curve.csv",
-            curve=curve_rows,
-        )
-        checkpoint = CellCheckpointCallback(
-            store,
-            curve,
-            wall_before,
-            save_freq=spec.checkpoint_freq,
-            save_interval_s=spec.checkpoint_interval_s,
-            previous=resumed,
-            stop_file=Path(spec.out_dir) / STOP_FILE,
-        )
-        session = {
-            "command": spec.command,
-            "started": time.strftime("%Y-%m-%dT%H:%M:%S"),
-            "from_timesteps": start_steps,
-            "pid": os.getpid(),
-            "host": platform.node(),
-            # Exact float results hold on one CPU model only: a cell resumed on another machine says so here.
-            "cpu_model": machine_description()["cpu_model"],
-            # The code that ran this stretch (None outside a git checkout): a resumed cell may span commits.
-            "commit": source_commit(),
-            "resumed": resumed is not None,
-        }
-        if resumed is not None:
-            session["checkpoint"] = resumed.directory.name
-        if notes:
-            session["checkpoint_fallbacks"] = notes
-        result.update(
-            status="running", total_timesteps=spec.total_timesteps, num_timesteps=start_steps, sessions=[*sessions, session]
-        )
-        for key in ("error", "traceback", "interrupted_by", "resumes_from"):
-            result.pop(key, None)
-        write_json(spec.cell_dir / "result.json", result)
-        if verbose:
-            print(
-                f"[{spec.name}] {'resuming at' if resumed else 'starting at'} {start_steps} -> {spec.total_timesteps} steps",
-                flush=True,
-            )
-
-        remaining = spec.total_timesteps - start_steps
+        start = _start_model(spec, store, env)
+        logs = spec.cell_dir / "logs" / f"session_{len(result.get('sessions', []))}"
+        start.model.set_logger(configure(str(logs), ["csv", "log"]))
+        curve, checkpoint = _callbacks(spec, store, start, eval_env)
+        session = _record_start(spec, result, start, verbose)
         try:
-            if remaining > 0:
-                model.learn(remaining, callback=[curve, checkpoint], reset_num_timesteps=resumed is None, progress_bar=False)
-            n_steps = int(model.num_timesteps)
-            added_point = not curve.curve or int(curve.curve[-1]["timesteps"]) < n_steps
-            if added_point:  # the curve reaches the end of training
-                curve.init_callback(model)
-                curve.evaluate(n_steps)
-            if remaining > 0 or added_point:
-                checkpoint.save(model)  # the final model: after the last update, with the whole curve
-            reason = stop_requested(checkpoint.stop_file)
-            if reason:
-                raise CellInterrupted(reason)
+            _train(start.model, curve, checkpoint, spec.total_timesteps - start.steps, resumed=start.checkpoint is not None)
         except CellInterrupted as stop:
-            at = checkpoint.last_saved
-            session.update(
-                ended=time.strftime("%Y-%m-%dT%H:%M:%S"), to_timesteps=at, wall_time_s=checkpoint.wall_time_s - wall_before
-            )
-            result.update(
-                status="interrupted",
-                interrupted_by=stop.reason,
-                num_timesteps=at,
-                resumes_from=at,
-                wall_time_s=checkpoint.wall_time_s,
-            )
-            write_json(spec.cell_dir / "result.json", result)
-            if verbose:
-                print(f"[{spec.name}] interrupted ({stop.reason}): checkpoint at step {at}", flush=True)
-            return result
-        write_csv(spec.cell_dir / "learning_curve.csv", curve.curve_frame())
-
-        sweep = sweep_fractional_success(model, eval_env, n_episodes=spec.sweep_episodes, seed=EVAL_SEED)
-        write_csv(spec.cell_dir / "sweep.csv", sweep)
-        frame = curve.curve_frame()
-        session.update(
-            ended=time.strftime("%Y-%m-%dT%H:%M:%S"), to_timesteps=n_steps, wall_time_s=checkpoint.wall_time_s - wall_before
-        )
-        result.update(
-            status="finished",
-            num_timesteps=n_steps,
-            wall_time_s=checkpoint.wall_time_s,
-            sweep_summary=summarize_sweep(sweep, eval_env, spec.protocol),
-            auc_ratio={c: auc_ratio(frame["timesteps"], frame[c], n_steps) for c in curve.columns},
-            versions=software_versions(),
-            machine=machine_description(),
-            command=spec.command,
-            hyperparams=config.entry,
-            overrides=config.overrides,
-            model=str((checkpoint.latest.directory / "model.zip").relative_to(spec.cell_dir)),
-        )
-        write_json(spec.cell_dir / "result.json", result)
-        if verbose:
-            print(f"[{spec.name}] finished at {n_steps} steps in {result['wall_time_s']:.0f} s", flush=True)
-        return result
+            return _record_interrupted(spec, result, session, checkpoint, start, stop, verbose)
+        evaluation = _evaluate(spec, start.model, eval_env, curve)
+        return _record_finished(spec, result, session, checkpoint, start, evaluation, verbose)
     finally:
         env.close()
         eval_env.close()
