@@ -10,7 +10,7 @@ import pandas as pd
 import pytest
 from runner_helpers import EVAL, TINY
 
-from sb3_causaldyna.experiments import run_experiment
+from sb3_causaldyna.experiments import ExperimentSettings, run_experiment
 from sb3_causaldyna.experiments.runner import main
 
 ENV_ID = "PuckMass-v0"
@@ -18,10 +18,10 @@ SWEEP = [0.5, 0.75, 1.0, 1.25, 1.5, 2.0, 2.5, 3.0, 3.5, 4.0]  # PuckMass-v0's ev
 
 
 def _run(out: Path, algos: list[str], seeds: list[int], **hyperparams) -> None:
-    results = run_experiment(
+    results = run_experiment(ExperimentSettings(
         "ood", ENV_ID, out, algos=algos, seeds=seeds, timesteps=150, hyperparams={**TINY, **hyperparams}, n_jobs=1,
         verbose=0, report=False, **EVAL,
-    )  # fmt: skip
+    ))  # fmt: skip
     assert {r["status"] for r in results} == {"finished"}
 
 

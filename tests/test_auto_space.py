@@ -21,6 +21,7 @@ from sb3_causaldyna.common.real_buffer import real_episode_count
 from sb3_causaldyna.experiments.cell import build_model
 from sb3_causaldyna.experiments.config import load_config
 from sb3_causaldyna.experiments.runner import prepare_experiment
+from sb3_causaldyna.experiments.settings import ExperimentSettings
 from sb3_causaldyna.hyperparams.schema import parse_overrides
 from sb3_causaldyna_envs import Choice
 
@@ -280,7 +281,9 @@ def test_the_experiment_runner_takes_auto_for_causaldyna_and_checks_its_options_
     """``--hyperparams counterfactual_space=auto``: CausalDyna's cells use it, MBPO's do not get it."""
     overrides = parse_overrides(["gradient_steps=1", "counterfactual_space=auto", "counterfactual_temperature=0.5"])
     plan = prepare_experiment(
-        "unbalanced", "PuckMass-v0", tmp_path / "exp", algos=["causaldyna", "mbpo"], seeds=[0, 1], hyperparams=overrides
+        ExperimentSettings(
+            "unbalanced", "PuckMass-v0", tmp_path / "exp", algos=["causaldyna", "mbpo"], seeds=[0, 1], hyperparams=overrides
+        )
     )
     entries = {spec.config.algo: spec.config.entry for spec in plan.specs}
     assert entries["causaldyna"]["counterfactual_space"] == "auto" and entries["causaldyna"]["counterfactual_temperature"] == 0.5
@@ -291,12 +294,14 @@ def test_the_experiment_runner_takes_auto_for_causaldyna_and_checks_its_options_
     assert not (tmp_path / "exp").exists(), "prepare_experiment writes nothing"
     with pytest.raises(ValueError, match="counterfactual_temperature=-1 must be a finite number >= 0"):
         prepare_experiment(
-            "ood",
-            "PuckMass-v0",
-            tmp_path / "bad",
-            algos=["causaldyna"],
-            seeds=[0],
-            hyperparams={**overrides, "counterfactual_temperature": -1},
+            ExperimentSettings(
+                "ood",
+                "PuckMass-v0",
+                tmp_path / "bad",
+                algos=["causaldyna"],
+                seeds=[0],
+                hyperparams={**overrides, "counterfactual_temperature": -1},
+            )
         )
     # the auto options do not apply to MBPO (a YAML entry that gives them fails, naming the key)
     with pytest.raises(ValueError, match="key 'counterfactual_extension' does not apply to mbpo"):

@@ -14,10 +14,10 @@ import pandas as pd
 import pytest
 from runner_helpers import TINY, checkpoint_counts
 
-from sb3_causaldyna.experiments import load_config, parse_overrides, resolve_env_id, run_experiment
+from sb3_causaldyna.experiments import ExperimentSettings, load_config, parse_overrides, resolve_env_id, run_experiment
 from sb3_causaldyna.experiments.config import split_overrides
 from sb3_causaldyna.experiments.records import source_commit
-from sb3_causaldyna.experiments.runner import main
+from sb3_causaldyna.experiments.runner import build_parser, main, settings_from_args
 
 ALGOS = ["sac", "causaldyna", "mbpo"]
 TINY_ARGS = [f"{k}={v}" for k, v in TINY.items()]  # the runner's own form (test_experiments_reliability uses rl-zoo3's)
@@ -70,10 +70,43 @@ def test_resolve_env_id():
         resolve_env_id("PuckMassUnbalanced-v0", "ood")
 
 
+def test_the_command_line_builds_the_settings_the_python_api_takes(tmp_path):
+    """One settings object: the flags' defaults are the dataclass's, each flag sets its field."""
+    parse = build_parser().parse_args
+    assert settings_from_args(parse(["ood", "--env", "PuckMass-v0", "--out", "x"]), "cmd") == ExperimentSettings(
+        "ood", "PuckMass-v0", "x", hyperparams={}, command="cmd"
+    )
+    args = ["unbalanced", "--env", "PuckMass-v0", "-f", "y", "--algo", "sac", "--seed", "3", "4", "-n", "2e3"]
+    args += ["-params", "gamma:0.9", "--eval-freq", "50", "--checkpoint-minutes", "0", "--backend", "ray", "-q", "--no-report"]
+    settings = settings_from_args(parse(args), "cmd")
+    assert settings == ExperimentSettings(
+        "unbalanced", "PuckMass-v0", "y", algos=("sac",), seeds=(3, 4), timesteps=2000, hyperparams={"gamma": 0.9},
+        eval_freq=50, checkpoint_minutes=0.0, backend="ray", verbose=0, report=False, command="cmd",
+    )  # fmt: skip
+    with pytest.raises(AttributeError):
+        settings.timesteps = 1  # frozen
+
+    # copies of the caller's sequences and mapping, which may change afterwards
+    seeds, hyperparams = [0, 1], {"gamma": 0.9}
+    given = ExperimentSettings("unbalanced", "PuckMass-v0", tmp_path / "exp", seeds=seeds, hyperparams=hyperparams)
+    seeds.append(2)
+    hyperparams["gamma"] = 0.5
+    assert given.seeds == (0, 1) and given.hyperparams == {"gamma": 0.9}
+    # resolved: the protocol's env id, an absolute folder, the call recorded; the rest as given
+    resolved = given.resolved()
+    assert resolved.env_id == "PuckMassUnbalanced-v0" and resolved.out == (tmp_path / "exp").absolute()
+    assert resolved.command.startswith("run_experiment(ExperimentSettings('unbalanced', 'PuckMassUnbalanced-v0', out=")
+    assert resolved.seeds == (0, 1) and given.env_id == "PuckMass-v0"
+    with pytest.raises(ValueError, match=r"--seeds \[0, 0\]"):
+        ExperimentSettings("ood", "PuckMass-v0", "x", seeds=[0, 0]).resolved()
+    with pytest.raises(ValueError, match="--backend 'slurm': allowed are \\['local', 'ray'\\]"):
+        ExperimentSettings("ood", "PuckMass-v0", "x", backend="slurm").resolved()
+
+
 def test_runner_parallel_report_resume_and_skip(tmp_path):
     out = tmp_path / "exp"
     run = dict(out=out, algos=ALGOS, seeds=[0, 1], timesteps=300, hyperparams=TINY, n_jobs=2, verbose=0, **EVAL)
-    results = run_experiment("ood", "PuckMass-v0", **run)
+    results = run_experiment(ExperimentSettings("ood", "PuckMass-v0", **run))
     assert [r["status"] for r in results] == ["finished"] * 6
 
     pids = set()
@@ -84,7 +117,7 @@ def test_runner_parallel_report_resume_and_skip(tmp_path):
             assert result["num_timesteps"] == 300 and result["wall_time_s"] > 0
             assert set(result["versions"]) >= {"python", "torch", "stable_baselines3", "sb3_causaldyna"}
             assert result["machine"]["cpu_model"] == result["sessions"][0]["cpu_model"]
-            assert result["command"].startswith("run_experiment('ood', 'PuckMass-v0'")
+            assert result["command"].startswith("run_experiment(ExperimentSettings('ood', 'PuckMass-v0'")
             assert result["hyperparams"]["learning_starts"] == 100 and result["hyperparams"]["n_timesteps"] == 300
             assert ("counterfactual_ratio" in result["hyperparams"]) == (algo == "causaldyna")
             pids.add(result["sessions"][0]["pid"])
@@ -111,7 +144,9 @@ def test_runner_parallel_report_resume_and_skip(tmp_path):
     # a larger budget continues a finished cell from its checkpoint
     curve_before = pd.read_csv(out / "sac" / "seed_0" / "learning_curve.csv")
     other_before = (out / "causaldyna" / "seed_0" / "result.json").read_text()
-    run_experiment("ood", "PuckMass-v0", **{**run, "algos": ["sac"], "seeds": [0], "timesteps": 500, "n_jobs": 1})
+    run_experiment(
+        ExperimentSettings("ood", "PuckMass-v0", **{**run, "algos": ["sac"], "seeds": [0], "timesteps": 500, "n_jobs": 1})
+    )
     cell = out / "sac" / "seed_0"
     result = read(cell / "result.json")
     assert result["num_timesteps"] == 500 and read(cell / "checkpoint" / "state.json")["num_timesteps"] == 500
@@ -126,7 +161,7 @@ def test_runner_parallel_report_resume_and_skip(tmp_path):
     assert (out / "causaldyna" / "seed_0" / "result.json").read_text() == other_before
 
     # the original command again: every cell is finished with enough steps and is skipped
-    results = run_experiment("ood", "PuckMass-v0", **{**run, "n_jobs": 1})
+    results = run_experiment(ExperimentSettings("ood", "PuckMass-v0", **{**run, "n_jobs": 1}))
     assert [r["status"] for r in results] == ["skipped"] * 6
     assert read(cell / "result.json")["num_timesteps"] == 500
 

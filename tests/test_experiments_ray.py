@@ -12,7 +12,7 @@ import pytest
 import ray
 from runner_helpers import EVAL, EVAL_ARGS, TINY, TINY_ARGS, checkpoint_counts, cli, curve_rows, read, wait_for
 
-from sb3_causaldyna.experiments import run_experiment
+from sb3_causaldyna.experiments import ExperimentSettings, run_experiment
 from sb3_causaldyna.experiments.runner import main
 
 
@@ -44,7 +44,7 @@ def test_killed_ray_worker_resumes_its_cell_from_the_checkpoint(tmp_path, ray_in
     results: list = []
     run = dict(algos=["sac"], seeds=[0], timesteps=800, hyperparams=TINY, checkpoint_freq=100, verbose=0, report=False)
     runner = threading.Thread(
-        target=lambda: results.extend(run_experiment("ood", "PuckMass-v0", out, backend="ray", **run, **EVAL))
+        target=lambda: results.extend(run_experiment(ExperimentSettings("ood", "PuckMass-v0", out, backend="ray", **run, **EVAL)))
     )
     runner.start()
     deadline = time.monotonic() + 180

@@ -22,7 +22,7 @@ from runner_helpers import EVAL, EVAL_ARGS, TINY, TINY_ARGS, checkpoint_counts, 
 import sb3_causaldyna_envs  # noqa: F401
 from sb3_causaldyna import CausalDyna
 from sb3_causaldyna.evaluation.fractional_success import sweep_fractional_success
-from sb3_causaldyna.experiments import prepare_experiment, run_experiment
+from sb3_causaldyna.experiments import ExperimentSettings, prepare_experiment, run_experiment
 from sb3_causaldyna.experiments.runner import build_parser, main
 from sb3_causaldyna.hyperparams.schema import EVAL_SEED
 
@@ -35,7 +35,8 @@ def test_final_model_reproduces_the_sweep_and_resume_is_lossless(tmp_path):
     out = tmp_path / "exp"
     # checkpoint_freq divides the budget: the case where the final save used to be skipped
     run = dict(algos=["causaldyna"], seeds=[0], hyperparams=TINY, n_jobs=1, verbose=0, checkpoint_freq=100, report=False, **EVAL)
-    assert [r["status"] for r in run_experiment("ood", "PuckMass-v0", out, timesteps=300, **run)] == ["finished"]
+    results = run_experiment(ExperimentSettings("ood", "PuckMass-v0", out, timesteps=300, **run))
+    assert [r["status"] for r in results] == ["finished"]
     cell = out / "causaldyna" / "seed_0"
     # every transition stored and every update made (train() from step 101 on, one gradient step each)
     assert checkpoint_counts(cell) == (300, 300, 200)
@@ -49,7 +50,8 @@ def test_final_model_reproduces_the_sweep_and_resume_is_lossless(tmp_path):
     pd.testing.assert_frame_equal(pd.read_csv(tmp_path / "recomputed.csv"), pd.read_csv(cell / "sweep.csv"))
 
     # extending resumes from the final checkpoint and loses no transition or update on the way
-    assert [r["status"] for r in run_experiment("ood", "PuckMass-v0", out, timesteps=400, **run)] == ["finished"]
+    results = run_experiment(ExperimentSettings("ood", "PuckMass-v0", out, timesteps=400, **run))
+    assert [r["status"] for r in results] == ["finished"]
     assert checkpoint_counts(cell) == (400, 400, 300)
     assert curve_rows(cell) == [0, 100, 200, 300, 400]
     sessions = read(cell / "result.json")["sessions"]
@@ -61,37 +63,43 @@ def test_final_model_reproduces_the_sweep_and_resume_is_lossless(tmp_path):
 
 
 def test_curve_reaches_the_end_and_default_eval_freq_follows_the_budget(tmp_path):
-    plan = prepare_experiment("ood", "PuckMass-v0", tmp_path / "a", algos=["sac"], seeds=[0], timesteps=3000, hyperparams=TINY)
+    plan = prepare_experiment(
+        ExperimentSettings("ood", "PuckMass-v0", tmp_path / "a", algos=["sac"], seeds=[0], timesteps=3000, hyperparams=TINY)
+    )
     assert {s.eval_freq for s in plan.specs} == {120}  # 3000 / 25, not the YAML budget's 30000 / 25
     assert {(s.checkpoint_freq, s.checkpoint_interval_s) for s in plan.specs} == {(None, 900.0)}  # every 15 minutes
     assert not (tmp_path / "a").exists()  # a plan writes nothing
 
     out = tmp_path / "b"
     run_experiment(
-        "ood",
-        "PuckMass-v0",
-        out,
-        algos=["sac"],
-        seeds=[0],
-        timesteps=250,
-        hyperparams=TINY,
-        n_jobs=1,
-        verbose=0,
-        report=False,
-        **EVAL,
+        ExperimentSettings(
+            "ood",
+            "PuckMass-v0",
+            out,
+            algos=["sac"],
+            seeds=[0],
+            timesteps=250,
+            hyperparams=TINY,
+            n_jobs=1,
+            verbose=0,
+            report=False,
+            **EVAL,
+        )
     )
     assert curve_rows(out / "sac" / "seed_0") == [0, 100, 200, 250]
     # a rerun without --eval-freq keeps the experiment's grid (its cells were made with it)
-    again = prepare_experiment("ood", "PuckMass-v0", out, algos=["sac"], seeds=[0], timesteps=1000, hyperparams=TINY)
+    again = prepare_experiment(
+        ExperimentSettings("ood", "PuckMass-v0", out, algos=["sac"], seeds=[0], timesteps=1000, hyperparams=TINY)
+    )
     assert {s.eval_freq for s in again.specs} == {100}
 
 
 def test_time_based_checkpoints(tmp_path):
     out = tmp_path / "exp"
-    run_experiment(
+    run_experiment(ExperimentSettings(
         "ood", "PuckMass-v0", out, algos=["sac"], seeds=[0], timesteps=300, hyperparams=TINY, n_jobs=1, verbose=0,
         checkpoint_minutes=0.005, report=False, **EVAL,
-    )  # fmt: skip
+    ))  # fmt: skip
     state = read(out / "sac" / "seed_0" / "checkpoint" / "state.json")
     assert state["num_timesteps"] == 300 and 0 < state["previous"][0]["num_timesteps"] < 300  # checkpoints every 0.3 s
 
@@ -104,13 +112,13 @@ def test_truncated_checkpoint_falls_back_to_the_previous_one(tmp_path):
     run = dict(
         out=out, algos=["sac"], seeds=[0], hyperparams=TINY, n_jobs=1, verbose=0, checkpoint_freq=100, report=False, **EVAL
     )
-    run_experiment("ood", "PuckMass-v0", timesteps=300, **run)
+    run_experiment(ExperimentSettings("ood", "PuckMass-v0", timesteps=300, **run))
     cell = out / "sac" / "seed_0"
     damaged = cell / "checkpoint" / "step_300" / "replay_buffer.pkl"
     damaged.write_bytes(damaged.read_bytes()[:1000])
 
     with pytest.warns(UserWarning, match=r"step_300/replay_buffer.pkl: \d+ bytes, \d+ written \(truncated"):
-        results = run_experiment("ood", "PuckMass-v0", timesteps=400, **run)
+        results = run_experiment(ExperimentSettings("ood", "PuckMass-v0", timesteps=400, **run))
     assert [r["status"] for r in results] == ["finished"]
     result = read(cell / "result.json")
     assert result["sessions"][-1]["from_timesteps"] == 200 and result["sessions"][-1]["checkpoint"] == "step_200"

@@ -24,6 +24,7 @@ from sb3_causaldyna.experiments import cell
 from sb3_causaldyna.experiments.config import load_config, split_overrides
 from sb3_causaldyna.experiments.control import RunnerError
 from sb3_causaldyna.experiments.runner import main, prepare_experiment
+from sb3_causaldyna.experiments.settings import ExperimentSettings
 from sb3_causaldyna.hyperparams import schema
 from sb3_causaldyna.zoo import CausalDynaExperimentManager, ConfigurationError, check_hyperparameters, register_algorithms
 
@@ -186,14 +187,16 @@ def test_cells_recorded_before_the_schema_moved_keep_their_identity(
 
     def plan():
         return prepare_experiment(
-            record["protocol"],
-            record["env_id"],
-            out,
-            algos=algos,
-            seeds=[0],
-            timesteps=record["timesteps"],
-            hyperparams=record["overrides"],
-            eval_freq=record["eval_freq"],
+            ExperimentSettings(
+                record["protocol"],
+                record["env_id"],
+                out,
+                algos=algos,
+                seeds=[0],
+                timesteps=record["timesteps"],
+                hyperparams=record["overrides"],
+                eval_freq=record["eval_freq"],
+            )
         )
 
     specs = plan().specs  # checks every cell's identity: raises if one changed

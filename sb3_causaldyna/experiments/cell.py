@@ -663,33 +663,96 @@ def _callbacks(
     return curve, checkpoint
 
 
-def _record_start(spec: CellSpec, result: dict[str, Any], start: _Start, verbose: int) -> dict[str, Any]:
-    """Record a new session in ``result.json`` (status ``running``); return the session's entry, which the end updates."""
-    session = {
-        "command": spec.command,
-        "started": time.strftime("%Y-%m-%dT%H:%M:%S"),
-        "from_timesteps": start.steps,
-        "pid": os.getpid(),
-        "host": platform.node(),
-        # Exact float results hold on one CPU model only: a cell resumed on another machine says so here.
-        "cpu_model": machine_description()["cpu_model"],
-        # The code that ran this stretch (None outside a git checkout): a resumed cell may span commits.
-        "commit": source_commit(),
-        "resumed": start.checkpoint is not None,
-    }
-    if start.checkpoint is not None:
-        session["checkpoint"] = start.checkpoint.directory.name
-    if start.notes:
-        session["checkpoint_fallbacks"] = start.notes
-    sessions = [*result.get("sessions", []), session]
-    result.update(status="running", total_timesteps=spec.total_timesteps, num_timesteps=start.steps, sessions=sessions)
-    for key in ("error", "traceback", "interrupted_by", "resumes_from"):
-        result.pop(key, None)
-    write_json(spec.cell_dir / "result.json", result)
-    if verbose:
-        where = "resuming at" if start.checkpoint else "starting at"
-        print(f"[{spec.name}] {where} {start.steps} -> {spec.total_timesteps} steps", flush=True)
-    return session
+@dataclass
+class _SessionRecord:
+    """A session of a cell as ``result.json`` records it: its start, and how it ended.
+
+    :param spec: the cell.
+    :param result: the cell's ``result.json``, updated and written at the start and at the end.
+    :param entry: this session's entry in ``result["sessions"]``.
+    :param start: where the session started.
+    :param checkpoint: the session's checkpoints (the cell's wall time, the last checkpoint).
+    :param verbose: 1 prints a line at the start and at the end.
+    """
+
+    spec: CellSpec
+    result: dict[str, Any]
+    entry: dict[str, Any]
+    start: _Start
+    checkpoint: CellCheckpointCallback
+    verbose: int
+
+    @classmethod
+    def begin(
+        cls, spec: CellSpec, result: dict[str, Any], start: _Start, checkpoint: CellCheckpointCallback, verbose: int
+    ) -> _SessionRecord:
+        """Record a new session in ``result.json`` (status ``running``)."""
+        entry = {
+            "command": spec.command,
+            "started": time.strftime("%Y-%m-%dT%H:%M:%S"),
+            "from_timesteps": start.steps,
+            "pid": os.getpid(),
+            "host": platform.node(),
+            # Exact float results hold on one CPU model only: a cell resumed on another machine says so here.
+            "cpu_model": machine_description()["cpu_model"],
+            # The code that ran this stretch (None outside a git checkout): a resumed cell may span commits.
+            "commit": source_commit(),
+            "resumed": start.checkpoint is not None,
+        }
+        if start.checkpoint is not None:
+            entry["checkpoint"] = start.checkpoint.directory.name
+        if start.notes:
+            entry["checkpoint_fallbacks"] = start.notes
+        sessions = [*result.get("sessions", []), entry]
+        result.update(status="running", total_timesteps=spec.total_timesteps, num_timesteps=start.steps, sessions=sessions)
+        for key in ("error", "traceback", "interrupted_by", "resumes_from"):
+            result.pop(key, None)
+        write_json(spec.cell_dir / "result.json", result)
+        if verbose:
+            where = "resuming at" if start.checkpoint else "starting at"
+            print(f"[{spec.name}] {where} {start.steps} -> {spec.total_timesteps} steps", flush=True)
+        return cls(spec, result, entry, start, checkpoint, verbose)
+
+    def _end(self, to_timesteps: int) -> None:
+        wall_time_s = self.checkpoint.wall_time_s - self.start.wall_time_before
+        self.entry.update(ended=time.strftime("%Y-%m-%dT%H:%M:%S"), to_timesteps=to_timesteps, wall_time_s=wall_time_s)
+
+    def interrupted(self, stop: CellInterrupted) -> dict[str, Any]:
+        """Record a session stopped on request: the cell resumes from its last checkpoint."""
+        at = self.checkpoint.last_saved
+        self._end(at)
+        self.result.update(
+            status="interrupted",
+            interrupted_by=stop.reason,
+            num_timesteps=at,
+            resumes_from=at,
+            wall_time_s=self.checkpoint.wall_time_s,
+        )
+        write_json(self.spec.cell_dir / "result.json", self.result)
+        if self.verbose:
+            print(f"[{self.spec.name}] interrupted ({stop.reason}): checkpoint at step {at}", flush=True)
+        return self.result
+
+    def finished(self, evaluation: dict[str, Any]) -> dict[str, Any]:
+        """Record a finished cell: its final evaluation, versions, machine, command, hyperparameters and final model."""
+        spec, n_steps = self.spec, int(self.start.model.num_timesteps)
+        self._end(n_steps)
+        self.result.update(
+            status="finished",
+            num_timesteps=n_steps,
+            wall_time_s=self.checkpoint.wall_time_s,
+            **evaluation,
+            versions=software_versions(),
+            machine=machine_description(),
+            command=spec.command,
+            hyperparams=spec.config.entry,
+            overrides=spec.config.overrides,
+            model=str((self.checkpoint.latest.directory / "model.zip").relative_to(spec.cell_dir)),
+        )
+        write_json(spec.cell_dir / "result.json", self.result)
+        if self.verbose:
+            print(f"[{spec.name}] finished at {n_steps} steps in {self.result['wall_time_s']:.0f} s", flush=True)
+        return self.result
 
 
 def _train(
@@ -711,63 +774,6 @@ def _train(
     reason = stop_requested(checkpoint.stop_file)
     if reason:
         raise CellInterrupted(reason)
-
-
-def _end_session(session: dict[str, Any], to_timesteps: int, checkpoint: CellCheckpointCallback, wall_before: float) -> None:
-    session.update(
-        ended=time.strftime("%Y-%m-%dT%H:%M:%S"), to_timesteps=to_timesteps, wall_time_s=checkpoint.wall_time_s - wall_before
-    )
-
-
-def _record_interrupted(
-    spec: CellSpec,
-    result: dict[str, Any],
-    session: dict[str, Any],
-    checkpoint: CellCheckpointCallback,
-    start: _Start,
-    stop: CellInterrupted,
-    verbose: int,
-) -> dict[str, Any]:
-    """Record a session stopped on request: the cell resumes from its last checkpoint."""
-    at = checkpoint.last_saved
-    _end_session(session, at, checkpoint, start.wall_time_before)
-    result.update(
-        status="interrupted", interrupted_by=stop.reason, num_timesteps=at, resumes_from=at, wall_time_s=checkpoint.wall_time_s
-    )
-    write_json(spec.cell_dir / "result.json", result)
-    if verbose:
-        print(f"[{spec.name}] interrupted ({stop.reason}): checkpoint at step {at}", flush=True)
-    return result
-
-
-def _record_finished(
-    spec: CellSpec,
-    result: dict[str, Any],
-    session: dict[str, Any],
-    checkpoint: CellCheckpointCallback,
-    start: _Start,
-    evaluation: dict[str, Any],
-    verbose: int,
-) -> dict[str, Any]:
-    """Record a finished cell: its final evaluation, versions, machine, command, hyperparameters and final model."""
-    n_steps = int(start.model.num_timesteps)
-    _end_session(session, n_steps, checkpoint, start.wall_time_before)
-    result.update(
-        status="finished",
-        num_timesteps=n_steps,
-        wall_time_s=checkpoint.wall_time_s,
-        **evaluation,
-        versions=software_versions(),
-        machine=machine_description(),
-        command=spec.command,
-        hyperparams=spec.config.entry,
-        overrides=spec.config.overrides,
-        model=str((checkpoint.latest.directory / "model.zip").relative_to(spec.cell_dir)),
-    )
-    write_json(spec.cell_dir / "result.json", result)
-    if verbose:
-        print(f"[{spec.name}] finished at {n_steps} steps in {result['wall_time_s']:.0f} s", flush=True)
-    return result
 
 
 def _evaluate(spec: CellSpec, model: Any, eval_env: Any, curve: FractionalSuccessCallback) -> dict[str, Any]:
@@ -804,13 +810,12 @@ def _train_and_record(spec: CellSpec, result: dict[str, Any], verbose: int) -> d
         logs = spec.cell_dir / "logs" / f"session_{len(result.get('sessions', []))}"
         start.model.set_logger(configure(str(logs), ["csv", "log"]))
         curve, checkpoint = _callbacks(spec, store, start, eval_env)
-        session = _record_start(spec, result, start, verbose)
+        session = _SessionRecord.begin(spec, result, start, checkpoint, verbose)
         try:
             _train(start.model, curve, checkpoint, spec.total_timesteps - start.steps, resumed=start.checkpoint is not None)
         except CellInterrupted as stop:
-            return _record_interrupted(spec, result, session, checkpoint, start, stop, verbose)
-        evaluation = _evaluate(spec, start.model, eval_env, curve)
-        return _record_finished(spec, result, session, checkpoint, start, evaluation, verbose)
+            return session.interrupted(stop)
+        return session.finished(_evaluate(spec, start.model, eval_env, curve))
     finally:
         env.close()
         eval_env.close()

@@ -29,22 +29,19 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import numbers
+import dataclasses
 import os
-import re
 import sys
 import time
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NoReturn
 
 from sb3_causaldyna._startup import started
-from sb3_causaldyna.common.checks import check_budget
-from sb3_causaldyna.evaluation.experimental_protocols import check_protocol, infer_protocol, training_support, varied_property
+from sb3_causaldyna.evaluation.experimental_protocols import infer_protocol, training_support, varied_property
 from sb3_causaldyna.experiments.analysis import MODEL_ERROR_FILE, MODEL_ERROR_SEED, compare_arms, model_error_by_property
 from sb3_causaldyna.experiments.cell import (
-    DEFAULT_CHECKPOINT_INTERVAL_S,
     THREAD_ENV_VARS,
     CellSpec,
     build_model,
@@ -79,53 +76,20 @@ from sb3_causaldyna.experiments.records import (
     write_json,
 )
 from sb3_causaldyna.experiments.report import build_report
+from sb3_causaldyna.experiments.settings import (
+    BACKENDS,
+    DEFAULT_ALGOS,
+    DEFAULT_CHECKPOINT_MINUTES,
+    DEFAULT_EPISODES,
+    DEFAULT_EVALUATIONS,
+    DEFAULT_SEEDS,
+    ExperimentSettings,
+)
 from sb3_causaldyna.hyperparams.schema import ALGORITHMS, parse_overrides
 
 PROG = "causaldyna-experiment"
-#: Seeds are below 2**31: numpy and the envs take [0, 2**32), and a resumed cell reseeds with seed + num_timesteps.
-MAX_SEED = 2**31
-#: Learning-curve evaluations per budget when ``--eval-freq`` is not given.
-DEFAULT_EVALUATIONS = 25
-#: Episodes per value / draws per group of a new experiment's evaluations and final sweep.
-DEFAULT_EPISODES = 10
-DEFAULT_CHECKPOINT_MINUTES = DEFAULT_CHECKPOINT_INTERVAL_S / 60
-BACKENDS = ("local", "ray")
 #: Files of the runner's own in a folder that is not an experiment folder yet (a run stopped before writing experiment.json).
 _RUNNER_FILES = frozenset({".lock", STOP_FILE})
-
-
-def resolve_env_id(env_id: str, protocol: str) -> str:
-    """The env id a protocol runs on (see the module docstring for the rule).
-
-    :raises ValueError: if the id is not registered, names the other setting, or the unbalanced variant is not registered.
-    """
-    import importlib
-
-    import gymnasium as gym
-
-    import sb3_causaldyna_envs  # noqa: F401  (registers the ids)
-
-    check_protocol(protocol)
-    module, _, name = env_id.rpartition(":")
-    try:
-        if module:
-            importlib.import_module(module)
-        gym.spec(name)
-    except (ImportError, gym.error.Error) as exc:
-        raise ValueError(f"--env {env_id}: {exc}") from None
-    match = re.fullmatch(r"(?P<prefix>.*?)(?P<name>[^:/]+?)(?P<unbalanced>Unbalanced)?-v(?P<version>\d+)", env_id)
-    if match is None:
-        return env_id
-    if protocol == "ood" and match["unbalanced"]:
-        raise ValueError(
-            f"--env {env_id} is the unbalanced setting; use the `unbalanced` protocol, or the id without 'Unbalanced' for `ood`"
-        )
-    if protocol == "unbalanced" and not match["unbalanced"]:
-        candidate = f"{match['prefix']}{match['name']}Unbalanced-v{match['version']}"
-        if candidate.rpartition(":")[2] not in gym.registry:
-            raise ValueError(f"--env {env_id}: the unbalanced protocol needs {candidate}, which is not registered")
-        return candidate
-    return env_id
 
 
 def _check_env(env_id: str, protocol: str, env_kwargs: dict[str, Any]) -> tuple[float, float]:
@@ -291,11 +255,6 @@ def run_cells(
     return _run_local(specs, n_jobs, verbose)
 
 
-def _check_positive(name: str, value: float | None, minimum: float = 1) -> None:
-    if value is not None and not value >= minimum:
-        raise ValueError(f"{name}={value!r} must be >= {minimum}")
-
-
 def _existing_record(out: Path) -> dict[str, Any] | None:
     """The record of an experiment folder; ``None`` for a new or empty folder.
 
@@ -318,30 +277,33 @@ def _existing_record(out: Path) -> dict[str, Any] | None:
 class ExperimentPlan:
     """A validated experiment, ready to run: nothing was written to make it (see :func:`prepare_experiment`).
 
-    :param out: the experiment folder.
-    :param protocol: ``"ood"`` or ``"unbalanced"``.
-    :param env_id: the resolved env id.
+    :param settings: the settings, resolved: the env id, the folder, the command, the budget and the evaluation settings.
     :param specs: the cells, in the order they are started.
     :param record: ``experiment.json`` as this run will write it.
-    :param n_jobs: parallel processes (local backend, or the CPUs of a local Ray instance).
-    :param backend: ``"local"`` or ``"ray"``.
-    :param ray_options: Ray settings.
-    :param command: the command line, recorded.
-    :param report: write the report at the end.
-    :param verbose: 1 prints one line per cell event.
     """
 
-    out: Path
-    protocol: str
-    env_id: str
+    settings: ExperimentSettings
     specs: list[CellSpec]
     record: dict[str, Any]
-    n_jobs: int
-    backend: str = "local"
-    ray_options: RayOptions = field(default_factory=RayOptions)
-    command: str = ""
-    report: bool = True
-    verbose: int = 1
+
+    @property
+    def out(self) -> Path:
+        """The experiment folder (absolute)."""
+        return Path(self.settings.out)
+
+    @property
+    def protocol(self) -> str:
+        return self.settings.protocol
+
+    @property
+    def env_id(self) -> str:
+        """The resolved env id."""
+        return self.settings.env_id
+
+    @property
+    def ray_options(self) -> RayOptions:
+        s = self.settings
+        return RayOptions(s.address, s.cpus_per_cell, s.gpus_per_cell, s.max_retries, None if s.address else s.n_jobs)
 
     def check_folder(self) -> None:
         """Refuse a folder that is not an experiment folder, holds another experiment, or holds cells with other settings. Reads only.
@@ -362,14 +324,14 @@ class ExperimentPlan:
             more = f" (and {len(conflicts) - 1} more cells)" if len(conflicts) > 1 else ""
             raise RunnerError(conflicts[0] + more)
 
-    def run(self) -> list[dict[str, Any]]:
-        """Take the folder's lock, write the record, run every cell, write the report; return the cells' results.
+    def _lock(self) -> FolderLock:
+        """Create the folder if needed and take its lock (a folder created here is removed again if the lock fails).
 
         :raises FolderBusy: if another runner holds the folder.
-        :raises RunnerError: if the folder changed since :func:`prepare_experiment` in a way that refuses this run.
+        :raises RunnerError: if the folder cannot be created or locked.
         """
         created = not self.out.exists()
-        lock = FolderLock(self.out / ".lock", f"experiment folder {self.out}", self.command)
+        lock = FolderLock(self.out / ".lock", f"experiment folder {self.out}", self.settings.command)
         try:
             self.out.mkdir(parents=True, exist_ok=True)
             lock.acquire()
@@ -380,6 +342,16 @@ class ExperimentPlan:
             if isinstance(exc, FolderBusy):
                 raise
             raise RunnerError(f"--out {self.out}: cannot create or lock it ({type(exc).__name__}: {exc})") from exc
+        return lock
+
+    def run(self) -> list[dict[str, Any]]:
+        """Take the folder's lock, write the record, run every cell, write the report; return the cells' results.
+
+        :raises FolderBusy: if another runner holds the folder.
+        :raises RunnerError: if the folder changed since :func:`prepare_experiment` in a way that refuses this run.
+        """
+        settings = self.settings
+        lock = self._lock()
         try:
             self.check_folder()  # again, under the lock: the folder may have changed since the plan was made
             record = read_json(self.out / "experiment.json") or {}
@@ -397,10 +369,11 @@ class ExperimentPlan:
                 request_stop_file(self.out, name)
 
             with handle_stop_signals(first_signal):
-                results = run_cells(self.specs, self.n_jobs, self.verbose, self.backend, self.ray_options)
-                if self.report:
+                n_jobs = int(settings.n_jobs or available_cores())
+                results = run_cells(self.specs, n_jobs, settings.verbose, settings.backend, self.ray_options)
+                if settings.report:
                     path = build_report(self.out)
-                    if self.verbose:
+                    if settings.verbose:
                         print(f"report: {path}", flush=True)
             return results
         finally:
@@ -417,78 +390,15 @@ def _merge_record(previous: dict[str, Any], current: dict[str, Any]) -> dict[str
     return merged
 
 
-def prepare_experiment(
-    protocol: str,
-    env_id: str,
-    out: str | Path,
-    algos: Sequence[str] = ("causaldyna", "mbpo", "sac"),
-    seeds: Sequence[int] = (0, 1, 2),
-    timesteps: int | None = None,
-    hyperparams: dict[str, Any] | None = None,
-    n_jobs: int | None = None,
-    eval_freq: int | None = None,
-    eval_episodes: int | None = None,
-    sweep_episodes: int | None = None,
-    checkpoint_freq: int | None = None,
-    checkpoint_minutes: float | None = DEFAULT_CHECKPOINT_MINUTES,
-    device: str = "cpu",
-    hyperparams_dir: str | Path | None = None,
-    command: str | None = None,
-    report: bool = True,
-    verbose: int = 1,
-    backend: str = "local",
-    address: str | None = None,
-    cpus_per_cell: float = 1.0,
-    gpus_per_cell: float = 0.0,
-    max_retries: int = 3,
-) -> ExperimentPlan:
-    """Check everything about an experiment and return its plan; writes nothing.
+def _load_configs(settings: ExperimentSettings) -> tuple[dict[str, AlgoConfig], dict[str, dict[str, Any]], int]:
+    """Every method's hyperparameters with the overrides applied, all on one budget and one task.
 
-    Checked: every argument, the env (registered, of the protocol's setting), every method's
-    hyperparameters (each model is built once on the env, so a bad value fails here, not in its
-    cells), the folder (new, empty, or an experiment folder of the same protocol and env) and every
-    existing cell (the same settings). See :func:`run_experiment` for the parameters.
-
-    :raises ValueError: for a bad argument or hyperparameter.
-    :raises RunnerError: for a folder or cell that refuses this run.
-    :raises ImportError: for ``backend="ray"`` without Ray installed.
+    :return: the configs, the overrides applied to each method, and the budget (``timesteps``, or the YAML's).
+    :raises ValueError: for YAML budgets that differ without ``timesteps``, or env_kwargs that differ.
     """
-    check_protocol(protocol)
-    if backend not in BACKENDS:
-        raise ValueError(f"--backend {backend!r}: allowed are {list(BACKENDS)}")
-    env_id = resolve_env_id(env_id, protocol)
-    out = Path(out).absolute()  # absolute: cells may run in other processes, other folders, other machines
-    if command is None:  # called from Python, not from main(): record the call
-        command = f"run_experiment({protocol!r}, {env_id!r}, out={str(out)!r}, algos={list(algos)}, seeds={list(seeds)}, timesteps={timesteps!r}, hyperparams={hyperparams!r})"
-    overrides = dict(hyperparams or {})
-    if not algos or not seeds:
-        raise ValueError("--algos and --seeds need at least one value each")
-    bad_seeds = [s for s in seeds if isinstance(s, bool) or not isinstance(s, numbers.Integral) or not 0 <= s < MAX_SEED]
-    if bad_seeds:
-        raise ValueError(f"--seeds {bad_seeds}: a seed must be an integer in [0, {MAX_SEED - 1}] (numpy's and the envs' range)")
-    if len(set(seeds)) != len(seeds) or len(set(algos)) != len(algos):
-        raise ValueError(f"duplicate values in --algos {list(algos)} or --seeds {list(seeds)}")
-    unknown = [a for a in algos if a not in ALGORITHMS]
-    if unknown:
-        raise ValueError(f"--algos {unknown}: unknown; allowed are {sorted(ALGORITHMS)}")
-    if timesteps is not None:
-        check_budget("--timesteps", timesteps)
-    for name, value, minimum in (
-        ("--eval-freq", eval_freq, 1),
-        ("--eval-episodes", eval_episodes, 1),
-        ("--sweep-episodes", sweep_episodes, 1),
-        ("--checkpoint-freq", checkpoint_freq, 1),
-        ("--checkpoint-minutes", checkpoint_minutes, 0),
-        ("--n-jobs", n_jobs, 1),
-        ("--cpus-per-cell", cpus_per_cell, 0.01),
-        ("--gpus-per-cell", gpus_per_cell, 0),
-        ("--max-retries", max_retries, 0),
-    ):
-        _check_positive(name, value, minimum)
-    _check_backend(backend, device, address, n_jobs, gpus_per_cell)
-
-    applied = split_overrides(overrides, algos)
-    configs = {algo: load_config(algo, env_id, applied[algo], hyperparams_dir) for algo in algos}
+    algos, timesteps = settings.algos, settings.timesteps
+    applied = split_overrides(settings.overrides, algos)
+    configs = {algo: load_config(algo, settings.env_id, applied[algo], settings.hyperparams_dir) for algo in algos}
     if timesteps is None:
         budgets = {algo: c.n_timesteps for algo, c in configs.items()}
         if None in budgets.values() or len(set(budgets.values())) != 1:
@@ -499,184 +409,114 @@ def prepare_experiment(
     env_kwargs = {algo: c.env_kwargs for algo, c in configs.items()}
     if len({repr(sorted(k.items())) for k in env_kwargs.values()}) != 1:
         raise ValueError(f"env_kwargs differ between methods ({env_kwargs}): the methods would not solve the same task")
-    support = _check_env(env_id, protocol, next(iter(env_kwargs.values())))
-    for config in configs.values():
-        _check_construction(config)
+    return configs, applied, int(timesteps)
 
-    # an experiment keeps the evaluation settings it started with (its cells' config.json hold them);
-    # a new one gets DEFAULT_EVALUATIONS curve points over its budget and 10 episodes
-    existing = _existing_record(out) or {}
+
+def _with_evaluation_defaults(settings: ExperimentSettings, timesteps: int) -> ExperimentSettings:
+    """The settings with the budget and the evaluation settings filled in.
+
+    An experiment keeps the evaluation settings it started with (its cells' config.json hold them);
+    a new one gets :data:`DEFAULT_EVALUATIONS` curve points over its budget and :data:`DEFAULT_EPISODES` episodes.
+    """
+    existing = _existing_record(Path(settings.out)) or {}
+    eval_freq, eval_episodes, sweep_episodes = settings.eval_freq, settings.eval_episodes, settings.sweep_episodes
     if eval_freq is None:
-        eval_freq = int(existing.get("eval_freq") or max(1, int(timesteps) // DEFAULT_EVALUATIONS))
+        eval_freq = int(existing.get("eval_freq") or max(1, timesteps // DEFAULT_EVALUATIONS))
     eval_episodes = int(existing.get("eval_episodes") or DEFAULT_EPISODES) if eval_episodes is None else eval_episodes
     sweep_episodes = int(existing.get("sweep_episodes") or DEFAULT_EPISODES) if sweep_episodes is None else sweep_episodes
-    interval_s = float(checkpoint_minutes) * 60 if checkpoint_minutes else None
-    specs = [
+    return dataclasses.replace(
+        settings, timesteps=timesteps, eval_freq=eval_freq, eval_episodes=eval_episodes, sweep_episodes=sweep_episodes
+    )
+
+
+def _cell_specs(settings: ExperimentSettings, configs: dict[str, AlgoConfig]) -> list[CellSpec]:
+    """One cell per (seed, method), in the order they are started: seed by seed, every method of a seed."""
+    minutes = settings.checkpoint_minutes
+    return [
         CellSpec(
-            out_dir=str(out),
-            protocol=protocol,
-            env_id=env_id,
+            out_dir=str(settings.out),
+            protocol=settings.protocol,
+            env_id=settings.env_id,
             config=configs[algo],
             seed=int(seed),
-            total_timesteps=int(timesteps),
-            eval_freq=int(eval_freq),
-            eval_episodes=int(eval_episodes),
-            sweep_episodes=int(sweep_episodes),
-            checkpoint_freq=None if checkpoint_freq is None else int(checkpoint_freq),
-            device=device,
-            command=command,
-            checkpoint_interval_s=interval_s,
+            total_timesteps=int(settings.timesteps),
+            eval_freq=int(settings.eval_freq),
+            eval_episodes=int(settings.eval_episodes),
+            sweep_episodes=int(settings.sweep_episodes),
+            checkpoint_freq=None if settings.checkpoint_freq is None else int(settings.checkpoint_freq),
+            device=settings.device,
+            command=settings.command,
+            checkpoint_interval_s=float(minutes) * 60 if minutes else None,
         )
-        for seed in seeds
-        for algo in algos
+        for seed in settings.seeds
+        for algo in settings.algos
     ]
-    record = {
-        "protocol": protocol,
-        "env_id": env_id,
-        "algos": list(algos),
-        "seeds": sorted(int(s) for s in seeds),
-        "timesteps": int(timesteps),
-        "eval_freq": int(eval_freq),
-        "eval_episodes": int(eval_episodes),
-        "sweep_episodes": int(sweep_episodes),
-        "checkpoint_freq": checkpoint_freq,
-        "checkpoint_minutes": checkpoint_minutes,
-        "overrides": overrides,
+
+
+def _experiment_record(
+    settings: ExperimentSettings, applied: dict[str, dict[str, Any]], support: tuple[float, float]
+) -> dict[str, Any]:
+    """``experiment.json`` as this run writes it (merged with the folder's earlier one by :func:`_merge_record`)."""
+    timesteps = int(settings.timesteps)
+    return {
+        "protocol": settings.protocol,
+        "env_id": settings.env_id,
+        "algos": list(settings.algos),
+        "seeds": sorted(int(s) for s in settings.seeds),
+        "timesteps": timesteps,
+        "eval_freq": int(settings.eval_freq),
+        "eval_episodes": int(settings.eval_episodes),
+        "sweep_episodes": int(settings.sweep_episodes),
+        "checkpoint_freq": settings.checkpoint_freq,
+        "checkpoint_minutes": settings.checkpoint_minutes,
+        "overrides": settings.overrides,
         "overrides_applied": applied,
         "training_support": list(support),
         "invocations": [
             {
-                "command": command,
+                "command": settings.command,
                 "started": time.strftime("%Y-%m-%dT%H:%M:%S"),
-                "timesteps": int(timesteps),
-                "backend": backend,
+                "timesteps": timesteps,
+                "backend": settings.backend,
                 "commit": source_commit(),
             }
         ],
     }
-    plan = ExperimentPlan(
-        out,
-        protocol,
-        env_id,
-        specs,
-        record,
-        n_jobs=int(n_jobs or available_cores()),
-        backend=backend,
-        ray_options=RayOptions(address, cpus_per_cell, gpus_per_cell, max_retries, None if address else n_jobs),
-        command=command,
-        report=report,
-        verbose=verbose,
-    )
+
+
+def prepare_experiment(settings: ExperimentSettings) -> ExperimentPlan:
+    """Check everything about an experiment and return its plan; writes nothing.
+
+    Checked: every setting, the env (registered, of the protocol's setting), every method's
+    hyperparameters (each model is built once on the env, so a bad value fails here, not in its
+    cells), the folder (new, empty, or an experiment folder of the same protocol and env) and every
+    existing cell (the same settings).
+
+    :param settings: what to run.
+    :raises ValueError: for a bad setting or hyperparameter.
+    :raises RunnerError: for a folder or cell that refuses this run.
+    :raises ImportError: for ``backend="ray"`` without Ray installed.
+    """
+    settings = settings.resolved()
+    configs, applied, timesteps = _load_configs(settings)
+    support = _check_env(settings.env_id, settings.protocol, next(iter(configs.values())).env_kwargs)
+    for config in configs.values():
+        _check_construction(config)
+    settings = _with_evaluation_defaults(settings, timesteps)
+    plan = ExperimentPlan(settings, _cell_specs(settings, configs), _experiment_record(settings, applied, support))
     plan.check_folder()
     return plan
 
 
-def _check_backend(backend: str, device: str, address: str | None, n_jobs: int | None, gpus_per_cell: float) -> None:
-    if backend == "local":
-        if address is not None or gpus_per_cell:
-            raise ValueError("--address and --gpus-per-cell apply to --backend ray")
-        if str(device).startswith("cuda"):
-            import torch
-
-            if not torch.cuda.is_available():
-                raise ValueError(f"--device {device}: CUDA is not available here")
-        return
-    try:
-        import ray  # noqa: F401
-    except ImportError:
-        raise ImportError("--backend ray needs Ray: pip install 'sb3-causaldyna[ray]' (or pip install ray)") from None
-    if address is not None and n_jobs is not None:
-        raise ValueError("--n-jobs sets the CPUs of a local Ray instance; with --address the cluster's resources decide")
-    if str(device).startswith("cuda") and not gpus_per_cell:
-        raise ValueError(
-            f"--device {device} with --backend ray needs --gpus-per-cell > 0 (Ray hides the GPUs from tasks that reserve none)"
-        )
-    if gpus_per_cell and not str(device).startswith("cuda"):
-        raise ValueError(
-            f"--gpus-per-cell {gpus_per_cell} reserves GPUs for cells that run on --device {device}; give --device cuda"
-        )
-
-
-def run_experiment(
-    protocol: str,
-    env_id: str,
-    out: str | Path,
-    algos: Sequence[str] = ("causaldyna", "mbpo", "sac"),
-    seeds: Sequence[int] = (0, 1, 2),
-    timesteps: int | None = None,
-    hyperparams: dict[str, Any] | None = None,
-    n_jobs: int | None = None,
-    eval_freq: int | None = None,
-    eval_episodes: int | None = None,
-    sweep_episodes: int | None = None,
-    checkpoint_freq: int | None = None,
-    checkpoint_minutes: float | None = DEFAULT_CHECKPOINT_MINUTES,
-    device: str = "cpu",
-    hyperparams_dir: str | Path | None = None,
-    command: str | None = None,
-    report: bool = True,
-    verbose: int = 1,
-    backend: str = "local",
-    address: str | None = None,
-    cpus_per_cell: float = 1.0,
-    gpus_per_cell: float = 0.0,
-    max_retries: int = 3,
-) -> list[dict[str, Any]]:
+def run_experiment(settings: ExperimentSettings) -> list[dict[str, Any]]:
     """Train and evaluate every (method, seed) cell of one protocol, then write the report.
 
     Everything is checked first (:func:`prepare_experiment`); a refused run writes nothing.
 
-    :param protocol: ``"ood"`` or ``"unbalanced"``.
-    :param env_id: the env id (resolved by :func:`resolve_env_id`).
-    :param out: the experiment folder: new, empty, or one this runner wrote.
-    :param algos: method names of :data:`~sb3_causaldyna.hyperparams.schema.ALGORITHMS`.
-    :param seeds: training seeds.
-    :param timesteps: the budget of every cell (default: the YAML's ``n_timesteps``, which must then agree between methods).
-    :param hyperparams: overrides, applied to every method that has the key.
-    :param n_jobs: parallel processes (default: the cores available); with Ray and no ``address``, the CPUs of the local instance.
-    :param eval_freq: env steps between learning-curve points (default: the experiment's recorded one, or ``timesteps / 25``).
-        The curve always has a point at the end of training as well.
-    :param eval_episodes: episodes per value / draws per group at each point (default: the experiment's recorded one, or 10).
-    :param sweep_episodes: episodes per value of the final sweep (default: the experiment's recorded one, or 10).
-    :param checkpoint_freq: env steps between checkpoints (default: none by steps).
-    :param checkpoint_minutes: wall-time minutes between checkpoints (default 15; ``None`` or 0: none by time).
-    :param device: torch device of every cell.
-    :param hyperparams_dir: folder of the YAML files (default: the package's).
-    :param command: the command line to record (default: a description of this call).
-    :param report: write the report at the end.
-    :param verbose: 1 prints one line per cell event.
-    :param backend: ``"local"`` (processes on this machine) or ``"ray"`` (one Ray task per cell).
-    :param address: Ray cluster address (``None``: a Ray instance already initialised in this process, or a new local one).
-    :param cpus_per_cell: CPUs Ray reserves per cell.
-    :param gpus_per_cell: GPUs Ray reserves per cell (a fraction shares a GPU; needs ``device="cuda"``).
-    :param max_retries: Ray reruns of a cell whose worker died; each resumes from the cell's checkpoint.
+    :param settings: what to run (see :class:`~sb3_causaldyna.experiments.settings.ExperimentSettings`).
     :return: the result of every cell (``status``: finished, skipped, interrupted, failed, not started, busy).
     """
-    return prepare_experiment(
-        protocol,
-        env_id,
-        out,
-        algos,
-        seeds,
-        timesteps,
-        hyperparams,
-        n_jobs,
-        eval_freq,
-        eval_episodes,
-        sweep_episodes,
-        checkpoint_freq,
-        checkpoint_minutes,
-        device,
-        hyperparams_dir,
-        command,
-        report,
-        verbose,
-        backend,
-        address,
-        cpus_per_cell,
-        gpus_per_cell,
-        max_retries,
-    ).run()
+    return prepare_experiment(settings).run()
 
 
 class UsageError(Exception):
@@ -701,92 +541,86 @@ def _int(text: str) -> int:
     return int(value)
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The command-line parser of ``causaldyna-experiment``.
-
-    rl-zoo3's forms are accepted beside the runner's: ``-n`` / ``--n-timesteps`` for ``--timesteps``,
-    ``--seed`` for ``--seeds``, ``--algo`` for ``--algos``, ``-f`` / ``--log-folder`` for ``--out`` and
-    ``-params key:value`` for ``--hyperparams key=value``.
-    """
-    parser = _ArgumentParser(
-        prog=PROG, description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
+def _add_cell_arguments(p: argparse.ArgumentParser) -> None:
+    """What runs: the env, the methods, the seeds, the budget, the folder, the hyperparameters, and how many cells at once."""
+    p.add_argument(
+        "--env",
+        required=True,
+        help="env id; a base id gets the protocol's variant (PuckMass-v0 -> PuckMassUnbalanced-v0 for unbalanced)",
     )
-    sub = parser.add_subparsers(dest="protocol", required=True)
-    for protocol, help_text in (
-        ("ood", "out-of-distribution property (paper 5.2)"),
-        ("unbalanced", "unbalanced training distribution (paper 5.3)"),
-    ):
-        p = sub.add_parser(protocol, help=help_text)
-        p.add_argument(
-            "--env",
-            required=True,
-            help="env id; a base id gets the protocol's variant (PuckMass-v0 -> PuckMassUnbalanced-v0 for unbalanced)",
-        )
-        p.add_argument("--algos", "--algo", nargs="+", default=["causaldyna", "mbpo", "sac"], choices=sorted(ALGORITHMS))
-        p.add_argument("--seeds", "--seed", nargs="+", type=_int, default=[0, 1, 2])
-        p.add_argument(
-            "--timesteps",
-            "-n",
-            "--n-timesteps",
-            type=_int,
-            default=None,
-            help="budget of every cell (default: the YAML's n_timesteps)",
-        )
-        p.add_argument("--out", "-f", "--log-folder", required=True, help="experiment folder (rerun with the same one to resume)")
-        p.add_argument(
-            "--hyperparams",
-            "-params",
-            nargs="+",
-            action="extend",  # given twice, both lists count (a key given twice is refused)
-            default=[],
-            metavar="KEY=VALUE",
-            help="overrides (key=value or key:value), applied to every method that has the key",
-        )
-        p.add_argument("--hyperparams-dir", default=None, help="folder of <algo>.yml (default: the package's)")
-        p.add_argument("--n-jobs", type=_int, default=None, help="parallel processes (default: the cores available)")
-        p.add_argument(
-            "--eval-freq",
-            type=_int,
-            default=None,
-            help=f"env steps between learning-curve points (default: the experiment's, or --timesteps / {DEFAULT_EVALUATIONS}); "
-            "the curve also gets a point at the end",
-        )
-        p.add_argument(
-            "--eval-episodes",
-            type=_int,
-            default=None,
-            help=f"episodes per value / draws per group at each point (default: the experiment's, or {DEFAULT_EPISODES})",
-        )
-        p.add_argument(
-            "--sweep-episodes",
-            type=_int,
-            default=None,
-            help=f"episodes per value of the final sweep (default: the experiment's, or {DEFAULT_EPISODES})",
-        )
-        p.add_argument(
-            "--checkpoint-freq", type=_int, default=None, help="env steps between checkpoints (default: none by steps)"
-        )
-        p.add_argument(
-            "--checkpoint-minutes",
-            type=float,
-            default=DEFAULT_CHECKPOINT_MINUTES,
-            help=f"wall-time minutes between checkpoints (default: {DEFAULT_CHECKPOINT_MINUTES:g}; 0: none by time)",
-        )
-        p.add_argument("--device", default="cpu")
-        p.add_argument("--backend", choices=BACKENDS, default="local", help="local processes (default) or one Ray task per cell")
-        p.add_argument("--address", default=None, help="Ray cluster address (default: start a local Ray instance)")
-        p.add_argument("--cpus-per-cell", type=float, default=1.0, help="CPUs Ray reserves per cell (default 1)")
-        p.add_argument(
-            "--gpus-per-cell", type=float, default=0.0, help="GPUs Ray reserves per cell, e.g. 0.25 (needs --device cuda)"
-        )
-        p.add_argument(
-            "--max-retries",
-            type=_int,
-            default=3,
-            help="Ray reruns of a cell whose worker died, each from its checkpoint (default 3)",
-        )
-        p.add_argument("--no-report", action="store_true", help="skip the report at the end")
-        p.add_argument("-q", "--quiet", action="store_true")
+    p.add_argument("--algos", "--algo", nargs="+", default=list(DEFAULT_ALGOS), choices=sorted(ALGORITHMS))
+    p.add_argument("--seeds", "--seed", nargs="+", type=_int, default=list(DEFAULT_SEEDS))
+    p.add_argument(
+        "--timesteps",
+        "-n",
+        "--n-timesteps",
+        type=_int,
+        default=None,
+        help="budget of every cell (default: the YAML's n_timesteps)",
+    )
+    p.add_argument("--out", "-f", "--log-folder", required=True, help="experiment folder (rerun with the same one to resume)")
+    p.add_argument(
+        "--hyperparams",
+        "-params",
+        nargs="+",
+        action="extend",  # given twice, both lists count (a key given twice is refused)
+        default=[],
+        metavar="KEY=VALUE",
+        help="overrides (key=value or key:value), applied to every method that has the key",
+    )
+    p.add_argument("--hyperparams-dir", default=None, help="folder of <algo>.yml (default: the package's)")
+    p.add_argument("--n-jobs", type=_int, default=None, help="parallel processes (default: the cores available)")
+
+
+def _add_evaluation_arguments(p: argparse.ArgumentParser) -> None:
+    """How the cells are evaluated and checkpointed."""
+    p.add_argument(
+        "--eval-freq",
+        type=_int,
+        default=None,
+        help=f"env steps between learning-curve points (default: the experiment's, or --timesteps / {DEFAULT_EVALUATIONS}); "
+        "the curve also gets a point at the end",
+    )
+    p.add_argument(
+        "--eval-episodes",
+        type=_int,
+        default=None,
+        help=f"episodes per value / draws per group at each point (default: the experiment's, or {DEFAULT_EPISODES})",
+    )
+    p.add_argument(
+        "--sweep-episodes",
+        type=_int,
+        default=None,
+        help=f"episodes per value of the final sweep (default: the experiment's, or {DEFAULT_EPISODES})",
+    )
+    p.add_argument("--checkpoint-freq", type=_int, default=None, help="env steps between checkpoints (default: none by steps)")
+    p.add_argument(
+        "--checkpoint-minutes",
+        type=float,
+        default=DEFAULT_CHECKPOINT_MINUTES,
+        help=f"wall-time minutes between checkpoints (default: {DEFAULT_CHECKPOINT_MINUTES:g}; 0: none by time)",
+    )
+
+
+def _add_backend_arguments(p: argparse.ArgumentParser) -> None:
+    """Where the cells run (device, local processes or Ray), and what is printed and written at the end."""
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--backend", choices=BACKENDS, default="local", help="local processes (default) or one Ray task per cell")
+    p.add_argument("--address", default=None, help="Ray cluster address (default: start a local Ray instance)")
+    p.add_argument("--cpus-per-cell", type=float, default=1.0, help="CPUs Ray reserves per cell (default 1)")
+    p.add_argument("--gpus-per-cell", type=float, default=0.0, help="GPUs Ray reserves per cell, e.g. 0.25 (needs --device cuda)")
+    p.add_argument(
+        "--max-retries",
+        type=_int,
+        default=3,
+        help="Ray reruns of a cell whose worker died, each from its checkpoint (default 3)",
+    )
+    p.add_argument("--no-report", action="store_true", help="skip the report at the end")
+    p.add_argument("-q", "--quiet", action="store_true")
+
+
+def _add_folder_commands(sub: Any) -> None:
+    """The commands on an experiment folder: ``report``, ``model-error``, ``compare`` and ``export``."""
     p = sub.add_parser("report", help="(re)build the report of an experiment folder")
     p.add_argument("--out", "-f", "--log-folder", required=True)
     p = sub.add_parser(
@@ -815,7 +649,63 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--with-logs", action="store_true", help="also copy each cell's SB3 progress.csv (losses, model fits, training return)"
     )
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The command-line parser of ``causaldyna-experiment``.
+
+    rl-zoo3's forms are accepted beside the runner's: ``-n`` / ``--n-timesteps`` for ``--timesteps``,
+    ``--seed`` for ``--seeds``, ``--algo`` for ``--algos``, ``-f`` / ``--log-folder`` for ``--out`` and
+    ``-params key:value`` for ``--hyperparams key=value``.
+    """
+    parser = _ArgumentParser(
+        prog=PROG, description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    sub = parser.add_subparsers(dest="protocol", required=True)
+    for protocol, help_text in (
+        ("ood", "out-of-distribution property (paper 5.2)"),
+        ("unbalanced", "unbalanced training distribution (paper 5.3)"),
+    ):
+        p = sub.add_parser(protocol, help=help_text)
+        _add_cell_arguments(p)
+        _add_evaluation_arguments(p)
+        _add_backend_arguments(p)
+    _add_folder_commands(sub)
     return parser
+
+
+def settings_from_args(args: argparse.Namespace, command: str) -> ExperimentSettings:
+    """The settings of an ``ood`` or ``unbalanced`` command line (parsed by :func:`build_parser`).
+
+    :param args: the parsed arguments.
+    :param command: the command line, recorded with every cell.
+    :raises ValueError: for a malformed ``--hyperparams`` item.
+    """
+    return ExperimentSettings(
+        args.protocol,
+        args.env,
+        args.out,
+        algos=args.algos,
+        seeds=args.seeds,
+        timesteps=args.timesteps,
+        hyperparams=parse_overrides(args.hyperparams),
+        n_jobs=args.n_jobs,
+        eval_freq=args.eval_freq,
+        eval_episodes=args.eval_episodes,
+        sweep_episodes=args.sweep_episodes,
+        checkpoint_freq=args.checkpoint_freq,
+        checkpoint_minutes=args.checkpoint_minutes,
+        device=args.device,
+        hyperparams_dir=args.hyperparams_dir,
+        command=command,
+        report=not args.no_report,
+        verbose=0 if args.quiet else 1,
+        backend=args.backend,
+        address=args.address,
+        cpus_per_cell=args.cpus_per_cell,
+        gpus_per_cell=args.gpus_per_cell,
+        max_retries=args.max_retries,
+    )
 
 
 def _fail(message: str, exc: BaseException | None = None, prog: str = PROG) -> int:
@@ -892,31 +782,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 0
         if args.protocol in ("export", "model-error", "compare"):
             return _analysis(args)
-        plan = prepare_experiment(
-            args.protocol,
-            args.env,
-            args.out,
-            algos=args.algos,
-            seeds=args.seeds,
-            timesteps=args.timesteps,
-            hyperparams=parse_overrides(args.hyperparams),
-            n_jobs=args.n_jobs,
-            eval_freq=args.eval_freq,
-            eval_episodes=args.eval_episodes,
-            sweep_episodes=args.sweep_episodes,
-            checkpoint_freq=args.checkpoint_freq,
-            checkpoint_minutes=args.checkpoint_minutes,
-            device=args.device,
-            hyperparams_dir=args.hyperparams_dir,
-            command=command,
-            report=not args.no_report,
-            verbose=0 if args.quiet else 1,
-            backend=args.backend,
-            address=args.address,
-            cpus_per_cell=args.cpus_per_cell,
-            gpus_per_cell=args.gpus_per_cell,
-            max_retries=args.max_retries,
-        )
+        plan = prepare_experiment(settings_from_args(args, command))
     except UsageError as exc:
         return _fail(str(exc))
     except RunnerError as exc:
