@@ -10,6 +10,7 @@ import gymnasium as gym
 import numpy as np
 import pandas as pd
 import pytest
+import torch as th
 from conftest import learned, tiny
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.env_util import make_vec_env
@@ -182,6 +183,24 @@ def test_auto_m_is_rebuilt_and_logged_at_every_refit(tmp_path):
     assert np.isfinite(last["model/disagreement_counterfactual"]) and np.isfinite(last["model/disagreement_factual"])
     console = (tmp_path / "log.txt").read_text()
     assert "mass=0.25" in console and "Choice(" not in console
+
+
+def test_the_branch_start_hook_only_intervenes_and_m_is_rebuilt_in_the_step_before_the_rollouts():
+    """_branch_start_states is a query: with "auto" it draws from M and changes nothing else (it rebuilt M before);
+    _prepare_rollouts, the step between a refit's fit and its rollouts, rebuilds M from the buffer."""
+    model = learned(tiny(env=gym.make("PuckMassUnbalanced-v0", **MIXED), counterfactual_space="auto", seed=0), 301)
+    space, logged = model.counterfactual_space, dict(model.logger.name_to_value)
+    states = th.as_tensor(model.replay_buffer.observations[:50, 0])
+    for _ in range(2):
+        out, n_cf = model._branch_start_states(states.clone())
+        assert n_cf == 10 and model.counterfactual_space is space and model.logger.name_to_value == logged
+        assert set(out[:n_cf, MASS].tolist()) <= set(space.distributions["mass"].values)
+    learned(model, 40, reset=False)  # more real data, no refit
+    assert model.counterfactual_space is space
+    model._prepare_rollouts()
+    rebuilt = model.counterfactual_space.distributions["mass"]
+    assert model.counterfactual_space is not space
+    assert rebuilt == auto_distribution(buffer_masses(model), real_episode_count(model.replay_buffer))
 
 
 def test_auto_m_of_a_continuous_property_lies_beyond_the_seen_range(record_branches):

@@ -6,6 +6,7 @@ import copy
 import numpy as np
 import pytest
 import torch as th
+from conftest import learned, tiny
 from stable_baselines3 import SAC
 from stable_baselines3.common.logger import configure
 
@@ -201,3 +202,51 @@ def test_actor_sample_without_grad_never_changes_its_input():
         th.manual_seed(2)
         assert th.equal(actor_sample(model.actor, x, with_log_prob=False)[0], ref)
     assert th.equal(x, before)
+
+
+def _kernels(model) -> list[tuple]:
+    """The (fused, foreach) flags of every SAC optimiser's parameter groups."""
+    opts = [model.actor.optimizer, model.critic.optimizer, model.ent_coef_optimizer]
+    return [(g.get("fused"), g.get("foreach")) for opt in opts for g in opt.param_groups]
+
+
+def test_the_optimiser_kernels_are_set_up_once_not_at_every_update(monkeypatch, tmp_path):
+    """The fused path's Adam kernels are installed where the optimisers are built and where load() / set_parameters()
+    replace their state (which restores the saved flags), never in train(); SB3's path keeps SB3's default kernels."""
+    import sb3_causaldyna.mbpo.mbpo as mbpo_module
+
+    calls = []
+    real = mbpo_module.set_optimizer_impl
+    monkeypatch.setattr(mbpo_module, "set_optimizer_impl", lambda opts, impl: calls.append(impl) or real(opts, impl))
+    model = tiny(seed=0, gradient_steps=1)
+    assert calls == ["fused"] and set(_kernels(model)) == {(True, None)}
+    learned(model, 330)
+    assert model._n_updates >= 30 and calls == ["fused"], "30 train() calls, no set-up among them"
+    model.save(tmp_path / "m.zip")
+    calls.clear()
+    loaded = CausalDyna.load(tmp_path / "m.zip")
+    assert calls == ["fused", "fused"] and set(_kernels(loaded)) == {(True, None)}  # _setup_model, set_parameters
+    # a file of the fused path loaded for SB3's path: SB3's kernels, not the flags saved with the optimiser state
+    assert set(_kernels(CausalDyna.load(tmp_path / "m.zip", fast_update=False))) == {(None, None)}
+    assert set(_kernels(tiny(seed=0, fast_update=False))) == {(None, None)}
+
+
+def test_sb3_path_samples_the_mix_without_swapping_the_replay_buffer(monkeypatch):
+    """SB3's SAC.train draws every batch from the real/model mix, while model.replay_buffer stays the real buffer
+    (earlier code swapped it for the mix for the length of the call), and its counters and logs land on the model."""
+    from sb3_causaldyna.common.batch_mix import MixedReplayView
+
+    model = tiny(seed=0, fast_update=False, gradient_steps=2)
+    real = model.replay_buffer
+    seen = []
+    sample = MixedReplayView.sample
+
+    def recording(view, batch_size, env=None):
+        seen.append((model.replay_buffer is real, view.real is real, view.model.size()))
+        return sample(view, batch_size, env)
+
+    monkeypatch.setattr(MixedReplayView, "sample", recording)
+    learned(model, 330)
+    assert len(seen) == 2 * 30 and all(is_real and of_real for is_real, of_real, _ in seen)
+    assert all(n_model > 0 for *_, n_model in seen), "model transitions in every batch after the first refit"
+    assert model._n_updates == 2 * 30 and model.logger.name_to_value["train/n_updates"] == 60

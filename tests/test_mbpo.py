@@ -3,6 +3,9 @@ model buffer refilled at each refit or kept FIFO, the rollout-length schedule, c
 SB3's parameter contract."""
 
 import copy
+import json
+import re
+import zipfile
 
 import gymnasium as gym
 import numpy as np
@@ -14,6 +17,7 @@ from stable_baselines3.common.logger import configure
 
 from sb3_causaldyna import MBPO, CausalDyna
 from sb3_causaldyna.common.dynamics.model import DynamicsModel
+from sb3_causaldyna.mbpo.rollout_schedule import RolloutLengthSchedule
 from sb3_causaldyna_envs.layout import ObservationLayout
 
 
@@ -205,7 +209,7 @@ def test_checkpoints_with_integer_elites_still_load():
 def test_rollout_length_schedule_is_mbpo_linear_rule_in_epochs_of_1000_steps(record_branches):
     model = learned(tiny(MBPO, seed=0, rollout_length=[1, 3, 2, 6], n_rollouts=None), 400)
     branches = record_branches(model)
-    lengths = [model._rollout_length_at(t) for t in (0, 999, 1000, 1999, 2000, 2500, 2999, 3000, 50_000)]
+    lengths = [model.rollout_schedule(t) for t in (0, 999, 1000, 1999, 2000, 2500, 2999, 3000, 50_000)]
     assert lengths == [2, 2, 2, 2, 4, 4, 4, 6, 6]
     assert model.model_stats["rollout_length"] == 2 and model.current_rollout_length == 2
     n_at_2 = model.n_rollouts
@@ -223,6 +227,26 @@ def test_rollout_length_schedule_is_mbpo_linear_rule_in_epochs_of_1000_steps(rec
 def test_bad_rollout_length_raises(value):
     with pytest.raises(ValueError, match="rollout_length="):
         CausalDyna("MlpPolicy", "PuckMass-v0", rollout_length=value)
+    with pytest.raises(ValueError, match=re.escape(f"rollout_length={value!r} must be an integer >= 1 or a schedule")):
+        RolloutLengthSchedule.from_value(value)
+
+
+def test_rollout_length_is_one_schedule_built_from_the_users_value(tmp_path):
+    """An integer or a 4-sequence (numpy integers too) is one RolloutLengthSchedule; the attribute keeps the given
+    form, which is what files save, and a loaded model answers K from the same schedule."""
+    constant = RolloutLengthSchedule.from_value(np.int64(3))
+    assert [constant(t) for t in (-1, 0, 999_999)] == [3, 3, 3] and constant.value == 3 and type(constant.value) is int
+    schedule = RolloutLengthSchedule.from_value([1, 3, 2, 6])
+    assert schedule.value == (1, 3, 2, 6) and schedule == RolloutLengthSchedule.from_value((1, 3, 2, 6))
+    model = tiny(MBPO, seed=0, rollout_length=[1, 3, 2, 6], n_rollouts=None)
+    assert model.rollout_length == (1, 3, 2, 6) and model.rollout_schedule == schedule
+    assert model.current_rollout_length == 2
+    model.save(tmp_path / "m.zip")
+    loaded = MBPO.load(tmp_path / "m.zip")
+    assert loaded.rollout_schedule == schedule and loaded.rollout_length == (1, 3, 2, 6)
+    with zipfile.ZipFile(tmp_path / "m.zip") as archive:
+        data = json.loads(archive.read("data"))
+    assert data["rollout_length"] == [1, 3, 2, 6] and "rollout_schedule" not in data, "built again on load, not saved"
 
 
 def test_model_buffer_keeps_the_rollouts_of_several_refits():

@@ -25,7 +25,8 @@ class CausalDyna(MBPO):
     properties ``m`` were replaced by counterfactual values ``m_CF`` drawn from ``M`` (the paper's
     Alg. 1). Since the model copies the properties through, ``m_CF`` stays fixed over all K steps of
     a branch. Everything else (refits, rollouts, the real/model batch mix) is MBPO's; the
-    intervention is the one hook :meth:`_branch_start_states`.
+    intervention is the one hook :meth:`_branch_start_states` (and ``"auto"``'s rebuild of ``M`` an explicit step
+    after each fit, :meth:`_prepare_rollouts`).
 
     ``M`` defaults to the env's test distributions (``env.unwrapped.test_distributions``: the unseen
     range, or the tail values, of its preset) and can differ from them. With
@@ -160,13 +161,17 @@ class CausalDyna(MBPO):
                 stacklevel=5,
             )
 
-    def _branch_start_states(self, states: th.Tensor) -> tuple[th.Tensor, int]:
-        """The paper's Alg. 1: the first ``round(counterfactual_ratio * n)`` start states get their
-        properties replaced by draws from ``M`` (in the env's observed units). With
-        ``counterfactual_space="auto"``, ``M`` is first rebuilt from the real replay buffer
-        (:meth:`update_counterfactual_space`): the hook runs once per refit, before its rollouts."""
+    def _prepare_rollouts(self) -> None:
+        """MBPO's step before a refit's rollouts (``K``, ``N_f``); with ``counterfactual_space="auto"``, ``M`` is
+        rebuilt there from the real replay buffer (:meth:`update_counterfactual_space`), for the rollouts to draw from."""
+        super()._prepare_rollouts()
         if self.auto_counterfactual_space and self.counterfactual_space is not None:
             self.update_counterfactual_space()
+
+    def _branch_start_states(self, states: th.Tensor) -> tuple[th.Tensor, int]:
+        """The paper's Alg. 1: the first ``round(counterfactual_ratio * n)`` start states get their
+        properties replaced by draws from ``M`` (in the env's observed units, from the model's random
+        generator); nothing else changes (``M`` of ``"auto"`` is rebuilt before, by :meth:`_prepare_rollouts`)."""
         n_cf = int(round(self.counterfactual_ratio * states.shape[0])) if self.counterfactual_space else 0
         if n_cf:
             states[:n_cf] = self.counterfactual_space.intervene(states[:n_cf], self._model_rng)

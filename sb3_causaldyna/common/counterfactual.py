@@ -37,10 +37,6 @@ class CounterfactualSpace:
     def __bool__(self) -> bool:
         return bool(self.distributions)
 
-    def __setstate__(self, state: dict) -> None:
-        # spaces pickled before observation_maps existed (models saved by earlier versions) observe as they are
-        object.__setattr__(self, "__dict__", {"observation_maps": {}, **state})
-
     def to_observation(self, name: str, values: np.ndarray) -> np.ndarray:
         """Observed values (float64) of physical values of property ``name``.
 

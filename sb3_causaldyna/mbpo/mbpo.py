@@ -7,15 +7,12 @@ from __future__ import annotations
 
 import copy
 import difflib
-import errno
 import io
-import json
 import math
 import os
 import pathlib
 import time
 import warnings
-import zipfile
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from typing import Any, ClassVar, TypeVar
 
@@ -24,7 +21,7 @@ import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3 import SAC
-from stable_baselines3.common.save_util import load_from_zip_file, open_path, recursive_getattr
+from stable_baselines3.common.save_util import load_from_zip_file, recursive_getattr
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule, TensorDict
 from stable_baselines3.common.vec_env import VecEnv
 
@@ -67,13 +64,17 @@ from sb3_causaldyna.common.transition_functions import (
     env_transition_fn,
     resolve_termination_fn,
 )
-
-#: Env steps per epoch of a rollout-length schedule (MBPO's epoch).
-ROLLOUT_SCHEDULE_EPOCH = 1000
-
-#: Attributes that files saved by version 0.1 (where MBPO was CausalDyna without counterfactual
-#: rollouts) hold for MBPO too; MBPO drops them when it loads such a file.
-_COUNTERFACTUAL_ATTRIBUTES = ("counterfactual_ratio", "counterfactual_space", "counterfactual_space_spec")
+from sb3_causaldyna.mbpo.rollout_schedule import RolloutLengthSchedule
+from sb3_causaldyna.mbpo.saved_files import (
+    FORMAT_VERSION_KEY,
+    SAVE_FORMAT_VERSION,
+    check_saved_file,
+    check_saved_parts,
+    migrate_saved_attributes,
+    saved_archive,
+    saved_format_version,
+    unreadable_part,
+)
 
 #: CausalDyna's options of ``counterfactual_space="auto"``, which MBPO refuses as it refuses ``counterfactual_space``.
 _AUTO_SPACE_KWARGS = ("counterfactual_temperature", "counterfactual_extension", "counterfactual_max_distinct")
@@ -255,7 +256,7 @@ class MBPO(SAC):
                     f"{name}={kwargs[name]!r}: {type(self).__name__} has no counterfactual rollouts; use CausalDyna for that"
                 )
         refuse_flat_model_arguments(kwargs)
-        rollout_length = _check_rollout_length(rollout_length)
+        rollout_schedule = RolloutLengthSchedule.from_value(rollout_length)
         model_settings = resolve_model_kwargs(model_kwargs)
         check_int("model_train_freq", model_train_freq, 1)
         check_int("model_retain_refits", model_retain_refits, 1)
@@ -274,7 +275,9 @@ class MBPO(SAC):
         if kwargs.get("optimize_memory_usage"):
             raise ValueError("optimize_memory_usage=True is not supported: the model is fit on (obs, next_obs) pairs")
 
-        self.rollout_length = rollout_length
+        #: ``rollout_length`` as given (saved in this form); :attr:`rollout_schedule` answers ``K``.
+        self.rollout_length = rollout_schedule.value
+        self.rollout_schedule = rollout_schedule
         self.property_indices_spec = None if property_indices is None else dict(property_indices)
         self.constant_indices_spec = None if constant_indices is None else [int(i) for i in constant_indices]
         self.clock_indices_spec = None if clock_indices is None else dict(clock_indices)
@@ -303,10 +306,14 @@ class MBPO(SAC):
         self.clocks: dict[int, tuple[float, float | None]] = {}
         self.use_env_reward = False
         self.n_rollouts = 0
-        self.current_rollout_length = rollout_length if isinstance(rollout_length, int) else rollout_length[2]
+        self.current_rollout_length = rollout_schedule(0)
         self._warned_no_termination = False
         self._warned_learning_starts = False
         self._warned_invalid_counterfactuals = False
+        #: The world model's random generator: ``None`` until ``_setup_model`` seeds it (``load()`` sets the saved one).
+        self._model_rng: np.random.Generator | None = None
+        #: The format of the attributes (``load()`` sets the file's, which ``_setup_model`` migrates).
+        self.save_format_version = SAVE_FORMAT_VERSION
         self._last_model_fit = -1
         self.n_model_fits = 0
         self.model_stats: dict[str, float] = {}
@@ -355,11 +362,11 @@ class MBPO(SAC):
         return env
 
     def _setup_model(self) -> None:
-        if not self.has_counterfactual_rollouts:
-            # What a file of version 0.1 holds for an MBPO there (CausalDyna without counterfactual
-            # rollouts); load() has refused the files whose rollouts were counterfactual.
-            for name in _COUNTERFACTUAL_ATTRIBUTES:
-                self.__dict__.pop(name, None)
+        # load(): the attributes SB3 set from a file of an older format brought to this one (a new model: nothing).
+        migrate_saved_attributes(self)
+        # Built again after load(), from the saved value (a schedule comes back from JSON as a list).
+        self.rollout_schedule = RolloutLengthSchedule.from_value(self.rollout_length)
+        self.rollout_length = self.rollout_schedule.value
         # Before SB3 builds the policy: a CNN (CnnPolicy, NatureCNN) fails inside a conv layer on a flat observation.
         name = type(self).__name__
         if not (isinstance(self.observation_space, spaces.Box) and len(self.observation_space.shape) == 1):
@@ -368,6 +375,7 @@ class MBPO(SAC):
             raise ValueError(f"action_space={self.action_space}: {name} needs a Box action space")
         _check_policy(name, self.policy_class, self.policy_kwargs)
         super()._setup_model()
+        self._setup_optimizer_kernels()
         if not self._metadata_resolved:
             self._resolve_env_metadata()
         elif self.env is not None:
@@ -405,7 +413,7 @@ class MBPO(SAC):
         )
         # load() restores the generator saved with the model (SB3 sets the saved attributes before
         # calling _setup_model): a resumed run continues the model's random stream.
-        if getattr(self, "_model_rng", None) is None:
+        if self._model_rng is None:
             self._model_rng = np.random.default_rng(self.seed)
         # The first fit, and the first after load(), runs to convergence (model_first_fit_*).
         self._first_fit_pending = True
@@ -450,7 +458,8 @@ class MBPO(SAC):
         :param force_reset: as SB3's.
         """
         super().set_env(env, force_reset=force_reset)
-        if getattr(self, "_metadata_resolved", False) and getattr(self, "dynamics_model", None) is not None:
+        # (No ensemble yet: a model built with _init_setup_model=False reads the env's metadata in _setup_model.)
+        if self._metadata_resolved and getattr(self, "dynamics_model", None) is not None:
             self._adopt_env_metadata()
 
     def _adopt_env_metadata(self) -> None:
@@ -535,17 +544,9 @@ class MBPO(SAC):
                 f"{self.derived_indices} but no {DERIVED_METHOD}(obs) to recompute them"
             )
         self.use_env_reward = self.env is not None and self._env_attr(REWARD_METHOD) is not None
-        k = self._rollout_length_at(0)
+        k = self.rollout_schedule(0)
         self.n_rollouts = self._default_n_rollouts(k) if self.n_rollouts_spec is None else int(self.n_rollouts_spec)
         self._metadata_resolved = True
-
-    def _rollout_length_at(self, timesteps: int) -> int:
-        """``K`` after ``timesteps`` env steps (constant, or MBPO's linear schedule over epochs)."""
-        if isinstance(self.rollout_length, int):
-            return self.rollout_length
-        start_epoch, end_epoch, start_len, end_len = self.rollout_length
-        progress = (timesteps // ROLLOUT_SCHEDULE_EPOCH - start_epoch) / (end_epoch - start_epoch)
-        return int(start_len + min(max(progress, 0.0), 1.0) * (end_len - start_len))
 
     def _default_n_rollouts(self, rollout_length: int) -> int:
         n_envs = self.n_envs or 1
@@ -639,22 +640,18 @@ class MBPO(SAC):
         mixed = MixedReplayView(self.replay_buffer, self.model_buffer, self.real_ratio, self.gamma)
         start = time.perf_counter()
         with self._autocast(), self._float32_outputs():
-            if self.fast_update and fast_path_supported(self)[0]:
-                set_optimizer_impl([self.actor.optimizer, self.critic.optimizer, self.ent_coef_optimizer], "fused")
+            if self._uses_fused_update():
                 batches = mixed.sample_batches(gradient_steps, batch_size, self._vec_normalize_env) if gradient_steps > 0 else []
                 fused_sac_train(self, gradient_steps, batch_size, batches=batches)
             else:
-                # SB3's SAC.train samples from self.replay_buffer: the mixed view stands in for it.
-                real_buffer = self.replay_buffer
-                self.replay_buffer = mixed  # type: ignore[assignment]
+                # SB3's SAC.train samples self.replay_buffer: it runs on the model as seen with the mixed view for
+                # its replay buffer, so that it samples the mix while the model's replay_buffer stays the real one.
                 try:
-                    super().train(gradient_steps, batch_size)
+                    super().train.__func__(_WithReplayBuffer(self, mixed), gradient_steps, batch_size)
                 except ValueError as exc:
                     # SB3's actor builds a torch Normal, which refuses a NaN mean naming no cause: name it.
                     raise_if_update_non_finite(self, gradient_steps, {}, cause=exc, counted=False)
                     raise
-                finally:
-                    self.replay_buffer = real_buffer
                 if gradient_steps > 0:
                     # SB3 logged the call's mean losses (host floats): one synchronisation more per call, for the screen.
                     logged = {
@@ -667,6 +664,18 @@ class MBPO(SAC):
         at_start = getattr(self, "_timings_at_learn_start", {})  # train() called outside learn(): the totals
         for key, seconds in self.timings.items():
             self.logger.record(f"time/{key}_s", seconds - at_start.get(key, 0.0))
+
+    def _uses_fused_update(self) -> bool:
+        """Whether the SAC updates run :func:`~sb3_causaldyna.common.fused_sac.fused_sac_train`: ``fast_update``, and
+        nothing it does not reproduce (gSDE, batch norm)."""
+        return self.fast_update and fast_path_supported(self)[0]
+
+    def _setup_optimizer_kernels(self) -> None:
+        """Put the SAC optimisers on the kernels of the update that steps them: the fused Adam kernel for
+        :meth:`_uses_fused_update`, else SB3's default. Once where the optimisers are built (``_setup_model``) and
+        where their state is replaced (``set_parameters``, which ``load()`` calls, restores the saved kernel flags)."""
+        impl = "fused" if self._uses_fused_update() else "default"
+        set_optimizer_impl([self.actor.optimizer, self.critic.optimizer, self.ent_coef_optimizer], impl)
 
     @property
     def compute_dtype(self) -> th.dtype | None:
@@ -735,7 +744,7 @@ class MBPO(SAC):
         self._last_model_fit = self.num_timesteps
         self.n_model_fits += 1
         start = time.perf_counter()
-        self._update_rollout_length()
+        self._prepare_rollouts()
         rollout_stats = self.generate_rollouts(obs)
         self.timings["rollout"] += time.perf_counter() - start
         self._model_buffer_stale = False
@@ -763,9 +772,11 @@ class MBPO(SAC):
             )
         self.logger.record("model/elites", " ".join(map(str, fit.elites)), exclude=("tensorboard", "csv", "json"))
 
-    def _update_rollout_length(self) -> None:
-        """Set ``K`` (and, by default, ``N_f``) for this refit; resize the model buffer to match."""
-        self.current_rollout_length = self._rollout_length_at(self.num_timesteps)
+    def _prepare_rollouts(self) -> None:
+        """The step between a refit's fit and its rollouts: set what the rollouts draw from. MBPO: ``K`` (and, by
+        default, ``N_f``) for this refit, the model buffer resized to match; CausalDyna also rebuilds ``M`` there
+        (``counterfactual_space="auto"``)."""
+        self.current_rollout_length = self.rollout_schedule(self.num_timesteps)
         if self.n_rollouts_spec is None:
             self.n_rollouts = self._default_n_rollouts(self.current_rollout_length)
         self.model_buffer.resize(self._model_buffer_capacity())
@@ -874,8 +885,9 @@ class MBPO(SAC):
         factual = 1.0 - (counts.started - counts.started_counterfactual) / (n - n_cf) if n > n_cf else None
         if share < 0.5 or (factual is not None and factual >= 0.5):
             return
-        if getattr(self, "_warned_invalid_counterfactuals", False):
+        if self._warned_invalid_counterfactuals:
             return
+        # (M is CausalDyna's: MBPO has none, though a subclass's hook may mark branches counterfactual without one.)
         space = getattr(self, "counterfactual_space", None)
         compared = "" if factual is None else f"; of the factual ones {factual:.0%}"
         warnings.warn(
@@ -981,6 +993,7 @@ class MBPO(SAC):
             except (RuntimeError, ValueError) as exc:
                 raise type(exc)(f"{name}: {part!r} does not fit the model, nothing was changed: {exc}") from exc
         super().set_parameters(params, exact_match=exact_match, device=device)
+        self._setup_optimizer_kernels()
 
     def _excluded_save_params(self) -> list[str]:
         # _reward_fn / _termination may hold the env's bound methods: resolved again at every refit.
@@ -993,6 +1006,7 @@ class MBPO(SAC):
             "_termination",
             "_derive_fn",
             "_timings_at_learn_start",
+            "rollout_schedule",  # built again from rollout_length
         ]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
@@ -1011,9 +1025,13 @@ class MBPO(SAC):
         **kwargs: Any,
     ) -> SelfMBPO:
         """SB3's ``load``, refusing a file of the other algorithm: an MBPO file does not load as
-        CausalDyna, nor a CausalDyna file with counterfactual rollouts as MBPO. (Files of version 0.1,
-        where MBPO was CausalDyna without counterfactual rollouts, load into either.) A file without
-        the world model (e.g. SAC's) is refused, naming the missing part.
+        CausalDyna, nor a CausalDyna file as MBPO. (Files of version 0.1, where MBPO was CausalDyna
+        without counterfactual rollouts, load into either.) A file without the world model (e.g. SAC's)
+        is refused, naming the missing part.
+
+        The file's format version (``save_format_version`` in its data, see :mod:`~sb3_causaldyna.mbpo.saved_files`)
+        is read first: a newer format than this code reads is refused, naming both versions; an older one is
+        migrated to the current attributes.
 
         With ``env``, the env's metadata (reward function, properties, test distributions, clocks)
         is read again, as at construction (see :meth:`_adopt_env_metadata`): a different ``M`` or
@@ -1034,10 +1052,12 @@ class MBPO(SAC):
         settings = resolve_model_kwargs(given)
         kwargs.update({attribute_name(key): settings[key] for key in given})
         if isinstance(path, (str, os.PathLike)):
-            _check_saved_file(cls.__name__, path)
-        saved = _saved_archive(path)
+            check_saved_file(cls.__name__, path)
+        saved = saved_archive(path)
         if saved is not None:
-            cls._check_saved_parts(*saved, path)
+            # The file's format version (refusing a newer one) goes to _setup_model, which migrates an older one.
+            kwargs[FORMAT_VERSION_KEY] = saved_format_version(saved[0], path)
+            check_saved_parts(cls, *saved, path)
         try:
             model = super().load(
                 path,
@@ -1049,7 +1069,7 @@ class MBPO(SAC):
                 **kwargs,
             )
         except Exception as exc:
-            damaged = _unreadable_part(path) if isinstance(path, (str, os.PathLike)) else None
+            damaged = unreadable_part(path) if isinstance(path, (str, os.PathLike)) else None
             if damaged is None:
                 raise
             raise ValueError(
@@ -1061,49 +1081,25 @@ class MBPO(SAC):
             model.model_kwargs = {**(model.model_kwargs or {}), **given}
         return model
 
-    @classmethod
-    def _check_saved_parts(cls, data: dict[str, Any], names: list[str], path: Any) -> None:
-        """Refuse a file without the world model, or of the other algorithm (:meth:`_check_saved_algorithm`).
 
-        :param data: the file's ``data`` (JSON as saved).
-        :param names: the names of the parts of the file.
-        :param path: the file, for the message.
-        """
-        if "model_train_freq" not in data:
-            policy = data.get("policy_class")
-            module = policy.get("__module__", "?") if isinstance(policy, dict) else "?"
-            raise ValueError(
-                f"{path}: this file holds no MBPO / CausalDyna model (its data has no model_train_freq, its policy "
-                f"comes from {module}): it was saved by another algorithm; {cls.__name__}.load() cannot load it, load "
-                "it with that algorithm's class (e.g. SAC.load())"
-            )
-        missing = [part for part in ("dynamics_model.pth", "model_optimizer.pth") if part not in names]
-        if missing:
-            raise ValueError(
-                f"{path}: this file has no {' and no '.join(missing)} (the world model's ensemble and its optimiser "
-                f"state), which {cls.__name__}.load() needs; it holds {sorted(names)}"
-            )
-        cls._check_saved_algorithm({k: data[k] for k in ("counterfactual_ratio", "counterfactual_space_spec") if k in data}, path)
+class _WithReplayBuffer:
+    """``model`` with ``replay_buffer`` standing for another buffer: every other attribute, read or written, is the
+    model's. SB3's ``SAC.train`` runs on it to sample the real/model mix (``self.replay_buffer.sample``) while it
+    updates the model's networks, counters and logger; the model itself is not changed to do so.
 
-    @classmethod
-    def _check_saved_algorithm(cls, saved: dict[str, Any], path: Any) -> None:
-        """Refuse a file of the other algorithm.
+    :param model: the algorithm.
+    :param replay_buffer: what ``replay_buffer`` is here (the :class:`~sb3_causaldyna.common.batch_mix.MixedReplayView`).
+    """
 
-        :param saved: the file's ``counterfactual_ratio`` and ``counterfactual_space_spec`` (JSON as saved), where it has them.
-        :param path: the file, for the message.
-        """
-        if cls.has_counterfactual_rollouts and "counterfactual_ratio" not in saved:
-            raise ValueError(
-                f"{path}: this file holds an MBPO model (it has no counterfactual_ratio); {cls.__name__} cannot load "
-                "it: load it with MBPO.load()"
-            )
-        if not cls.has_counterfactual_rollouts and "counterfactual_ratio" in saved and not _no_counterfactuals(saved):
-            spec = saved.get("counterfactual_space_spec")
-            shown = "a mapping" if isinstance(spec, dict) else repr(spec)
-            raise ValueError(
-                f"{path}: this file holds a CausalDyna model (counterfactual_ratio={saved['counterfactual_ratio']!r}, "
-                f"counterfactual_space={shown}); {cls.__name__} has no counterfactual rollouts: load it with CausalDyna.load()"
-            )
+    def __init__(self, model: SAC, replay_buffer: Any):
+        object.__setattr__(self, "_model", model)
+        object.__setattr__(self, "replay_buffer", replay_buffer)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._model, name)
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        setattr(self._model, name, value)
 
 
 def _clock_map(clocks: Mapping[Any, Any]) -> dict[int, tuple[float, float | None]]:
@@ -1114,81 +1110,6 @@ def _clock_map(clocks: Mapping[Any, Any]) -> dict[int, tuple[float, float | None
 def _feature_map(features: Mapping[Any, Any]) -> dict[int, tuple[str, float, float]]:
     """Input features as ``index -> (kind, scale, offset)`` (saved through JSON by SB3: string keys, lists)."""
     return {int(i): (str(kind), float(scale), float(offset)) for i, (kind, scale, offset) in features.items()}
-
-
-def _no_counterfactuals(saved: Mapping[str, Any]) -> bool:
-    """Whether saved counterfactual settings are MBPO's of version 0.1 (``counterfactual_ratio=0``, no ``M``)."""
-    return saved.get("counterfactual_ratio") == 0 and saved.get("counterfactual_space_spec") is None
-
-
-def _zip_candidates(path: str | os.PathLike) -> list[pathlib.Path]:
-    """The files SB3's ``load(path)`` tries: ``path``, then ``path.zip``."""
-    return [pathlib.Path(path), pathlib.Path(f"{os.fspath(path)}.zip")]
-
-
-def _check_saved_file(owner: str, path: str | os.PathLike) -> None:
-    """Refuse a saved model that is missing, not a zip file (truncated, damaged) or holds a damaged part.
-
-    :param owner: the class that loads, for the message.
-    :param path: the path given to ``load()``.
-    :raises FileNotFoundError: when neither ``path`` nor ``path.zip`` exists (SB3 names ``path.zip.zip``).
-    :raises ValueError: naming the file and what is wrong with it.
-    """
-    found = next((p for p in _zip_candidates(path) if p.is_file()), None)
-    if found is None:
-        also = "" if os.fspath(path).endswith(".zip") else f" (nor {os.fspath(path)}.zip)"
-        raise FileNotFoundError(errno.ENOENT, f"{owner}.load(): no such file: {os.fspath(path)!r}{also}")
-    size = found.stat().st_size
-    try:
-        with zipfile.ZipFile(found) as archive:
-            names = archive.namelist()
-            # (A truncated file can show the directory of a torch part inside it, a zip itself: no 'data'.)
-            if "data" not in names:
-                raise ValueError(f"{found}: truncated or damaged ({size} bytes): its zip directory lists no 'data' part")
-            bad = archive.testzip()
-    except zipfile.BadZipFile as exc:
-        raise ValueError(f"{found}: not a zip file ({size} bytes): truncated, damaged, or not saved by save() ({exc})") from None
-    if bad is not None:
-        raise ValueError(f"{found}: damaged: its part {bad!r} does not match its checksum (CRC); load an earlier copy")
-
-
-def _unreadable_part(path: str | os.PathLike) -> tuple[str, str] | None:
-    """The first ``.pth`` part of a saved model that torch cannot load (weights only), and why; ``None`` if all load."""
-    found = next((p for p in _zip_candidates(path) if p.is_file()), None)
-    if found is None:
-        return None
-    try:
-        with zipfile.ZipFile(found) as archive:
-            for name in archive.namelist():
-                if name.endswith(".pth"):
-                    try:
-                        th.load(io.BytesIO(archive.read(name)), map_location="cpu", weights_only=True)
-                    except Exception as exc:
-                        # The first sentence only: torch's message goes on to suggest loading unsafely.
-                        return name, f"{type(exc).__name__}: {str(exc).split('. ')[0].splitlines()[0][:160]}"
-    except (OSError, zipfile.BadZipFile):
-        return None
-    return None
-
-
-def _saved_archive(path: Any) -> tuple[dict[str, Any], list[str]] | None:
-    """A saved model's ``data`` (JSON, nothing deserialised) and the names of the file's parts, or
-    ``None`` when the file cannot be read that way (SB3's ``load`` then says why)."""
-    try:
-        file = open_path(path, "r", verbose=0, suffix="zip")
-    except (OSError, ValueError):
-        return None
-    try:
-        with zipfile.ZipFile(file) as archive:
-            data, names = json.loads(archive.read("data")), archive.namelist()
-    except (KeyError, ValueError, zipfile.BadZipFile):
-        return None
-    finally:
-        if isinstance(path, (str, pathlib.Path)):
-            file.close()
-        else:
-            file.seek(0)
-    return (data, names) if isinstance(data, dict) else None
 
 
 def _check_env_id(name: str, policy_aliases: Mapping[str, Any]) -> None:
@@ -1248,22 +1169,3 @@ def _check_sac_settings(model: SAC) -> None:
         )
     check_range("tau", model.tau, 0.0, 1.0, "in (0, 1] (the soft update coefficient; 1: copy the critic)", low_open=True)
     check_range("gamma", model.gamma, 0.0, 1.0, "in [0, 1] (the discount factor)")
-
-
-def _check_rollout_length(value: Any) -> int | tuple[int, int, int, int]:
-    """``rollout_length``: an integer >= 1, or MBPO's ``[start_epoch, end_epoch, start_length, end_length]``."""
-    if isinstance(value, (int, np.integer)) and not isinstance(value, bool):
-        check_int("rollout_length", value, 1)
-        return int(value)
-    message = (
-        f"rollout_length={value!r} must be an integer >= 1 or a schedule [start_epoch, end_epoch, start_length, "
-        "end_length] of integers with 0 <= start_epoch < end_epoch and lengths >= 1"
-    )
-    if not isinstance(value, Sequence) or isinstance(value, str) or len(value) != 4:
-        raise ValueError(message)
-    if any(isinstance(v, bool) or not isinstance(v, (int, np.integer)) for v in value):
-        raise ValueError(message)
-    start_epoch, end_epoch, start_len, end_len = (int(v) for v in value)
-    if not (0 <= start_epoch < end_epoch and start_len >= 1 and end_len >= 1):
-        raise ValueError(message)
-    return start_epoch, end_epoch, start_len, end_len
