@@ -11,6 +11,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import gymnasium as gym
 import pytest
 import torch as th
 from stable_baselines3 import SAC
@@ -57,6 +58,8 @@ def mujoco_log_in_tmp(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path
 
 def tiny(cls: type = CausalDyna, env: Any = "PuckMass-v0", **kwargs: Any) -> Any:
     """A tiny ``cls`` (CausalDyna, MBPO or SAC) on ``env``; ``kwargs`` override the tiny settings."""
+    if isinstance(env, str):  # an env object: the constructor's defaults under TINY, not the task's settings
+        env = gym.make(env)
     # model_kwargs given here update the tiny ones key by key (as the front-ends' overrides do).
     return cls("MlpPolicy", env, **merge_overrides(TINY_SAC if cls is SAC else TINY, kwargs))
 

@@ -211,7 +211,8 @@ def _learn(model: Any, steps: int, reset: bool = True) -> Any:
 
 def causaldyna_puck() -> Any:
     """CausalDyna on PuckMass-v0: first fit, one warm refit, counterfactual branches, PuckMass' clock."""
-    return _learn(CausalDyna("MlpPolicy", "PuckMass-v0", seed=1, counterfactual_ratio=0.25, **TINY), 450)
+    # An env object, not the id: the pinned runs hold the constructor's defaults, not the task's settings.
+    return _learn(CausalDyna("MlpPolicy", gym.make("PuckMass-v0"), seed=1, counterfactual_ratio=0.25, **TINY), 450)
 
 
 def causaldyna_puck_resumed() -> Any:
@@ -231,7 +232,7 @@ def mbpo_puck() -> Any:
     buffer of two refits, MBPO's early-stopping rule and one-pass epochs."""
     kwargs = {**TINY, "rollout_length": [0, 1, 2, 3], "n_rollouts": None, "model_retain_refits": 2}
     kwargs["model_kwargs"] = {**TINY["model_kwargs"], "prefit_baseline": False, "epoch_size": None}
-    return _learn(MBPO("MlpPolicy", "PuckMass-v0", seed=2, **kwargs), 450)
+    return _learn(MBPO("MlpPolicy", gym.make("PuckMass-v0"), seed=2, **kwargs), 450)
 
 
 def causaldyna_unbalanced_sb3_update() -> Any:

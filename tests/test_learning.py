@@ -46,7 +46,8 @@ def random_baseline():
 @pytest.mark.parametrize("cls", [CausalDyna, MBPO, SAC])
 def test_short_training_improves_return_and_success(cls, random_baseline):
     kwargs = COMMON if cls is SAC else {**COMMON, **MODEL}
-    model = cls("MlpPolicy", "PuckMass-v0", seed=0, **kwargs)
+    # an env object: the settings below are the test's, not the task's (SAC takes the id either way)
+    model = cls("MlpPolicy", gym.make("PuckMass-v0"), seed=0, **kwargs)
     model.learn(STEPS)
     ret, fsr = evaluate(lambda obs: model.predict(obs, deterministic=True)[0])
     random_ret, random_fsr = random_baseline

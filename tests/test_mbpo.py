@@ -296,7 +296,7 @@ def _same(a, b):
     return a == b
 
 
-@pytest.mark.parametrize("fault", ["ensemble shape", "missing part", "unknown part", "optimizer groups"])
+@pytest.mark.parametrize("fault", ["ensemble shape", "missing part", "unknown part", "optimizer groups", "nan"])
 def test_set_parameters_that_fails_changes_nothing(fault):
     """Validated first, applied after: a failing set_parameters leaves the policy, the ensemble, its
     normalisers and the optimisers as they were (SB3 replaced the policy and the model's normalisers first)."""
@@ -312,6 +312,8 @@ def test_set_parameters_that_fails_changes_nothing(fault):
         del params["model_optimizer"]
     elif fault == "unknown part":
         params["no_such_part"] = {}
+    elif fault == "nan":  # a NaN weight would make every prediction NaN (issue 37)
+        next(iter(params["policy"].values())).view(-1)[0] = float("nan")
     else:
         params["model_optimizer"]["param_groups"].append(dict(params["model_optimizer"]["param_groups"][0]))
     with pytest.raises((RuntimeError, ValueError), match="nothing was changed"):

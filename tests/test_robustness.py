@@ -461,3 +461,14 @@ def test_an_env_breaking_the_step_contract_is_named_before_sb3s_wrappers_fail(cl
     model = tiny(cls, wrapper(gym.make("PuckMass-v0")), learning_starts=10)
     with pytest.raises(ValueError, match=match):
         learned(model, 20)
+
+
+@pytest.mark.parametrize("cls", MODEL_BASED)
+def test_load_checks_the_sac_settings_it_sets(cls, tmp_path):
+    """SB3's load sets keyword arguments as attributes, past __init__: the same checks refuse them (issue 37)."""
+    tiny(cls).save(tmp_path / "m.zip")
+    with pytest.raises(ValueError, match=r"^gradient_steps=0 must be an integer >= 1"):
+        cls.load(tmp_path / "m.zip", gradient_steps=0)
+    with pytest.raises(ValueError, match=r"gamma"):
+        cls.load(tmp_path / "m.zip", gamma=1.5)
+    assert cls.load(tmp_path / "m.zip", gradient_steps=3).gradient_steps == 3

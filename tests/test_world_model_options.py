@@ -169,11 +169,13 @@ def small(**model_kwargs: Any) -> dict[str, Any]:
 )
 def test_bad_model_options_are_refused(kwargs, match):
     with pytest.raises(ValueError, match=match):
-        MBPO("PuckMass-v0", **merge_overrides(SMALL, kwargs))
+        MBPO(gym.make("PuckMass-v0"), **merge_overrides(SMALL, kwargs))
 
 
 def test_causaldyna_with_a_linear_model_saves_and_loads_its_structure(tmp_path):
-    model = CausalDyna("PuckMass-v0", **small(property_features="env", property_structure="linear", reward_from="mean"), seed=0)
+    model = CausalDyna(
+        gym.make("PuckMass-v0"), **small(property_features="env", property_structure="linear", reward_from="mean"), seed=0
+    )
     mass = gym.make("PuckMass-v0").unwrapped.observation_layout.index("mass")
     assert model.linear_features == {mass: ("inverse", 1.0, 0.0)} and model.input_features == {}
     model.learn(600)
@@ -189,7 +191,7 @@ def test_causaldyna_with_a_linear_model_saves_and_loads_its_structure(tmp_path):
 
 def test_reinit_freq_starts_the_ensemble_afresh_and_fits_it_to_convergence():
     model = MBPO(
-        "PuckMass-v0",
+        gym.make("PuckMass-v0"),
         **small(first_fit_max_epochs=7, reinit_freq=2),
         model_train_freq=100,
         seed=0,
@@ -243,12 +245,12 @@ def test_derived_entries_are_recomputed_not_predicted():
 
 
 def test_trifinger_fingertips_are_the_forward_kinematics_of_the_predicted_joints():
-    model = MBPO("PushingMass-v0", **small(derived_entries="env"))
+    model = MBPO(gym.make("PushingMass-v0"), **small(derived_entries="env"))
     env = model.env.envs[0].unwrapped
     layout = env.observation_layout
     tips, joints = layout.slice("fingertip_positions"), layout.slice("joint_positions")
     assert model.derived_indices == list(range(tips.start, tips.stop))
-    assert model.dynamics_model.n_dynamic == MBPO("PushingMass-v0", **SMALL).dynamics_model.n_dynamic - 9
+    assert model.dynamics_model.n_dynamic == MBPO(gym.make("PushingMass-v0"), **SMALL).dynamics_model.n_dynamic - 9
     obs = th.as_tensor(np.stack([env.reset(seed=s)[0] for s in range(8)]))
     model._resolve_transition_fns()
     pred, _, _ = model.dynamics_model.predictor(derive=model._derive_fn).step(obs, th.zeros(8, 9))
@@ -258,16 +260,16 @@ def test_trifinger_fingertips_are_the_forward_kinematics_of_the_predicted_joints
     np.testing.assert_allclose(physical[:, tips], fingertip_positions(physical[:, joints]), atol=1e-5)
     assert not np.allclose(pred[:, joints].numpy(), obs[:, joints].numpy()), "an untrained model moves the joints"
     with pytest.raises(ValueError, match="model_kwargs\\['derived_entries'\\]='all'"):
-        MBPO("PushingMass-v0", **small(derived_entries="all"))
+        MBPO(gym.make("PushingMass-v0"), **small(derived_entries="all"))
 
 
 def test_options_with_nothing_to_act_on_warn():
     with pytest.warns(
         UserWarning, match="model_kwargs\\['derived_entries'\\]='env' \\(the env layout declares no derived entry\\)"
     ):
-        MBPO("PuckMass-v0", **small(derived_entries="env"))
+        MBPO(gym.make("PuckMass-v0"), **small(derived_entries="env"))
     with pytest.warns(UserWarning, match="model_kwargs\\['property_features'\\]=\\{'mass': 'identity'\\}"):
-        MBPO("PuckMass-v0", **small(property_features={"mass": "identity"}))
+        MBPO(gym.make("PuckMass-v0"), **small(property_features={"mass": "identity"}))
 
 
 # ------------------------------------------------------------------------------------- model_kwargs
@@ -278,19 +280,21 @@ def test_former_flat_model_arguments_are_refused_with_a_pointer(cls, tmp_path):
     with pytest.raises(ValueError, match=r"^ensemble_size=3: .*model_kwargs=dict\(ensemble_size=3\)$"):
         cls("PuckMass-v0", ensemble_size=3)
     with pytest.raises(ValueError, match=r"unknown key 'model_patience'; did you mean 'patience'\?"):
-        cls("PuckMass-v0", model_kwargs=dict(model_patience=3))
+        cls(gym.make("PuckMass-v0"), model_kwargs=dict(model_patience=3))
     with pytest.raises(ValueError, match=r"unknown key 'epoch_sise'; did you mean 'epoch_size'\?"):
-        cls("PuckMass-v0", model_kwargs=dict(epoch_sise=3))
+        cls(gym.make("PuckMass-v0"), model_kwargs=dict(epoch_sise=3))
     with pytest.raises(ValueError, match=r"model_kwargs=\[\('patience', 3\)\] must be a dict"):
-        cls("PuckMass-v0", model_kwargs=[("patience", 3)])
-    model = cls("PuckMass-v0", **small())
+        cls(gym.make("PuckMass-v0"), model_kwargs=[("patience", 3)])
+    model = cls(gym.make("PuckMass-v0"), **small())
     model.save(tmp_path / "m.zip")
     with pytest.raises(ValueError, match=r"^model_patience=3: .*model_kwargs=dict\(patience=3\)$"):
         cls.load(tmp_path / "m.zip", model_patience=3)
 
 
 def test_model_kwargs_set_the_model_and_its_fit_and_load_can_change_the_fit(tmp_path):
-    model = MBPO("PuckMass-v0", **small(ensemble_size=4, n_elites=3, epoch_size=None, patience=3, learning_rate=np.float32(1e-3)))
+    model = MBPO(
+        gym.make("PuckMass-v0"), **small(ensemble_size=4, n_elites=3, epoch_size=None, patience=3, learning_rate=np.float32(1e-3))
+    )
     ensemble = model.dynamics_model.ensemble
     assert (ensemble.n_members, model.n_elites, model.model_epoch_size, model.model_patience) == (4, 3, None, 3)
     assert [layer.weight.shape[-1] for layer in ensemble.hidden] == [16, 16]

@@ -15,6 +15,7 @@ from sb3_causaldyna.common.checks import check_int, check_range, is_number
 from sb3_causaldyna.common.counterfactual import CounterfactualSpace
 from sb3_causaldyna.common.observation_roles import AUTO, FROM_ENV
 from sb3_causaldyna.common.real_buffer import real_episode_count, real_transitions
+from sb3_causaldyna.hyperparams.task_settings import with_task_settings
 from sb3_causaldyna.mbpo.mbpo import MBPO
 from sb3_causaldyna_envs.properties import DistributionLike
 
@@ -60,6 +61,7 @@ class CausalDyna(MBPO):
 
     has_counterfactual_rollouts: ClassVar[bool] = True
 
+    @with_task_settings
     def __init__(
         self,
         policy: Any = "MlpPolicy",

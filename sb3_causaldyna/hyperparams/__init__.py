@@ -2,5 +2,6 @@
 
 The rl-zoo3 YAML files lie in this folder (``<algo>.yml``: env id -> entry; ``mujoco/`` for
 ``benchmarks/mbpo_mujoco.py``), and :mod:`~sb3_causaldyna.hyperparams.schema` holds the rules both
-front-ends read them by. The algorithms do not import it: they take plain constructor arguments.
+front-ends read them by; :mod:`~sb3_causaldyna.hyperparams.task_settings` gives the Python API the same
+settings per registered task (``CausalDyna("PuckMass-v0")``).
 """

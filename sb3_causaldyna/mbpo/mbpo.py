@@ -45,6 +45,7 @@ from sb3_causaldyna.common.non_finite import (
     SAC_LOSSES,
     NonFiniteError,
     check_update,
+    non_finite_tensors,
     parameter_screen,
     raise_if_update_non_finite,
     refuse_non_finite_save,
@@ -64,6 +65,7 @@ from sb3_causaldyna.common.transition_functions import (
     env_transition_fn,
     resolve_termination_fn,
 )
+from sb3_causaldyna.hyperparams.task_settings import with_task_settings
 from sb3_causaldyna.mbpo.rollout_schedule import RolloutLengthSchedule
 from sb3_causaldyna.mbpo.saved_files import (
     FORMAT_VERSION_KEY,
@@ -221,6 +223,7 @@ class MBPO(SAC):
         "dynamics_model.ensemble.holdout_error",
     )
 
+    @with_task_settings
     def __init__(
         self,
         policy: str | type = "MlpPolicy",
@@ -964,6 +967,7 @@ class MBPO(SAC):
             ``get_parameters()`` returns.
         :param exact_match: as SB3's: every part and every entry must be given (else only the given ones change).
         :param device: where a file's tensors are loaded.
+        :raises NonFiniteError: when a tensor given holds a NaN or inf (the model's bounds may be infinite).
         """
         if isinstance(load_path_or_dict, dict):
             params = load_path_or_dict
@@ -977,6 +981,11 @@ class MBPO(SAC):
                 f"{name}: the parts given do not match the model's (missing: {missing}, unknown: {unknown}; expected "
                 f"{sorted(expected)}): nothing was changed"
             )
+        # The same rule as save(): a NaN or inf would make every prediction NaN (bounds may be infinite).
+        bad = non_finite_tensors(params, skip=self.infinite_by_design)
+        if bad:
+            shown = "; ".join(bad[:5]) + (f" and {len(bad) - 5} more" if len(bad) > 5 else "")
+            raise NonFiniteError(f"{name}: the parameters given hold non-finite values ({shown}): nothing was changed")
         objects = {}
         for part in params:
             try:
@@ -1079,6 +1088,8 @@ class MBPO(SAC):
             ) from exc
         if given:
             model.model_kwargs = {**(model.model_kwargs or {}), **given}
+        # SB3's load sets keyword arguments as attributes, past __init__'s checks: the same checks here.
+        _check_sac_settings(model)
         return model
 
 

@@ -1,0 +1,75 @@
+"""The Python API takes a registered task's settings as the front-ends do (issue 36 item 1)."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import pytest
+
+from sb3_causaldyna import MBPO, CausalDyna
+from sb3_causaldyna.hyperparams.schema import read_entry
+from sb3_causaldyna.hyperparams.task_settings import algorithm_name, task_settings
+
+
+def test_an_env_id_gets_the_tasks_settings_and_an_env_object_the_constructors():
+    entry = read_entry("causaldyna", "PuckMass-v0")
+    by_id = CausalDyna("PuckMass-v0", device="cpu")
+    by_object = CausalDyna(gym.make("PuckMass-v0"), device="cpu")
+    # the entry's values, which differ from the constructor's defaults (else this test could not fail)
+    assert (by_id.learning_rate, by_id.gamma, by_id.gradient_steps) == (
+        entry["learning_rate"],
+        entry["gamma"],
+        entry["gradient_steps"],
+    )
+    assert (by_object.learning_rate, by_object.gamma, by_object.gradient_steps) == (1e-4, 0.99, 5)
+    assert by_id.policy_kwargs["net_arch"] == [64, 64] and by_object.policy_kwargs.get("net_arch") is None
+    assert by_id.ensemble_size == entry["model_kwargs"]["ensemble_size"] == 5 and by_object.ensemble_size == 7
+    assert by_id.model_property_structure == "linear" and by_object.model_property_structure == "input"
+    # both spellings name the task
+    assert CausalDyna("MlpPolicy", "PuckMass-v0", device="cpu").gamma == entry["gamma"]
+
+
+def test_an_argument_passed_wins_and_model_kwargs_update_the_entry_key_by_key():
+    model = MBPO("PuckMass-v0", gamma=0.9, learning_starts=123, model_kwargs=dict(ensemble_size=4, n_elites=2), device="cpu")
+    assert (model.gamma, model.learning_starts) == (0.9, 123)
+    assert (model.ensemble_size, model.n_elites) == (4, 2)
+    assert model.model_property_structure == "linear"  # the entry's other world-model settings stay
+    assert model.learning_rate == read_entry("mbpo", "PuckMass-v0")["learning_rate"]
+
+
+def test_the_unbalanced_task_gets_its_counterfactual_ratio():
+    """The paper's alpha = 2/3 of the unbalanced protocol, which the constructor's default (0.2) is not."""
+    assert CausalDyna("PuckMassUnbalanced-v0", device="cpu").counterfactual_ratio == pytest.approx(0.667)
+    assert CausalDyna(gym.make("PuckMassUnbalanced-v0"), device="cpu").counterfactual_ratio == 0.2
+
+
+def test_a_subclass_gets_its_base_classs_settings_once():
+    class Mine(CausalDyna):
+        def __init__(self, policy="MlpPolicy", env=None, **kwargs):
+            self.seen = dict(kwargs)
+            super().__init__(policy, env, **kwargs)
+
+    model = Mine("PuckMass-v0", gamma=0.5, device="cpu")
+    assert algorithm_name(Mine) == "causaldyna"
+    assert model.gamma == 0.5 and model.gradient_steps == read_entry("causaldyna", "PuckMass-v0")["gradient_steps"]
+    assert not hasattr(model, "_applying_task_settings")
+
+
+def test_no_entry_no_task_and_load_get_the_constructors_defaults(tmp_path):
+    assert task_settings("causaldyna", "InvertedPendulum-v5") == {}
+    model = CausalDyna("PuckMass-v0", device="cpu")
+    model.save(tmp_path / "model.zip")
+    loaded = CausalDyna.load(tmp_path / "model.zip", device="cpu")
+    assert (loaded.gamma, loaded.gradient_steps, loaded.ensemble_size) == (model.gamma, model.gradient_steps, model.ensemble_size)
+    with pytest.raises(ValueError, match="neither a policy alias"):
+        CausalDyna("PuckMas-v0")
+
+
+def test_the_trifinger_entries_are_the_constructors_paper_settings():
+    """The documented claim: for a TriFinger task the id and an env object build the same model (the
+    paper's settings), so the constructor's defaults and the YAML entry cannot drift apart unnoticed."""
+    by_id, by_object = (CausalDyna(env, device="cpu") for env in ("PushingMass-v0", gym.make("PushingMass-v0")))
+    names = ["learning_rate", "buffer_size", "learning_starts", "batch_size", "gamma", "tau", "gradient_steps"]
+    names += ["counterfactual_ratio", "rollout_length", "model_train_freq", "real_ratio", "ensemble_size", "n_elites"]
+    names += ["model_net_arch", "model_learning_rate", "model_epoch_size", "model_max_epochs", "model_patience"]
+    assert {n: getattr(by_id, n) for n in names} == {n: getattr(by_object, n) for n in names}
+    assert by_id.policy.actor.latent_pi[0].out_features == by_object.policy.actor.latent_pi[0].out_features == 256
