@@ -70,42 +70,38 @@ def machine() -> dict:
 
 
 # ---------------------------------------------------------------------------------- worker
-def worker(args: argparse.Namespace) -> dict:
-    import gymnasium as gym
-    import numpy as np
-    import torch as th
-    from stable_baselines3 import SAC
-    from stable_baselines3.common.callbacks import BaseCallback
+class EnvClock:
+    """Seconds spent in ``env.step`` / ``env.reset`` of the envs :meth:`wrap` returns."""
 
-    import sb3_causaldyna
-    from sb3_causaldyna import MBPO, CausalDyna
+    def __init__(self) -> None:
+        self.seconds = 0.0
 
-    th.set_num_threads(1)
+    def wrap(self, env):
+        import gymnasium as gym
 
-    class TimedEnv(gym.Wrapper):
-        seconds = 0.0
+        clock = self
 
-        def step(self, action):
-            t = time.perf_counter()
-            try:
-                return self.env.step(action)
-            finally:
-                TimedEnv.seconds += time.perf_counter() - t
+        class TimedEnv(gym.Wrapper):
+            def step(self, action):
+                t = time.perf_counter()
+                try:
+                    return self.env.step(action)
+                finally:
+                    clock.seconds += time.perf_counter() - t
 
-        def reset(self, **kwargs):
-            t = time.perf_counter()
-            try:
-                return self.env.reset(**kwargs)
-            finally:
-                TimedEnv.seconds += time.perf_counter() - t
+            def reset(self, **kwargs):
+                t = time.perf_counter()
+                try:
+                    return self.env.reset(**kwargs)
+                finally:
+                    clock.seconds += time.perf_counter() - t
 
-    class TimedSAC(SAC):
-        def train(self, gradient_steps: int, batch_size: int = 64) -> None:
-            t = time.perf_counter()
-            super().train(gradient_steps, batch_size)
-            self.timings["policy_update"] += time.perf_counter() - t
+        return TimedEnv(env)
 
-    common = dict(
+
+def paper_sac_settings(args: argparse.Namespace) -> dict:
+    """SAC at the paper's settings (shared by every algorithm timed here, SBX's in ``bench_vs_sbx.py`` too)."""
+    return dict(
         learning_rate=1e-4,
         buffer_size=100_000,
         learning_starts=args.learning_starts,
@@ -113,25 +109,15 @@ def worker(args: argparse.Namespace) -> dict:
         gradient_steps=5,
         policy_kwargs={"net_arch": [256, 256]},
         seed=args.seed,
-        device=getattr(args, "device", "cpu"),
         verbose=0,
     )
-    model_kw = dict(model_train_freq=250, rollout_length=10, model_kwargs=dict(ensemble_size=7, net_arch=(200, 200, 200)))
-    if args.fast_update is not None:
-        model_kw["fast_update"] = bool(args.fast_update)
-    for item in args.model_kwargs or []:
-        key, value = item.split("=", 1)
-        # A world-model setting goes into model_kwargs, any other key is a constructor argument.
-        target = model_kw["model_kwargs"] if key in MODEL_KWARGS_DEFAULTS else model_kw
-        target[key] = json.loads(value)
-    env = TimedEnv(gym.make(args.env))
-    if args.worker == "sac":
-        model = TimedSAC("MlpPolicy", env, **common)
-        model.timings = {"policy_update": 0.0}
-    elif args.worker == "mbpo":
-        model = MBPO("MlpPolicy", env, **common, **model_kw)
-    else:
-        model = CausalDyna("MlpPolicy", env, **common, **model_kw)
+
+
+def timed_learn(model, args: argparse.Namespace, clock: EnvClock) -> dict:
+    """``model.learn(args.steps)`` with its timed window (from the first ``train()`` call to the end) and the
+    split of that window; ``model.timings`` holds the seconds of ``policy_update`` (and the model side's)."""
+    import numpy as np
+    from stable_baselines3.common.callbacks import BaseCallback
 
     fits: list[dict] = []
 
@@ -144,7 +130,7 @@ def worker(args: argparse.Namespace) -> dict:
                 Probe.snap = {
                     "t": time.perf_counter(),
                     "steps": m.num_timesteps,
-                    "env_s": TimedEnv.seconds,
+                    "env_s": clock.seconds,
                     "timings": dict(m.timings),
                 }
             if getattr(m, "n_model_fits", 0) > len(fits):
@@ -157,14 +143,10 @@ def worker(args: argparse.Namespace) -> dict:
     snap = Probe.snap
     steps = model.num_timesteps - snap["steps"]
     wall = t_end - snap["t"]
-    split = {
-        "env_step_s": TimedEnv.seconds - snap["env_s"],
-        "sac_update_s": model.timings["policy_update"] - snap["timings"]["policy_update"],
-        "model_fit_s": model.timings.get("model_fit", 0.0) - snap["timings"].get("model_fit", 0.0),
-        "rollout_s": model.timings.get("rollout", 0.0) - snap["timings"].get("rollout", 0.0),
-    }
+    split = {"env_step_s": clock.seconds - snap["env_s"]}
+    for key, name in (("sac_update_s", "policy_update"), ("model_fit_s", "model_fit"), ("rollout_s", "rollout")):
+        split[key] = model.timings.get(name, 0.0) - snap["timings"].get(name, 0.0)
     split["other_s"] = wall - sum(split.values())
-    timed_fits = fits[1:]
     out = {
         "algo": args.worker,
         "timed_env_steps": steps,
@@ -176,34 +158,98 @@ def worker(args: argparse.Namespace) -> dict:
         "model_share": (split["model_fit_s"] + split["rollout_s"]) / wall,
         "first_train_s": snap["t"] - t_start,
         "total_wall_s": t_end - t_start,
-        "torch_threads": th.get_num_threads(),
-        "versions": {
-            "python": platform.python_version(),
-            "torch": th.__version__,
-            "stable_baselines3": __import__("stable_baselines3").__version__,
-            "gymnasium": gym.__version__,
-            "numpy": np.__version__,
-            "sb3_causaldyna": sb3_causaldyna.__version__,
-        },
+    }
+    timed_fits = fits[1:]
+    if fits:
+        out["first_fit"] = fits[0]
+    if timed_fits:
+        keys = ("holdout_mse", "epochs", "updates", "fit_seconds", "transitions", "invalid_share")
+        out["timed_fits_mean"] = {
+            k: float(np.mean([f[k] for f in timed_fits if k in f])) for k in keys if any(k in f for f in timed_fits)
+        }
+        out["holdout_mse_last"] = timed_fits[-1].get("holdout_mse")
+        out["holdout_mse_per_fit"] = [round(f.get("holdout_mse", float("nan")), 6) for f in timed_fits]
+        out["refits_timed"] = len(timed_fits)
+    return out
+
+
+def worker(args: argparse.Namespace) -> dict:
+    import gymnasium as gym
+    import numpy as np
+    import torch as th
+    from stable_baselines3 import SAC
+
+    import sb3_causaldyna
+    from sb3_causaldyna import MBPO, CausalDyna
+
+    th.set_num_threads(1)
+
+    class TimedSAC(SAC):
+        def train(self, gradient_steps: int, batch_size: int = 64) -> None:
+            t = time.perf_counter()
+            super().train(gradient_steps, batch_size)
+            self.timings["policy_update"] += time.perf_counter() - t
+
+    common = dict(paper_sac_settings(args), device=getattr(args, "device", "cpu"))
+    model_kw = dict(model_train_freq=250, rollout_length=10, model_kwargs=dict(ensemble_size=7, net_arch=(200, 200, 200)))
+    if args.fast_update is not None:
+        model_kw["fast_update"] = bool(args.fast_update)
+    for item in args.model_kwargs or []:
+        key, value = item.split("=", 1)
+        # A world-model setting goes into model_kwargs, any other key is a constructor argument.
+        target = model_kw["model_kwargs"] if key in MODEL_KWARGS_DEFAULTS else model_kw
+        target[key] = json.loads(value)
+    clock = EnvClock()
+    env = clock.wrap(gym.make(args.env))
+    if args.worker == "sac":
+        model = TimedSAC("MlpPolicy", env, **common)
+        model.timings = {"policy_update": 0.0}
+    elif args.worker == "mbpo":
+        model = MBPO("MlpPolicy", env, **common, **model_kw)
+    else:
+        model = CausalDyna("MlpPolicy", env, **common, **model_kw)
+
+    out = timed_learn(model, args, clock)
+    out["torch_threads"] = th.get_num_threads()
+    out["versions"] = {
+        "python": platform.python_version(),
+        "torch": th.__version__,
+        "stable_baselines3": __import__("stable_baselines3").__version__,
+        "gymnasium": gym.__version__,
+        "numpy": np.__version__,
+        "sb3_causaldyna": sb3_causaldyna.__version__,
     }
     if args.worker != "sac":
         out["refits_total"] = model.n_model_fits
-        out["refits_timed"] = len(timed_fits)
+        out.setdefault("refits_timed", 0)
         out["fast_update"] = getattr(model, "fast_update", None)
         out["model_settings"] = {
             k: getattr(model, k)
             for k in ("model_epoch_size", "model_max_epochs", "model_patience", "n_rollouts", "model_batch_size", "real_ratio")
         }
-        if fits:
-            out["first_fit"] = fits[0]
-        if timed_fits:
-            keys = ("holdout_mse", "epochs", "updates", "fit_seconds", "transitions", "invalid_share")
-            out["timed_fits_mean"] = {
-                k: float(np.mean([f[k] for f in timed_fits if k in f])) for k in keys if any(k in f for f in timed_fits)
-            }
-            out["holdout_mse_last"] = timed_fits[-1].get("holdout_mse")
-            out["holdout_mse_per_fit"] = [round(f.get("holdout_mse", float("nan")), 6) for f in timed_fits]
     return out
+
+
+def run_workers(commands: list[tuple[str, list[str]]], env: dict, tag: str) -> list[dict]:
+    """Start every ``(name, command)`` at once (a worker writes its result as JSON to ``--worker-out``), wait for all,
+    and return their results with the load average before and after each."""
+    procs = []
+    for name, cmd in commands:
+        with tempfile.NamedTemporaryFile(suffix=".json", delete=False) as tmp:
+            out_path = tmp.name
+        before = loadavg()
+        print(f"[{tag}] {name}: load {before}", flush=True)
+        procs.append((name, out_path, before, subprocess.Popen([*cmd, "--worker-out", out_path], env=env, cwd=ROOT)))
+    runs = []
+    for name, out_path, before, proc in procs:
+        if proc.wait() != 0:
+            raise SystemExit(f"[{tag}] {name} failed with exit code {proc.returncode}")
+        run = json.loads(Path(out_path).read_text())
+        os.unlink(out_path)
+        run["load_before"], run["load_after"] = before, loadavg()
+        print(f"[{tag}] {name}: {run['env_steps_per_s']:.2f} env steps/s", flush=True)
+        runs.append(run)
+    return runs
 
 
 # ---------------------------------------------------------------------------------- driver
@@ -351,23 +397,10 @@ def main() -> None:
     # under the same load by construction, and the ratios compare like with like.
     groups = [algos] if args.parallel else [[a] for a in algos]
     for group in groups:
-        procs = []
-        for algo in group:
-            with tempfile.NamedTemporaryFile(suffix=".json", delete=False) as tmp:
-                out_path = tmp.name
-            cmd = [sys.executable, __file__, *sys.argv[1:], "--worker", algo, "--worker-out", out_path]
-            before = loadavg()
-            print(f"[bench] {algo}: load {before}", flush=True)
-            procs.append((algo, out_path, before, subprocess.Popen(cmd, env=env, cwd=ROOT)))
-        for algo, out_path, before, proc in procs:
-            if proc.wait() != 0:
-                raise SystemExit(f"[bench] {algo} failed with exit code {proc.returncode}")
-            run = json.loads(Path(out_path).read_text())
-            os.unlink(out_path)
-            run["load_before"], run["load_after"] = before, loadavg()
+        commands = [(algo, [sys.executable, __file__, *sys.argv[1:], "--worker", algo]) for algo in group]
+        for run in run_workers(commands, env, "bench"):
             print(
-                f"[bench] {algo}: {run['env_steps_per_s']:.2f} env steps/s, "
-                f"split {json.dumps({k: round(v, 1) for k, v in run['split_s'].items()})}",
+                f"[bench] {run['algo']}: split {json.dumps({k: round(v, 1) for k, v in run['split_s'].items()})}",
                 flush=True,
             )
             res["runs"].append(run)

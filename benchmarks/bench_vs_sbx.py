@@ -43,9 +43,7 @@ import os
 import platform
 import shlex
 import statistics
-import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -58,105 +56,43 @@ XLA_ONE_THREAD = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_thread
 
 
 def sbx_worker(args: argparse.Namespace) -> dict:
-    """One SBX SAC run, timed as ``bench_training.worker`` times the torch variants."""
+    """One SBX SAC run, timed as ``bench_training.worker`` times the torch variants (``bench_training.timed_learn``)."""
     import gymnasium as gym
     import jax
     import numpy as np
     import sbx
-    from stable_baselines3.common.callbacks import BaseCallback
+    from bench_training import EnvClock, paper_sac_settings, timed_learn
 
     import sb3_causaldyna_envs  # noqa: F401  (registers the task ids)
-
-    env_seconds = [0.0]
-    update_seconds = [0.0]
-
-    class TimedEnv(gym.Wrapper):
-        def step(self, action):
-            t = time.perf_counter()
-            try:
-                return self.env.step(action)
-            finally:
-                env_seconds[0] += time.perf_counter() - t
-
-        def reset(self, **kwargs):
-            t = time.perf_counter()
-            try:
-                return self.env.reset(**kwargs)
-            finally:
-                env_seconds[0] += time.perf_counter() - t
 
     class TimedSBX(sbx.SAC):
         def train(self, gradient_steps: int, batch_size: int) -> None:
             # SBX's train() ends with .item() on its losses: the time includes the device work.
             t = time.perf_counter()
             super().train(gradient_steps, batch_size)
-            update_seconds[0] += time.perf_counter() - t
+            self.timings["policy_update"] += time.perf_counter() - t
 
-    model = TimedSBX(
-        "MlpPolicy",
-        TimedEnv(gym.make(args.env)),
-        learning_rate=1e-4,
-        buffer_size=100_000,
-        learning_starts=args.learning_starts,
-        batch_size=256,
-        gradient_steps=5,
-        policy_kwargs={"net_arch": [256, 256]},
-        seed=args.seed,
-        verbose=0,
-    )
-
-    class Probe(BaseCallback):
-        snap: dict | None = None
-
-        def _on_step(self) -> bool:
-            if Probe.snap is None and self.model.num_timesteps >= args.learning_starts + 2:
-                Probe.snap = {
-                    "t": time.perf_counter(),
-                    "steps": self.model.num_timesteps,
-                    "env_s": env_seconds[0],
-                    "update_s": update_seconds[0],
-                }
-            return True
-
-    t_start = time.perf_counter()
-    model.learn(total_timesteps=args.steps, callback=Probe(), log_interval=10**9)
-    t_end = time.perf_counter()
-    snap = Probe.snap
-    steps = model.num_timesteps - snap["steps"]
-    wall = t_end - snap["t"]
-    split = {
-        "env_step_s": env_seconds[0] - snap["env_s"],
-        "sac_update_s": update_seconds[0] - snap["update_s"],
-        "model_fit_s": 0.0,
-        "rollout_s": 0.0,
+    clock = EnvClock()
+    model = TimedSBX("MlpPolicy", clock.wrap(gym.make(args.env)), **paper_sac_settings(args))
+    model.timings = {"policy_update": 0.0}
+    out = timed_learn(model, args, clock)
+    out["versions"] = {
+        "python": platform.python_version(),
+        "jax": jax.__version__,
+        "sbx": sbx.__version__,
+        "numpy": np.__version__,
     }
-    split["other_s"] = wall - sum(split.values())
-    return {
-        "algo": "sbx",
-        "timed_env_steps": steps,
-        "timed_wall_s": wall,
-        "env_steps_per_s": steps / wall,
-        "gradient_steps_timed": 5 * steps,
-        "split_s": split,
-        "first_train_s": snap["t"] - t_start,
-        "total_wall_s": t_end - t_start,
-        "versions": {
-            "python": platform.python_version(),
-            "jax": jax.__version__,
-            "sbx": sbx.__version__,
-            "numpy": np.__version__,
-        },
-        "jax_devices": [str(d) for d in jax.devices()],
-    }
+    out["jax_devices"] = [str(d) for d in jax.devices()]
+    return out
 
 
 def run_worker(args: argparse.Namespace) -> dict:
     """The worker of ``args.worker``, pinned to ``args.core``."""
     os.sched_setaffinity(0, {args.core})
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
     if args.worker == "sbx":
         result = sbx_worker(args)
     else:
-        sys.path.insert(0, str(Path(__file__).resolve().parent))
         import bench_training
 
         result = bench_training.worker(args)
@@ -172,14 +108,6 @@ def rounds_of_pairs(variants: list[str], rounds: int, cores: int) -> list[list[l
         order = variants[r % len(variants) :] + variants[: r % len(variants)]
         plan.append([order[i : i + cores] for i in range(0, len(order), cores)])
     return plan
-
-
-def loadavg() -> list[float]:
-    try:
-        with open("/proc/loadavg") as f:
-            return [float(x) for x in f.read().split()[:3]]
-    except OSError:
-        return []
 
 
 def median_table(runs: list[dict], variants: list[str]) -> list[dict]:
@@ -266,7 +194,7 @@ def main() -> None:
     plan = rounds_of_pairs(variants, args.rounds, len(cores))
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "XLA_FLAGS": XLA_ONE_THREAD, "JAX_PLATFORMS": "cpu"}
     sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from bench_training import machine
+    from bench_training import machine, run_workers
 
     from sb3_causaldyna.experiments.records import source_commit
 
@@ -274,22 +202,17 @@ def main() -> None:
     runs = []
     for r, groups in enumerate(plan):
         for group in groups:
-            procs = []
+            commands = []
             for core, variant in zip(cores, group, strict=False):
-                with tempfile.NamedTemporaryFile(suffix=".json", delete=False) as tmp:
-                    out_path = tmp.name
                 python = args.sbx_python if variant == "sbx" else sys.executable
-                cmd = [python, __file__, *sys.argv[1:], "--worker", variant, "--worker-out", out_path, "--core", str(core)]
-                before = loadavg()
-                print(f"[vs-sbx] round {r}: {variant} on core {core}, load {before}", flush=True)
-                procs.append((variant, out_path, before, subprocess.Popen(cmd, env=env, cwd=ROOT)))
-            for variant, out_path, before, proc in procs:
-                if proc.wait() != 0:
-                    raise SystemExit(f"[vs-sbx] {variant} failed with exit code {proc.returncode}")
-                run = json.loads(Path(out_path).read_text())
-                os.unlink(out_path)
-                run.update(round=r, partners=[v for v in group if v != variant], load_before=before, load_after=loadavg())
-                print(f"[vs-sbx] round {r}: {variant}: {run['env_steps_per_s']:.2f} env steps/s", flush=True)
+                commands.append(
+                    (
+                        f"round {r}: {variant} on core {core}",
+                        [python, __file__, *sys.argv[1:], "--worker", variant, "--core", str(core)],
+                    )
+                )
+            for run in run_workers(commands, env, "vs-sbx"):
+                run.update(round=r, partners=[v for v in group if v != run["algo"]])
                 runs.append(run)
     res = {
         "command": "python benchmarks/bench_vs_sbx.py " + " ".join(shlex.quote(a) for a in sys.argv[1:]),
