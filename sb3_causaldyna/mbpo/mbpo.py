@@ -253,31 +253,50 @@ class MBPO(SAC):
             _check_env_id(policy, self.policy_aliases)
         if env is None and (is_env_id or not isinstance(policy, (str, type))):
             policy, env = "MlpPolicy", policy
-        for name in ("counterfactual_ratio", "counterfactual_space", *_AUTO_SPACE_KWARGS):
-            if name in kwargs:
-                raise ValueError(
-                    f"{name}={kwargs[name]!r}: {type(self).__name__} has no counterfactual rollouts; use CausalDyna for that"
-                )
-        refuse_flat_model_arguments(kwargs)
-        rollout_schedule = RolloutLengthSchedule.from_value(rollout_length)
-        model_settings = resolve_model_kwargs(model_kwargs)
-        check_int("model_train_freq", model_train_freq, 1)
-        check_int("model_retain_refits", model_retain_refits, 1)
-        if termination_fn is not None and not callable(termination_fn):
-            raise ValueError(
-                f"termination_fn={termination_fn!r} must be a callable (obs, action, next_obs) -> bool tensor, or None"
-            )
-        if clock_indices is not None and not isinstance(clock_indices, Mapping):
-            raise ValueError(f"clock_indices={clock_indices!r}: expected a mapping observation index -> (step, end)")
-        if n_rollouts is not None:
-            check_int("n_rollouts", n_rollouts, 1)
-        check_range("real_ratio", real_ratio, 0.0, 1.0, "in (0, 1]", low_open=True)
-        if precision not in PRECISIONS:
-            raise ValueError(f"precision={precision!r} must be one of {sorted(PRECISIONS)}")
-        check_device(type(self).__name__, kwargs.get("device", "auto"))
-        if kwargs.get("optimize_memory_usage"):
-            raise ValueError("optimize_memory_usage=True is not supported: the model is fit on (obs, next_obs) pairs")
+        rollout_schedule, model_settings = _checked_arguments(
+            owner=type(self).__name__, rollout_length=rollout_length, model_kwargs=model_kwargs,
+            model_train_freq=model_train_freq, model_retain_refits=model_retain_refits, termination_fn=termination_fn,
+            clock_indices=clock_indices, n_rollouts=n_rollouts, real_ratio=real_ratio, precision=precision, kwargs=kwargs,
+        )  # fmt: skip
+        self._set_model_based_attributes(
+            rollout_schedule=rollout_schedule, property_indices=property_indices, constant_indices=constant_indices,
+            clock_indices=clock_indices, termination_fn=termination_fn, model_train_freq=model_train_freq,
+            n_rollouts=n_rollouts, real_ratio=real_ratio, model_kwargs=model_kwargs, model_settings=model_settings,
+            model_retain_refits=model_retain_refits, fast_update=fast_update, precision=precision,
+        )  # fmt: skip
+        super().__init__(
+            policy,
+            env,
+            learning_rate=learning_rate,
+            buffer_size=buffer_size,
+            learning_starts=learning_starts,
+            gradient_steps=gradient_steps,
+            _init_setup_model=False,
+            **kwargs,
+        )
+        check_int("buffer_size", buffer_size, 1)
+        _check_sac_settings(self)
+        self._check_buffer_holds_a_minibatch(buffer_size)
+        if _init_setup_model:
+            self._setup_model()
 
+    def _set_model_based_attributes(
+        self,
+        rollout_schedule: RolloutLengthSchedule,
+        property_indices: Mapping[str, int] | None,
+        constant_indices: Sequence[int] | None,
+        clock_indices: Mapping[int, tuple[float, float | None]] | None,
+        termination_fn: TerminationFn | None,
+        model_train_freq: int,
+        n_rollouts: int | None,
+        real_ratio: float,
+        model_kwargs: Mapping[str, Any] | None,
+        model_settings: Mapping[str, Any],
+        model_retain_refits: int,
+        fast_update: bool,
+        precision: str,
+    ) -> None:
+        """The settings given and the state the env and the first refit fill in, before SB3's ``__init__``."""
         #: ``rollout_length`` as given (saved in this form); :attr:`rollout_schedule` answers ``K``.
         self.rollout_length = rollout_schedule.value
         self.rollout_schedule = rollout_schedule
@@ -322,18 +341,8 @@ class MBPO(SAC):
         self.model_stats: dict[str, float] = {}
         self.timings = {"model_fit": 0.0, "rollout": 0.0, "policy_update": 0.0}
 
-        super().__init__(
-            policy,
-            env,
-            learning_rate=learning_rate,
-            buffer_size=buffer_size,
-            learning_starts=learning_starts,
-            gradient_steps=gradient_steps,
-            _init_setup_model=False,
-            **kwargs,
-        )
-        check_int("buffer_size", buffer_size, 1)
-        _check_sac_settings(self)
+    def _check_buffer_holds_a_minibatch(self, buffer_size: int) -> None:
+        """Refuse a real replay buffer smaller than the model's minibatch (no model would ever be fit)."""
         # SB3's ReplayBuffer holds buffer_size // n_envs steps of every env; the model is fit once it
         # holds a minibatch (train()), so a smaller buffer would silently never fit a model.
         n_envs = getattr(self, "n_envs", None) or 1  # (no env: set by load() or set_env())
@@ -344,8 +353,6 @@ class MBPO(SAC):
                 f"once the real replay buffer holds a minibatch, and this one holds at most {capacity} transitions"
                 + (f" ({n_envs} envs)" if n_envs > 1 else "")
             )
-        if _init_setup_model:
-            self._setup_model()
 
     # ------------------------------------------------------------------------------ set-up
     @classmethod
@@ -1152,6 +1159,46 @@ def _check_policy(owner: str, policy_class: type, policy_kwargs: Mapping[str, An
             f"policy_kwargs['features_extractor_class']={extractor.__name__}: {owner} needs a features extractor for "
             "flat Box observations (the default FlattenExtractor, or an MLP), not an image or dict-observation one"
         )
+
+
+def _checked_arguments(
+    owner: str,
+    rollout_length: int | Sequence[int],
+    model_kwargs: Mapping[str, Any] | None,
+    model_train_freq: int,
+    model_retain_refits: int,
+    termination_fn: TerminationFn | None,
+    clock_indices: Mapping[int, tuple[float, float | None]] | None,
+    n_rollouts: int | None,
+    real_ratio: float,
+    precision: str,
+    kwargs: Mapping[str, Any],
+) -> tuple[RolloutLengthSchedule, dict[str, Any]]:
+    """``MBPO.__init__``'s own arguments checked, in this order, before SB3 builds anything (``kwargs``: SAC's).
+
+    :return: the rollout-length schedule and the world model's settings (defaults filled in).
+    """
+    for name in ("counterfactual_ratio", "counterfactual_space", *_AUTO_SPACE_KWARGS):
+        if name in kwargs:
+            raise ValueError(f"{name}={kwargs[name]!r}: {owner} has no counterfactual rollouts; use CausalDyna for that")
+    refuse_flat_model_arguments(kwargs)
+    rollout_schedule = RolloutLengthSchedule.from_value(rollout_length)
+    model_settings = resolve_model_kwargs(model_kwargs)
+    check_int("model_train_freq", model_train_freq, 1)
+    check_int("model_retain_refits", model_retain_refits, 1)
+    if termination_fn is not None and not callable(termination_fn):
+        raise ValueError(f"termination_fn={termination_fn!r} must be a callable (obs, action, next_obs) -> bool tensor, or None")
+    if clock_indices is not None and not isinstance(clock_indices, Mapping):
+        raise ValueError(f"clock_indices={clock_indices!r}: expected a mapping observation index -> (step, end)")
+    if n_rollouts is not None:
+        check_int("n_rollouts", n_rollouts, 1)
+    check_range("real_ratio", real_ratio, 0.0, 1.0, "in (0, 1]", low_open=True)
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision={precision!r} must be one of {sorted(PRECISIONS)}")
+    check_device(owner, kwargs.get("device", "auto"))
+    if kwargs.get("optimize_memory_usage"):
+        raise ValueError("optimize_memory_usage=True is not supported: the model is fit on (obs, next_obs) pairs")
+    return rollout_schedule, model_settings
 
 
 def _check_sac_settings(model: SAC) -> None:
