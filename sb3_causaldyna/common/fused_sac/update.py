@@ -92,90 +92,155 @@ def fused_sac_train(
     """
     if gradient_steps <= 0:
         return
-    policy, actor, critic, critic_target = model.policy, model.actor, model.critic, model.critic_target
-    policy.set_training_mode(True)
-    optimizers = [actor.optimizer, critic.optimizer]
-    ent_opt = model.ent_coef_optimizer
-    if ent_opt is not None:
-        optimizers.append(ent_opt)
+    batches = _prepare_update(model, gradient_steps, batch_size, batches)
+    update = _SACGradientStep(model)
+    # The loop calls one bound method per step: the step reads its set-up from slots, no set-up is repeated.
+    step = update.step
+    for gradient_step in range(gradient_steps):
+        step(batches[gradient_step], gradient_step)
+    _finish_update(model, gradient_steps, update)
+
+
+def _prepare_update(
+    model: SAC, gradient_steps: int, batch_size: int, batches: Sequence[ReplayBufferSamples] | None
+) -> Sequence[ReplayBufferSamples]:
+    """Training mode, the learning rates of this call, and one batch per gradient step (drawn here when not given)."""
+    model.policy.set_training_mode(True)
+    optimizers = [model.actor.optimizer, model.critic.optimizer]
+    if model.ent_coef_optimizer is not None:
+        optimizers.append(model.ent_coef_optimizer)
     model._update_learning_rate(optimizers)
     if batches is None:
         batches = sample_batches(model.replay_buffer, gradient_steps, batch_size, model._vec_normalize_env)
     if len(batches) != gradient_steps:
         raise ValueError(f"batches: {len(batches)} batches for gradient_steps={gradient_steps}; one per gradient step is needed")
+    return batches
 
-    actor_opt, critic_opt = AdamKernelStep(actor.optimizer), AdamKernelStep(critic.optimizer)
-    ent_step = AdamKernelStep(ent_opt) if ent_opt is not None else None
-    actor_ids = {id(p) for p in actor.parameters()}
-    # With a shared features extractor, the actor loss must still reach the extractor.
-    frozen = [p for p in critic.parameters() if id(p) not in actor_ids and p.requires_grad]
-    critic_params = list(critic.parameters())
-    target_params = list(critic_target.parameters())
-    tau = model.tau
-    gamma = model.gamma
-    interval = model.target_update_interval
-    target_entropy = model.target_entropy
-    log_ent_coef = model.log_ent_coef
 
-    ent_coefs, ent_coef_losses, actor_losses, critic_losses = [], [], [], []
-    for gradient_step in range(gradient_steps):
-        data = batches[gradient_step]
-        discounts = data.discounts if data.discounts is not None else gamma
+class _SACGradientStep:
+    """SAC's gradient steps on ``model``'s networks, one :meth:`step` call each, and the losses they log.
+
+    Built once per :func:`fused_sac_train` call: the Adam steps, the critic parameters frozen during
+    the actor-loss backward, the constants. Its attributes are slots, so the per-step reads are no dict
+    look-ups.
+
+    :param model: the SAC model, after :func:`_prepare_update` (the Adam steps check the optimisers, learning rates
+        included, when they are built).
+    """
+
+    __slots__ = (
+        "actor",
+        "actor_losses",
+        "actor_opt",
+        "critic",
+        "critic_losses",
+        "critic_opt",
+        "critic_params",
+        "critic_target",
+        "ent_coef_losses",
+        "ent_coef_tensor",
+        "ent_coefs",
+        "ent_step",
+        "frozen",
+        "gamma",
+        "interval",
+        "log_ent_coef",
+        "target_entropy",
+        "target_params",
+        "tau",
+    )
+
+    def __init__(self, model: SAC):
+        actor, critic, ent_opt = model.actor, model.critic, model.ent_coef_optimizer
+        self.actor, self.critic, self.critic_target = actor, critic, model.critic_target
+        self.actor_opt, self.critic_opt = AdamKernelStep(actor.optimizer), AdamKernelStep(critic.optimizer)
+        # SB3 learns the entropy coefficient when it has both its optimiser and its log; otherwise it is fixed.
+        learns_ent_coef = ent_opt is not None and model.log_ent_coef is not None
+        self.ent_step = AdamKernelStep(ent_opt) if learns_ent_coef else None
+        self.ent_coef_tensor = None if learns_ent_coef else model.ent_coef_tensor
+        self.log_ent_coef = model.log_ent_coef
+        actor_ids = {id(p) for p in actor.parameters()}
+        # With a shared features extractor, the actor loss must still reach the extractor.
+        self.frozen = [p for p in critic.parameters() if id(p) not in actor_ids and p.requires_grad]
+        self.critic_params = list(critic.parameters())
+        self.target_params = list(model.critic_target.parameters())
+        self.tau, self.gamma, self.interval = model.tau, model.gamma, model.target_update_interval
+        self.target_entropy = model.target_entropy
+        self.ent_coefs: list[th.Tensor] = []
+        self.ent_coef_losses: list[th.Tensor] = []
+        self.actor_losses: list[th.Tensor] = []
+        self.critic_losses: list[th.Tensor] = []
+
+    def step(self, data: ReplayBufferSamples, gradient_step: int) -> None:
+        """One update on ``data``: entropy coefficient, critic, actor, and the target every ``target_update_interval`` steps.
+
+        :param data: the step's batch.
+        :param gradient_step: the step's index in this call (counted from 0, as in ``SAC.train``).
+        """
+        actor, critic, log_ent_coef = self.actor, self.critic, self.log_ent_coef
+        discounts = data.discounts if data.discounts is not None else self.gamma
 
         actions_pi, log_prob = actor_sample(actor, data.observations)
         log_prob = log_prob.reshape(-1, 1)
 
-        if ent_opt is not None and log_ent_coef is not None:
+        if self.ent_step is not None:
             ent_coef = th.exp(log_ent_coef.detach())
             # SB3's loss -(log_ent_coef * c).mean(), c = (log_prob + target_entropy).detach(), has the
             # gradient -mean(c): set it directly instead of running autograd for one scalar.
-            grad = -(log_prob.detach() + target_entropy).mean().reshape(log_ent_coef.shape)
-            ent_coef_losses.append(log_ent_coef.detach() * grad)
+            grad = -(log_prob.detach() + self.target_entropy).mean().reshape(log_ent_coef.shape)
+            self.ent_coef_losses.append(log_ent_coef.detach() * grad)
             log_ent_coef.grad = grad
-            ent_step.step()
+            self.ent_step.step()
         else:
-            ent_coef = model.ent_coef_tensor
-        ent_coefs.append(ent_coef.detach())
+            ent_coef = self.ent_coef_tensor
+        self.ent_coefs.append(ent_coef.detach())
 
         with th.no_grad():
             next_actions, next_log_prob = actor_sample(actor, data.next_observations)
-            next_q_values = th.cat(critic_target(data.next_observations, next_actions), dim=1)
+            next_q_values = th.cat(self.critic_target(data.next_observations, next_actions), dim=1)
             next_q_values, _ = th.min(next_q_values, dim=1, keepdim=True)
             next_q_values = next_q_values - ent_coef * next_log_prob.reshape(-1, 1)
             target_q_values = data.rewards + (1 - data.dones) * discounts * next_q_values
 
         current_q_values = critic(data.observations, data.actions)
         critic_loss = 0.5 * sum(F.mse_loss(current_q, target_q_values) for current_q in current_q_values)
-        critic_losses.append(critic_loss.detach())
-        critic_opt.zero_grad()
+        self.critic_losses.append(critic_loss.detach())
+        self.critic_opt.zero_grad()
         critic_loss.backward()
-        critic_opt.step()
+        self.critic_opt.step()
 
-        for p in frozen:
+        for p in self.frozen:
             p.requires_grad_(False)
         try:
             q_values_pi = th.cat(critic(data.observations, actions_pi), dim=1)
             min_qf_pi, _ = th.min(q_values_pi, dim=1, keepdim=True)
             actor_loss = (ent_coef * log_prob - min_qf_pi).mean()
-            actor_losses.append(actor_loss.detach())
-            actor_opt.zero_grad()
+            self.actor_losses.append(actor_loss.detach())
+            self.actor_opt.zero_grad()
             actor_loss.backward()
         finally:
-            for p in frozen:
+            for p in self.frozen:
                 p.requires_grad_(True)
-        actor_opt.step()
+        self.actor_opt.step()
 
-        if gradient_step % interval == 0:
+        if gradient_step % self.interval == 0:
             with th.no_grad():
-                th._foreach_mul_(target_params, 1 - tau)
-                th._foreach_add_(target_params, critic_params, alpha=tau)
+                th._foreach_mul_(self.target_params, 1 - self.tau)
+                th._foreach_add_(self.target_params, self.critic_params, alpha=self.tau)
 
+
+def _finish_update(model: SAC, gradient_steps: int, update: _SACGradientStep) -> None:
+    """Count the updates, check them for non-finite values and log the means of the step losses."""
     model._n_updates += gradient_steps
     logger = model.logger
     logger.record("train/n_updates", model._n_updates, exclude="tensorboard")
-    logged = {"train/ent_coef": ent_coefs, "train/actor_loss": actor_losses, "train/critic_loss": critic_losses}
-    if ent_coef_losses:
-        logged["train/ent_coef_loss"] = ent_coef_losses
+    logged = {
+        "train/ent_coef": update.ent_coefs,
+        "train/actor_loss": update.actor_losses,
+        "train/critic_loss": update.critic_losses,
+    }
+    if update.ent_coef_losses:
+        logged["train/ent_coef_loss"] = update.ent_coef_losses
     # One device-to-host transfer for all the means (on a GPU each float() would be a synchronisation of its own),
     # with the parameter screen of the non-finite guard: a NaN or inf loss makes its mean non-finite, a
     # non-finite parameter the screen, and only then are the per-step losses read to name the step.
