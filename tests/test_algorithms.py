@@ -26,8 +26,9 @@ def test_mbpo_is_the_base_and_causaldyna_adds_the_counterfactual_hook():
 
 
 @pytest.mark.parametrize("cls", MODEL_BASED)
-def test_env_id_alone_builds_the_paper_defaults(cls):
-    model = cls("PuckMass-v0")
+def test_an_env_alone_builds_the_paper_defaults(cls):
+    """An env object gets the constructor's defaults, the paper's settings (an env id gets its task's: test_task_settings)."""
+    model = cls(gym.make("PuckMass-v0"))
     assert isinstance(model.policy, SAC.policy_aliases["MlpPolicy"])
     assert model.rollout_length == 10 and model.real_ratio == 0.2
     assert model.gradient_steps == 5 and model.learning_rate == 1e-4 and model.buffer_size == 100_000
