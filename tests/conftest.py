@@ -7,6 +7,7 @@ of the tiny configurations, as SB3's tests keep one per algorithm.
 from __future__ import annotations
 
 import copy
+import signal
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -19,6 +20,12 @@ from stable_baselines3.common.logger import configure
 
 from sb3_causaldyna import MBPO, CausalDyna
 from sb3_causaldyna.hyperparams.schema import TINY_MODEL_BASED, merge_overrides
+
+# A test run started in the background (`nohup ... &`, a script's `&`) inherits SIGINT ignored, and so would every
+# process it starts: the Ctrl-C tests need Python's own handler, as a terminal or a CI runner gives it. (An
+# ignored SIGINT survives exec; a handler does not, so the processes the tests start get the default again.)
+if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 th.set_num_threads(1)
 

@@ -28,12 +28,12 @@ def test_an_env_id_gets_the_tasks_settings_and_an_env_object_the_constructors():
     assert CausalDyna("MlpPolicy", "PuckMass-v0", device="cpu").gamma == entry["gamma"]
 
 
-def test_an_argument_passed_wins_and_model_kwargs_update_the_entry_key_by_key():
-    model = MBPO("PuckMass-v0", gamma=0.9, learning_starts=123, model_kwargs=dict(ensemble_size=4, n_elites=2), device="cpu")
+def test_an_argument_passed_wins_model_kwargs_as_a_whole():
+    model = MBPO("PuckMass-v0", gamma=0.9, learning_starts=123, model_kwargs=dict(ensemble_size=2), device="cpu")
     assert (model.gamma, model.learning_starts) == (0.9, 123)
-    assert (model.ensemble_size, model.n_elites) == (4, 2)
-    assert model.model_property_structure == "linear"  # the entry's other world-model settings stay
-    assert model.learning_rate == read_entry("mbpo", "PuckMass-v0")["learning_rate"]
+    # the model_kwargs passed are the model's (the entry's n_elites=3 would not fit 2 members), the rest defaults
+    assert (model.ensemble_size, model.n_elites, model.model_property_structure) == (2, 2, "input")
+    assert model.learning_rate == read_entry("mbpo", "PuckMass-v0")["learning_rate"]  # the entry's other settings stay
 
 
 def test_the_unbalanced_task_gets_its_counterfactual_ratio():

@@ -3,8 +3,9 @@
 ``CausalDyna("PuckMass-v0")`` and ``CausalDyna("MlpPolicy", "PuckMass-v0")`` take the package's settings
 for that env id (its entry in ``sb3_causaldyna/hyperparams/<algo>.yml``, the one ``causaldyna-train`` and
 ``causaldyna-experiment`` use, converted by the same rules) for every argument the call does not pass: an
-argument passed wins, and a ``model_kwargs`` passed updates the entry's key by key, as
-``-params model_kwargs:"dict(...)"`` does on the command line. The entry's rl-zoo3 keys are not constructor
+argument passed wins as a whole, ``model_kwargs`` too (as SB3's ``policy_kwargs``: the world-model settings
+passed are the model's, with the constructor's defaults for the keys left out; merging them key by key with the
+entry's could combine, e.g., a smaller ``ensemble_size`` with the entry's ``n_elites``). The entry's rl-zoo3 keys are not constructor
 settings and do not apply (``n_timesteps``: the budget is ``learn()``'s argument). An env passed as an object,
 a model built by ``load()``, an id with no entry and a class the front-ends do not name (SB3's ``SAC``, a
 user's own subclass of no registered class) get the constructor's defaults.
@@ -20,7 +21,7 @@ from typing import Any, TypeVar
 import gymnasium as gym
 from stable_baselines3.common.utils import ConstantSchedule
 
-from sb3_causaldyna.hyperparams.schema import ALGORITHMS, merge_overrides, preprocess_entry, read_entry
+from sb3_causaldyna.hyperparams.schema import ALGORITHMS, preprocess_entry, read_entry
 
 Init = TypeVar("Init", bound=Callable[..., None])
 
@@ -79,7 +80,7 @@ def with_task_settings(init: Init) -> Init:
             given["env"] = env_id
         setattr(self, _APPLYING, True)
         try:
-            return init(self, **merge_overrides(settings, given))
+            return init(self, **{**settings, **given})
         finally:
             delattr(self, _APPLYING)
 
