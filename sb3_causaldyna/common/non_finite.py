@@ -54,6 +54,14 @@ def non_finite_tensors(tensors: Any, prefix: str = "", skip: Iterable[str] = ())
     return found
 
 
+def non_finite_summary(tensors: Any, skip: Iterable[str] = ()) -> str | None:
+    """The first five of :func:`non_finite_tensors` (and how many more), for a message; ``None`` when all are finite."""
+    bad = non_finite_tensors(tensors, skip=skip)
+    if not bad:
+        return None
+    return "; ".join(bad[:5]) + (f" and {len(bad) - 5} more" if len(bad) > 5 else "")
+
+
 def sac_tensors(model: Any) -> dict[str, th.Tensor]:
     """The tensors a SAC update changes: the policy's parameters (actor, critic, critic target) and ``log_ent_coef``."""
     named = {f"policy.{name}": p for name, p in model.policy.named_parameters()}
@@ -143,9 +151,8 @@ def refuse_non_finite_save(model: Any, where: str) -> None:
     """
     _, variables = model._get_torch_save_params()
     tensors = {**model.get_parameters(), **{name: getattr(model, name, None) for name in variables}}
-    bad = non_finite_tensors(tensors, skip=getattr(model, "infinite_by_design", ()))
-    if bad:
-        shown = "; ".join(bad[:5]) + (f" and {len(bad) - 5} more" if len(bad) > 5 else "")
+    shown = non_finite_summary(tensors, skip=getattr(model, "infinite_by_design", ()))
+    if shown:
         raise NonFiniteError(
             f"{where}: refused, the model at num_timesteps={model.num_timesteps} holds non-finite values ({shown}): "
             "it would predict NaN, and writing it would replace the last good file. Nothing was written."
@@ -156,6 +163,7 @@ __all__ = [
     "SAC_LOSSES",
     "NonFiniteError",
     "check_update",
+    "non_finite_summary",
     "non_finite_tensors",
     "parameter_screen",
     "raise_if_update_non_finite",

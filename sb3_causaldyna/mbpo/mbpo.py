@@ -45,7 +45,7 @@ from sb3_causaldyna.common.non_finite import (
     SAC_LOSSES,
     NonFiniteError,
     check_update,
-    non_finite_tensors,
+    non_finite_summary,
     parameter_screen,
     raise_if_update_non_finite,
     refuse_non_finite_save,
@@ -989,9 +989,8 @@ class MBPO(SAC):
                 f"{sorted(expected)}): nothing was changed"
             )
         # The same rule as save(): a NaN or inf would make every prediction NaN (bounds may be infinite).
-        bad = non_finite_tensors(params, skip=self.infinite_by_design)
-        if bad:
-            shown = "; ".join(bad[:5]) + (f" and {len(bad) - 5} more" if len(bad) > 5 else "")
+        shown = non_finite_summary(params, skip=self.infinite_by_design)
+        if shown:
             raise NonFiniteError(f"{name}: the parameters given hold non-finite values ({shown}): nothing was changed")
         objects = {}
         for part in params:
