@@ -141,13 +141,12 @@ class FractionalSuccessEvalCallback(EvalCallback):
             score = float(np.mean(self._fsr_buffer))
             self.last_mean_fractional_success = score
             self.evaluations_fractional_success.append(list(self._fsr_buffer))
-        if self.log_path is not None:
-            self._save_evaluations()
-        if self._fsr_buffer:
-            if self.verbose >= 1:
-                print(f"Mean fractional success: {score:.2f}")
         else:
             score = self.last_mean_reward
+        if self.log_path is not None:
+            self._save_evaluations()
+        if self._fsr_buffer and self.verbose >= 1:
+            print(f"Mean fractional success: {score:.2f}")
         if score > self.best_score:
             if self.verbose >= 1:
                 print("New best mean fractional success!" if self._fsr_buffer else "New best mean reward!")
