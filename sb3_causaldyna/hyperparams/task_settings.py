@@ -65,8 +65,10 @@ def with_task_settings(init: Init) -> Init:
 
     @functools.wraps(init)
     def wrapper(self: Any, *args: Any, **kwargs: Any) -> None:
+        if getattr(self, _APPLYING, False):  # an inner __init__ of the construction: passed on as given
+            return init(self, *args, **kwargs)
         algo = algorithm_name(type(self))
-        if getattr(self, _APPLYING, False) or algo is None:
+        if algo is None:
             return init(self, *args, **kwargs)
         given = signature.bind(self, *args, **kwargs).arguments
         given.pop(next(iter(signature.parameters)))  # self
