@@ -62,6 +62,7 @@ class ModelOption:
     :param derived: ``model_derived_entries="env"`` (the TriFinger fingertips from the joints).
     :param reinit_freq: refits between fresh re-initialisations (``None``: never).
     :param n_elites: members used for predictions (``None``: the task's; MBPO keeps 5 of 7).
+    :param learning_rate: the model's Adam learning rate (``None``: the task's, as its YAML entry has it).
     :param note: what the option is, for the table.
     """
 
@@ -73,6 +74,7 @@ class ModelOption:
     derived: bool = False
     reinit_freq: int | None = None
     n_elites: int | None = None
+    learning_rate: float | None = None
     note: str = ""
 
 
@@ -105,6 +107,15 @@ def options() -> list[ModelOption]:
             "mbpo_rule_linear_all_elites", MBPO_RULE, **linear, n_elites=5, note="MBPO's rule, affine in 1/m, all 5 (puck)"
         ),
         ModelOption("fixed_200_elites5", FIXED_200, n_elites=5, note="200 minibatches, 5 of 7 elites (TriFinger)"),
+        # The model learning rate: the 150k PushingMass cells of issue 33 ran the property-linear model at 3e-4 (the
+        # paper's [B]) and at 1e-3; the second is the same cost per minibatch.
+        ModelOption("today_lr1e-3", TODAY, learning_rate=1e-3, note="today's, model lr 1e-3 (paper: 3e-4)"),
+        ModelOption(
+            "fixed_200_linear_lr1e-3", FIXED_200, **linear, learning_rate=1e-3, note="200 minibatches, affine in 1/m, lr 1e-3"
+        ),
+        ModelOption(
+            "fixed_200_linear_elites5", FIXED_200, **linear, n_elites=5, note="200 minibatches, affine in 1/m, 5 of 7 elites"
+        ),
         ModelOption("today_derived", TODAY, derived=True, note="today's, fingertips from the joints (TriFinger)"),
         ModelOption("fixed_200_derived", FIXED_200, derived=True, note="200 minibatches, fingertips from the joints"),
         ModelOption(
@@ -378,7 +389,8 @@ def _fit_sequence(
 ) -> dict[str, Any]:
     """Refit as a run does: first fit on ``start_steps`` transitions, then a refit after every ``refit_every`` more."""
     rng = np.random.default_rng(seed)
-    opt = th.optim.Adam(model.parameters(), lr=task.learning_rate, weight_decay=1e-5, fused=True)
+    lr = task.learning_rate if option.learning_rate is None else option.learning_rate
+    opt = th.optim.Adam(model.parameters(), lr=lr, weight_decay=1e-5, fused=True)
     tensors = {k: th.as_tensor(data[k]) for k in ("obs", "actions", "next_obs", "rewards")}
     sizes = list(range(task.start_steps, task.train_steps + 1, task.refit_every))
     record, seconds, updates = [], [], []
