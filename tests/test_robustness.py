@@ -377,9 +377,9 @@ def test_load_refuses_a_file_without_the_world_model(tmp_path):
     tiny(MBPO).save(tmp_path / "mbpo.zip")
     with zipfile.ZipFile(tmp_path / "mbpo.zip") as full, zipfile.ZipFile(tmp_path / "cut.zip", "w") as cut:
         for name in full.namelist():
-            if name != "dynamics_model.pth":
+            if name != "world_model.pt":
                 cut.writestr(name, full.read(name))
-    with pytest.raises(ValueError, match=r"cut.zip: this file has no dynamics_model.pth \(the world model's ensemble"):
+    with pytest.raises(ValueError, match=r"cut.zip: this file has no world_model.pt \(the world model's ensemble"):
         MBPO.load(tmp_path / "cut.zip")
 
 

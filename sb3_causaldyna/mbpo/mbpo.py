@@ -14,6 +14,7 @@ import pathlib
 import time
 import warnings
 from collections.abc import Callable, Iterable, Mapping, Sequence
+from contextvars import ContextVar
 from typing import Any, ClassVar, TypeVar
 
 import gymnasium as gym
@@ -21,7 +22,7 @@ import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3 import SAC
-from stable_baselines3.common.save_util import load_from_zip_file, recursive_getattr
+from stable_baselines3.common.save_util import load_from_zip_file, open_path, recursive_getattr
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule, TensorDict
 from stable_baselines3.common.vec_env import VecEnv
 
@@ -70,18 +71,32 @@ from sb3_causaldyna.mbpo.rollout_schedule import RolloutLengthSchedule
 from sb3_causaldyna.mbpo.saved_files import (
     FORMAT_VERSION_KEY,
     SAVE_FORMAT_VERSION,
+    WORLD_MODEL_MEMBER,
+    WORLD_MODEL_PARTS,
     check_saved_file,
     check_saved_parts,
+    damaged_part_error,
     migrate_saved_attributes,
     saved_archive,
     saved_format_version,
+    saved_world_model,
     unreadable_part,
+    write_world_model,
 )
 
 #: CausalDyna's options of ``counterfactual_space="auto"``, which MBPO refuses as it refuses ``counterfactual_space``.
 _AUTO_SPACE_KWARGS = ("counterfactual_temperature", "counterfactual_extension", "counterfactual_max_distinct")
 
 SelfMBPO = TypeVar("SelfMBPO", bound="MBPO")
+
+#: The model whose ``save()`` is writing SB3's part of its file: its ``get_parameters()`` leaves the world model out
+#: then, which goes to its own member (``WORLD_MODEL_MEMBER``), so that SB3's ``SAC.load`` reads the file.
+_SAVING_SB3_PART: ContextVar[Any] = ContextVar("sb3_causaldyna_saving_sb3_part", default=None)
+
+#: ``load()`` of a file holding ``WORLD_MODEL_MEMBER`` hands the world model it read to the model under this
+#: attribute (SB3's ``load`` sets its keyword arguments as attributes), for the ``set_parameters()`` call of SB3's
+#: ``load``, which passes the ``.pth`` parts only.
+_WORLD_MODEL_FROM_FILE = "_world_model_from_file"
 
 
 class MBPO(SAC):
@@ -952,12 +967,50 @@ class MBPO(SAC):
         temporary file). A model holding a NaN or inf is refused
         (:class:`~sb3_causaldyna.common.non_finite.NonFiniteError`), writing nothing.
 
+        The file is SB3's zip file of the SAC parts (policy, optimisers, entropy coefficient, attributes), which
+        SB3's ``SAC.load`` reads, plus the world model (ensemble and its optimiser) in one member,
+        ``world_model.pt`` (format 2, :mod:`~sb3_causaldyna.mbpo.saved_files`).
+
         :param path: where to save (``.zip`` appended when it has no suffix, as SB3 does), or a file object.
         :param exclude: attributes not to save, in addition to the default ones.
         :param include: attributes to save although they are excluded by default.
         """
         refuse_non_finite_save(self, f"{type(self).__name__}.save({path!r})")
-        write_zip_atomically(lambda target: super(MBPO, self).save(target, exclude=exclude, include=include), path)
+        write_zip_atomically(lambda target: self._write_file(target, exclude, include), path)
+
+    def _write_file(self, target: Any, exclude: Iterable[str] | None, include: Iterable[str] | None) -> None:
+        """Write the file :meth:`save` describes to ``target`` (a path or a file object, as SB3's ``save`` takes).
+
+        SB3's part is written in memory first and the world model's member added to it there, so that a write-only
+        file object (which a zip file cannot be appended to) gets the same file as a path.
+        """
+        buffer = io.BytesIO()
+        token = _SAVING_SB3_PART.set(self)
+        try:
+            super().save(buffer, exclude=exclude, include=include)
+        finally:
+            _SAVING_SB3_PART.reset(token)
+        write_world_model(buffer, {part: recursive_getattr(self, part).state_dict() for part in WORLD_MODEL_PARTS})
+        # SB3's opening of a target: '.zip' appended to a path without a suffix, a folder saved beside (warning).
+        file = open_path(target, "w", verbose=0, suffix="zip")
+        try:
+            file.write(buffer.getbuffer())
+        finally:
+            if isinstance(target, (str, pathlib.Path)):
+                file.close()
+
+    def get_parameters(self) -> dict[str, dict]:
+        """SB3's: the state dict of every module and optimiser by name, the world model's (``dynamics_model``,
+        ``model_optimizer``) included; :meth:`set_parameters` takes what it returns.
+
+        :return: part name -> state dict.
+        """
+        params = super().get_parameters()
+        if _SAVING_SB3_PART.get() is self:
+            # save(): SB3 writes these as `.pth` parts, which SAC.load would not load; they get their own member.
+            for part in WORLD_MODEL_PARTS:
+                del params[part]
+        return params
 
     def set_parameters(
         self,
@@ -970,8 +1023,8 @@ class MBPO(SAC):
         raised at a later part that did not fit). A part that does not fit raises torch's error (``RuntimeError`` of
         a module, ``ValueError`` of an optimiser) prefixed with its name, and the model is as before.
 
-        :param load_path_or_dict: a file saved by ``save()``, or a mapping part name -> state dict, as
-            ``get_parameters()`` returns.
+        :param load_path_or_dict: a file saved by ``save()`` (of any format: the world model in its own member or in
+            ``.pth`` parts), or a mapping part name -> state dict, as ``get_parameters()`` returns.
         :param exact_match: as SB3's: every part and every entry must be given (else only the given ones change).
         :param device: where a file's tensors are loaded.
         :raises NonFiniteError: when a tensor given holds a NaN or inf (the model's bounds may be infinite).
@@ -980,6 +1033,11 @@ class MBPO(SAC):
             params = load_path_or_dict
         else:
             params = load_from_zip_file(load_path_or_dict, device=device, load_data=False)[1]
+            params = {**params, **(saved_world_model(load_path_or_dict, device) or {})}
+        # load() of a file of format 2: SB3's load passes the `.pth` parts; load() read the world model's member.
+        from_file = self.__dict__.pop(_WORLD_MODEL_FROM_FILE, None)
+        if from_file is not None:
+            params = {**params, **from_file}
         name = f"{type(self).__name__}.set_parameters()"
         expected = set(self._get_torch_save_params()[0])
         if exact_match and set(params) != expected:
@@ -1026,7 +1084,7 @@ class MBPO(SAC):
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         state_dicts, variables = super()._get_torch_save_params()
-        return [*state_dicts, "dynamics_model", "model_optimizer"], variables
+        return [*state_dicts, *WORLD_MODEL_PARTS], variables
 
     @classmethod
     def load(  # type: ignore[override]
@@ -1046,7 +1104,9 @@ class MBPO(SAC):
 
         The file's format version (``save_format_version`` in its data, see :mod:`~sb3_causaldyna.mbpo.saved_files`)
         is read first: a newer format than this code reads is refused, naming both versions; an older one is
-        migrated to the current attributes.
+        migrated to the current attributes. The world model comes from the file's ``world_model.pt`` (format 2), or
+        from its ``dynamics_model.pth`` and ``model_optimizer.pth`` (formats 0 and 1), all parts set at once by
+        :meth:`set_parameters`.
 
         With ``env``, the env's metadata (reward function, properties, test distributions, clocks)
         is read again, as at construction (see :meth:`_adopt_env_metadata`): a different ``M`` or
@@ -1073,6 +1133,9 @@ class MBPO(SAC):
             # The file's format version (refusing a newer one) goes to _setup_model, which migrates an older one.
             kwargs[FORMAT_VERSION_KEY] = saved_format_version(saved[0], path)
             check_saved_parts(cls, *saved, path)
+            # Format 2 on: SB3's load reads the `.pth` parts only; the world model is set with them (set_parameters).
+            if WORLD_MODEL_MEMBER in saved[1]:
+                kwargs[_WORLD_MODEL_FROM_FILE] = saved_world_model(path, device)
         try:
             model = super().load(
                 path,
@@ -1085,13 +1148,13 @@ class MBPO(SAC):
             )
         except Exception as exc:
             damaged = unreadable_part(path) if isinstance(path, (str, os.PathLike)) else None
-            if damaged is None:
-                raise
-            raise ValueError(
-                f"{path}: its part {damaged[0]!r} is not a tensor file saved by save() ({damaged[1]}): the file is "
-                "damaged or was altered, and cannot be loaded as it is (loading it with torch.load(weights_only=False) "
-                "is no fix: the part is not what save() wrote). Load an earlier copy, e.g. the previous checkpoint"
-            ) from exc
+            if damaged is not None:
+                raise damaged_part_error(path, *damaged) from exc
+            # SB3's fallback for DQN files of SB3 < 2.4 turns the ValueError of set_parameters() (a part that does
+            # not fit) into KeyError('policy.optimizer'), which SAC has not: the ValueError says what is wrong.
+            if isinstance(exc, KeyError) and isinstance(exc.__context__, ValueError):
+                raise exc.__context__ from None
+            raise
         if given:
             model.model_kwargs = {**(model.model_kwargs or {}), **given}
         # SB3's load sets keyword arguments as attributes, past __init__'s checks: the same checks here.
