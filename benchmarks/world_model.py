@@ -110,6 +110,8 @@ def options() -> list[ModelOption]:
         # The model learning rate: the 150k PushingMass cells of issue 33 ran the property-linear model at 3e-4 (the
         # paper's [B]) and at 1e-3; the second is the same cost per minibatch.
         ModelOption("today_lr1e-3", TODAY, learning_rate=1e-3, note="today's, model lr 1e-3 (paper: 3e-4)"),
+        ModelOption("today_linear_lr1e-3", TODAY, **linear, learning_rate=1e-3, note="today's, affine in 1/m, lr 1e-3"),
+        ModelOption("fixed_200_lr1e-3", FIXED_200, learning_rate=1e-3, note="200 minibatches, model lr 1e-3"),
         ModelOption(
             "fixed_200_linear_lr1e-3", FIXED_200, **linear, learning_rate=1e-3, note="200 minibatches, affine in 1/m, lr 1e-3"
         ),
