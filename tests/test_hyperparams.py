@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
+from dataclasses import replace
 from pathlib import Path
 
 import gymnasium as gym
@@ -175,6 +176,13 @@ def test_zoo_final_evaluation_meets_the_episodes_of_the_runners_learning_curve(t
 
 
 # ------------------------------------------------------------------------------------ recorded cells resume
+#: ``--hyperparams model_kwargs=...`` that gives a PushingMass entry the paper's world model back (README, Results).
+PAPER_MODEL_OVERRIDE = (
+    "dict(learning_rate=3e-4, epoch_size=4000, max_epochs=6, patience=2, property_structure='input', "
+    "property_features=None, reward_from='sample')"
+)
+
+
 @pytest.mark.parametrize("name", ["pushing-ood", "puck-unbalanced"])
 def test_cells_recorded_before_the_schema_moved_keep_their_identity(
     name: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
@@ -185,22 +193,31 @@ def test_cells_recorded_before_the_schema_moved_keep_their_identity(
     record = json.loads((out / "experiment.json").read_text())
     algos = sorted(p.parent.parent.name for p in out.glob("*/seed_0/config.json"))
 
-    def plan():
-        return prepare_experiment(
-            ExperimentSettings(
-                record["protocol"],
-                record["env_id"],
-                out,
-                algos=algos,
-                seeds=[0],
-                timesteps=record["timesteps"],
-                hyperparams=record["overrides"],
-                eval_freq=record["eval_freq"],
-            )
+    overrides = dict(record["overrides"])
+    if record["env_id"].startswith("PushingMass"):
+        # recorded with the paper's world model, which the entry no longer sets: given back, as the README says
+        overrides["model_kwargs"] = PAPER_MODEL_OVERRIDE
+
+    def plan_settings():
+        return ExperimentSettings(
+            record["protocol"],
+            record["env_id"],
+            out,
+            algos=algos,
+            seeds=[0],
+            timesteps=record["timesteps"],
+            hyperparams=overrides,
+            eval_freq=record["eval_freq"],
         )
+
+    def plan():
+        return prepare_experiment(plan_settings())
 
     specs = plan().specs  # checks every cell's identity: raises if one changed
     assert len(specs) == len(algos)
+    if "model_kwargs" in overrides:  # the entry's own world model is another one: refused, naming it
+        with pytest.raises(RunnerError, match="property_structure"):
+            prepare_experiment(replace(plan_settings(), hyperparams=record["overrides"]))
     # the check is not vacuous: another evaluation seed is refused
     monkeypatch.setattr(cell, "EVAL_SEED", schema.EVAL_SEED + 1)
     with pytest.raises(RunnerError, match="eval_seed"):

@@ -6,6 +6,7 @@ import gymnasium as gym
 import pytest
 
 from sb3_causaldyna import MBPO, CausalDyna
+from sb3_causaldyna.common.dynamics.settings import MODEL_KWARGS_DEFAULTS, attribute_name
 from sb3_causaldyna.hyperparams.schema import read_entry
 from sb3_causaldyna.hyperparams.task_settings import algorithm_name, task_settings
 
@@ -64,12 +65,51 @@ def test_no_entry_no_task_and_load_get_the_constructors_defaults(tmp_path):
         CausalDyna("PuckMas-v0")
 
 
-def test_the_trifinger_entries_are_the_constructors_paper_settings():
-    """The documented claim: for a TriFinger task the id and an env object build the same model (the
-    paper's settings), so the constructor's defaults and the YAML entry cannot drift apart unnoticed."""
-    by_id, by_object = (CausalDyna(env, device="cpu") for env in ("PushingMass-v0", gym.make("PushingMass-v0")))
-    names = ["learning_rate", "buffer_size", "learning_starts", "batch_size", "gamma", "tau", "gradient_steps"]
-    names += ["counterfactual_ratio", "rollout_length", "model_train_freq", "real_ratio", "ensemble_size", "n_elites"]
-    names += ["model_net_arch", "model_learning_rate", "model_epoch_size", "model_max_epochs", "model_patience"]
-    assert {n: getattr(by_id, n) for n in names} == {n: getattr(by_object, n) for n in names}
+SAC_SETTINGS = ["learning_rate", "buffer_size", "learning_starts", "batch_size", "gamma", "tau", "gradient_steps"]
+SAC_SETTINGS += ["rollout_length", "model_train_freq", "real_ratio"]
+MODEL_SETTINGS = [attribute_name(key) for key in MODEL_KWARGS_DEFAULTS]
+
+#: The world model of issue 33 that the measured mass tasks' entries set (the YAML comments give the figures).
+MASS_TASK_MODEL = dict(
+    learning_rate=1e-3,
+    epoch_size=2560,
+    max_epochs=20,
+    patience=20,
+    property_structure="linear",
+    property_features="env",
+    reward_from="mean",
+)
+
+
+def settings(model, names):
+    return {name: getattr(model, name) for name in names}
+
+
+@pytest.mark.parametrize("env_id", ["PushingFriction-v0", "PickingMass-v0", "PushingFrictionUnbalanced-v0"])
+def test_the_trifinger_entries_are_the_constructors_paper_settings(env_id):
+    """The documented claim: for a TriFinger task but the mass tasks measured, the id and an env object build the
+    same model (the paper's settings), so the constructor's defaults and the YAML entry cannot drift apart."""
+    by_id, by_object = (CausalDyna(env, device="cpu") for env in (env_id, gym.make(env_id)))
+    names = [*SAC_SETTINGS, *MODEL_SETTINGS]
+    if not env_id.endswith("Unbalanced-v0"):
+        names.append("counterfactual_ratio")
+    assert settings(by_id, names) == settings(by_object, names)
     assert by_id.policy.actor.latent_pi[0].out_features == by_object.policy.actor.latent_pi[0].out_features == 256
+
+
+@pytest.mark.parametrize("cls", [CausalDyna, MBPO])
+@pytest.mark.parametrize("env_id", ["PushingMass-v0", "PushingMassUnbalanced-v0"])
+def test_the_pushing_mass_entries_change_the_world_model_only_and_the_papers_is_one_setting_away(cls, env_id):
+    """PushingMass's entries differ from the paper's settings (the constructor's) in the seven world-model keys the
+    YAML comments justify, nothing else; ``model_kwargs=dict()`` gives the paper's model back."""
+    by_id, by_object, paper = (
+        cls(env, device="cpu", **kwargs)
+        for env, kwargs in ((env_id, {}), (gym.make(env_id), {}), (env_id, {"model_kwargs": dict()}))
+    )
+    assert settings(by_id, SAC_SETTINGS) == settings(by_object, SAC_SETTINGS)
+    changed = {name for name in MODEL_SETTINGS if getattr(by_id, name) != getattr(by_object, name)}
+    assert changed == {attribute_name(key) for key in MASS_TASK_MODEL}
+    assert all(getattr(by_id, attribute_name(key)) == value for key, value in MASS_TASK_MODEL.items())
+    assert settings(paper, MODEL_SETTINGS) == settings(by_object, MODEL_SETTINGS)
+    # the structure reaches the network: a property-linear model has per-property heads, the paper's none
+    assert by_id.dynamics_model.linear_idx.numel() > 0 and by_object.dynamics_model.linear_idx.numel() == 0

@@ -53,7 +53,7 @@ import pandas as pd
 from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_causaldyna.common.atomic import fsync_path
-from sb3_causaldyna.common.dynamics.settings import moved_to_model_kwargs
+from sb3_causaldyna.common.dynamics.settings import MODEL_KWARGS_DEFAULTS, moved_to_model_kwargs
 from sb3_causaldyna.common.non_finite import refuse_non_finite_save
 from sb3_causaldyna.evaluation.callbacks import FractionalSuccessCallback
 from sb3_causaldyna.evaluation.fractional_success import sweep_fractional_success
@@ -498,11 +498,27 @@ def identity_conflict(spec: CellSpec) -> str | None:
         # Cells recorded before model_kwargs hold the world-model settings as flat keys: the same settings.
         previous = {**previous, "hyperparams": moved_to_model_kwargs(previous["hyperparams"])}
     current = json.loads(json.dumps(to_jsonable(spec.identity())))  # as it reads back from the file
+    previous, current = _model_defaults_filled(previous, current)
     diff = sorted(k for k in set(previous) | set(current) if previous.get(k) != current.get(k))
     if not diff:
         return None
     details = "; ".join(f"{k}: was {previous.get(k)!r}, now {current.get(k)!r}" for k in diff)
     return f"{spec.cell_dir} was trained with other settings ({details}); use another --out or the same settings"
+
+
+def _model_defaults_filled(*identities: dict[str, Any]) -> list[dict[str, Any]]:
+    """The identities with each ``model_kwargs`` completed by the constructor's defaults, for comparing settings:
+    a key left out and the same key at its default train the same model (a recorded cell of the paper's model
+    resumes when its entry's changed keys are given back at the default values). Identities without a
+    ``model_kwargs`` on either side (SAC) stay as they are."""
+    hyperparams = [identity.get("hyperparams") for identity in identities]
+    if not all(isinstance(h, dict) for h in hyperparams) or not any("model_kwargs" in h for h in hyperparams):
+        return list(identities)
+    defaults = json.loads(json.dumps(to_jsonable(MODEL_KWARGS_DEFAULTS)))
+    return [
+        {**identity, "hyperparams": {**h, "model_kwargs": {**defaults, **(h.get("model_kwargs") or {})}}}
+        for identity, h in zip(identities, hyperparams, strict=True)
+    ]
 
 
 def check_identity(spec: CellSpec) -> None:

@@ -18,8 +18,8 @@
 # registered by sb3_causaldyna_envs). `--env-kwargs preset:"'unbalanced'"` also selects a preset, but the
 # entry used is still the one of the id given, so prefer the Unbalanced ids.
 
-PushingMass-v0: &paper
-  n_timesteps: !!float 6e5           # [5.2] 600k steps in Pushing Mass and Pushing Friction
+PushingFriction-v0: &paper
+  n_timesteps: !!float 6e5           # [5.2] 600k steps in Pushing Friction and Pushing Mass
   policy: "MlpPolicy"
   policy_kwargs: "dict(net_arch=[256, 256])"  # [A] actor and critic 2 x 256; ReLU [A] is SB3's default activation
   learning_rate: !!float 1e-4        # [B] policy learning rate (actor, critic, entropy coefficient; Adam [5.2])
@@ -33,7 +33,7 @@ PushingMass-v0: &paper
   buffer_size: 100000                # [B] real replay buffer D_r of MBPO and CausalDyna: 100k
   real_ratio: 0.2                    # [5.2] 20% of each policy batch from the real buffer, the rest from model rollouts
   rollout_length: 10                 # [5.2] K = 10
-  model_kwargs:
+  model_kwargs: &paper_model         # the paper's world model (the constructor's defaults)
     ensemble_size: 7                 # [5.2] bootstrap ensemble of 7 (Swish activation [A]: the constructor's default)
     n_elites: 7                      # [5.2] "we randomly pick one model from the ensemble" (no elite selection is mentioned)
     net_arch: [200, 200, 200]        # [A] world model 3 x 200
@@ -46,19 +46,37 @@ PushingMass-v0: &paper
   model_train_freq: 250              # [B] "we train the model once for every 250 real environment steps"
   # n_rollouts: not set [ours]: the constructor's default generates enough rollouts for each model transition to be drawn about once per refit
 
-PushingFriction-v0:
-  <<: *paper                         # [5.2] same settings as Pushing Mass
+PushingMass-v0: &mass
+  <<: *paper                         # [5.2] same settings as Pushing Friction, but for the world model:
+  # [ours] the world model of issue 33 on the mass tasks measured (results/benchmarks/world_model_lr_pushing.md,
+  # 20k PushingMass transitions): per-member holdout MSE 0.604 -> 0.460, one-step joint-position error
+  # 0.60 -> 0.25, reach-reward correlation on model transitions 0.41 (on sampled states, the paper's) -> 0.84
+  # (on the mean), and a pushed block at 0.1 kg (trained on 0.015-0.045) predicted to move 216 mm (truth
+  # 326; the paper's model 163); in the 150k
+  # PushingMassUnbalanced MBPO cell its holdout MSE was 0.34 at 70k against the paper model's 0.48. It costs
+  # 0.81x CausalDyna's env steps/s (results/benchmarks/model_option_cost.md). The paper's model:
+  # model_kwargs=dict() in Python, or these seven keys at their values in the PushingFriction-v0 entry.
+  model_kwargs:
+    <<: *paper_model
+    learning_rate: !!float 1e-3      # [ours] lr 3e-4 [B] underfits at 250-step refits (holdout 0.56 at 200 minibatches)
+    epoch_size: 2560                 # [ours] a fixed budget: 20 epochs of 10 minibatches, 200 per warm refit,
+    max_epochs: 20                   #        each member's best snapshot kept (the property-linear model needs it:
+    patience: 20                     #        holdout 0.588 at the paper's budget)
+    property_structure: "linear"     # [ours] affine in 1/m: F/m exactly representable, unseen masses extrapolated linearly
+    property_features: "env"         # [ours] phi(mass) = 1/m, as the env layout declares
+    reward_from: "mean"              # [ours] rewards on the mean prediction (the stored state stays sampled)
 
 PickingMass-v0:
-  <<: *paper
+  <<: *paper                         # the paper's world model: the mass model above is not measured here yet
   n_timesteps: !!float 1.2e6         # [5.2] 1.2M steps in Picking Mass
 
-PushingMassUnbalanced-v0: &unbalanced
-  <<: *paper
+PushingMassUnbalanced-v0:
+  <<: *mass
   n_timesteps: !!float 6e5           # [5.3] "all the models on all the 3 settings are trained for 600 thousand steps"
 
-PushingFrictionUnbalanced-v0:
-  <<: *unbalanced
+PushingFrictionUnbalanced-v0: &unbalanced
+  <<: *paper
+  n_timesteps: !!float 6e5           # [5.3] "all the models on all the 3 settings are trained for 600 thousand steps"
 
 PickingMassUnbalanced-v0:
   <<: *unbalanced                    # [5.3] 600k steps for Picking Mass too in the unbalanced experiment
