@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pandas as pd
 import pytest
+import torch as th
 from runner_helpers import TINY, checkpoint_counts
 
 from sb3_causaldyna.experiments import ExperimentSettings, load_config, parse_overrides, resolve_env_id, run_experiment
@@ -117,6 +118,7 @@ def test_runner_parallel_report_resume_and_skip(tmp_path):
             assert result["num_timesteps"] == 300 and result["wall_time_s"] > 0
             assert set(result["versions"]) >= {"python", "torch", "stable_baselines3", "sb3_causaldyna"}
             assert result["machine"]["cpu_model"] == result["sessions"][0]["cpu_model"]
+            assert result["sessions"][0]["cpu_capability"] == str(th.backends.cpu.get_cpu_capability())
             assert result["command"].startswith("run_experiment(ExperimentSettings('ood', 'PuckMass-v0'")
             assert result["hyperparams"]["learning_starts"] == 100 and result["hyperparams"]["n_timesteps"] == 300
             assert ("counterfactual_ratio" in result["hyperparams"]) == (algo == "causaldyna")

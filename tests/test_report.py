@@ -440,13 +440,18 @@ def test_report_names_the_cpu_models_and_which_cells_ran_on_each(tmp_path):
     older.write_text(json.dumps({**result, "machine": {"cpu_model": "Intel(R) Xeon(R) Processor", "cpu_count": 2}}))
     resumed = out / "causaldyna" / "seed_1" / "result.json"
     result = json.loads(resumed.read_text())
-    sessions = [{"cpu_model": "Intel(R) Xeon(R) Processor"}, {"cpu_model": "AMD EPYC"}]
+    # one CPU model name with two kernel levels (torch's AVX2 / AVX512): two machines for exact floats
+    sessions = [
+        {"cpu_model": "Intel(R) Xeon(R) Processor"},
+        {"cpu_model": "AMD EPYC", "cpu_capability": "AVX2"},
+        {"cpu_model": "AMD EPYC", "cpu_capability": "AVX512"},
+    ]
     resumed.write_text(json.dumps({**result, "sessions": sessions, "machine": {"cpu_model": "AMD EPYC", "cpu_count": 2}}))
     setup = section(build_report(out).read_text(), "Setup")
     assert (
         "Machines (1/2 cores): test (causaldyna/seed_0, causaldyna/seed_2, mbpo/seed_0, mbpo/seed_1); "
-        "Intel(R) Xeon(R) Processor (causaldyna/seed_1, mbpo/seed_2); AMD EPYC (causaldyna/seed_1). "
-        "Exact float results differ across CPU models" in setup
+        "Intel(R) Xeon(R) Processor (causaldyna/seed_1, mbpo/seed_2); AMD EPYC (AVX2) (causaldyna/seed_1); "
+        "AMD EPYC (AVX512) (causaldyna/seed_1). Exact float results differ across CPU models" in setup
     )
     running = out / "sac" / "seed_0"
     running.mkdir(parents=True)

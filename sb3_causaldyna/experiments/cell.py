@@ -703,14 +703,16 @@ class _SessionRecord:
         cls, spec: CellSpec, result: dict[str, Any], start: _Start, checkpoint: CellCheckpointCallback, verbose: int
     ) -> _SessionRecord:
         """Record a new session in ``result.json`` (status ``running``)."""
+        machine = machine_description()
         entry = {
             "command": spec.command,
             "started": time.strftime("%Y-%m-%dT%H:%M:%S"),
             "from_timesteps": start.steps,
             "pid": os.getpid(),
             "host": platform.node(),
-            # Exact float results hold on one CPU model only: a cell resumed on another machine says so here.
-            "cpu_model": machine_description()["cpu_model"],
+            # Exact float results hold on one CPU model and kernel level only: a cell resumed on another machine
+            # says so here.
+            **{key: machine[key] for key in ("cpu_model", "cpu_capability")},
             # The code that ran this stretch (None outside a git checkout): a resumed cell may span commits.
             "commit": source_commit(),
             "resumed": start.checkpoint is not None,

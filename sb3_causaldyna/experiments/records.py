@@ -40,8 +40,19 @@ def software_versions() -> dict[str, str]:
     }
 
 
+def cpu_capability() -> str | None:
+    """torch's CPU kernel level (``torch.backends.cpu.get_cpu_capability()``: ``"AVX2"``, ``"AVX512"``, ...)."""
+    try:
+        import torch as th
+
+        return str(th.backends.cpu.get_cpu_capability())
+    except Exception:  # an old torch without the call: the record says nothing rather than failing
+        return None
+
+
 def machine_description() -> dict[str, Any]:
-    """CPU model (``lscpu``'s "Model name", else ``/proc/cpuinfo``), core count, OS and host name."""
+    """CPU model (``lscpu``'s "Model name", else ``/proc/cpuinfo``), torch's CPU kernel level, core count, OS and
+    host name."""
     model = None
     try:
         out = subprocess.run(["lscpu"], capture_output=True, text=True, timeout=10, env={**os.environ, "LC_ALL": "C"}).stdout
@@ -53,6 +64,9 @@ def machine_description() -> dict[str, Any]:
         model = next((line.split(":", 1)[1].strip() for line in lines if line.startswith("model name")), None)
     return {
         "cpu_model": model or platform.processor() or "unknown",
+        # torch's kernel level (AVX2, AVX512, ...): one CPU model name (e.g. "AMD EPYC") covers machines whose
+        # kernels, and so whose exact float results, differ
+        "cpu_capability": cpu_capability(),
         "cpu_count": available_cores(),
         "platform": platform.platform(),
         "hostname": platform.node(),

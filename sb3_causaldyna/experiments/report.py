@@ -624,12 +624,18 @@ def progress_section(out_dir: Path, unfinished: list[dict[str, Any]], env_id: st
 
 
 def cell_cpu_models(result: Mapping[str, Any]) -> list[str]:
-    """The CPU models a cell ran on, in order: each session's ``cpu_model``; for records older than that field, the
-    finished cell's ``machine`` (its last session's)."""
-    models = [s["cpu_model"] for s in result.get("sessions", []) if s.get("cpu_model")]
+    """The CPU models a cell ran on, in order: each session's ``cpu_model`` with its torch kernel level where
+    recorded (``AMD EPYC (AVX512)``); for records older than that field, the finished cell's ``machine`` (its last
+    session's)."""
+    models = [_cpu_name(s) for s in result.get("sessions", []) if s.get("cpu_model")]
     if not models and result.get("machine", {}).get("cpu_model"):
-        models = [result["machine"]["cpu_model"]]
+        models = [_cpu_name(result["machine"])]
     return list(dict.fromkeys(models))
+
+
+def _cpu_name(record: Mapping[str, Any]) -> str:
+    capability = record.get("cpu_capability")
+    return f"{record['cpu_model']} ({capability})" if capability else str(record["cpu_model"])
 
 
 def machines_line(cells: Sequence[Mapping[str, Any]]) -> str:
