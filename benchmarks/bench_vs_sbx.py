@@ -15,7 +15,8 @@ variant shares the machine with different partners, and a figure is the median o
 
 Settings for all four, the paper's: batch 256, 5 gradient steps per env step, actor/critic 2 x 256,
 lr 1e-4, buffer 100k, ``--learning-starts`` random-action steps first (the pre-fill); MBPO and
-CausalDyna refit every 250 env steps (7 members 3 x 200, K = 10, their constructor's world model).
+CausalDyna refit every 250 env steps (7 members 3 x 200, K = 10, their constructor's world model, or the
+settings of ``--model-kwargs``).
 The timed window starts after the first ``train()`` call (JAX's compilation and the first model
 fit fall outside it) and ends with ``learn()``.
 
@@ -173,13 +174,20 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--sbx-python", default=sys.executable, help="a Python with sbx-rl (and this package) installed")
+    ap.add_argument(
+        "--model-kwargs",
+        nargs="*",
+        default=[],
+        help="MBPO/CausalDyna world-model settings as key=json, as bench_training.py takes them (e.g. learning_rate=0.001); "
+        "default: the constructor's (the paper's) model",
+    )
     ap.add_argument("--out", default=str(DEFAULT_OUT.relative_to(ROOT)))
     ap.add_argument("--worker", choices=VARIANTS, help=argparse.SUPPRESS)
     ap.add_argument("--worker-out", help=argparse.SUPPRESS)
     ap.add_argument("--core", type=int, default=0, help=argparse.SUPPRESS)
     args = ap.parse_args()
-    # bench_training.worker reads these (the constructor's world model, the default update path).
-    args.device, args.fast_update, args.model_kwargs = "cpu", None, []
+    # bench_training.worker reads these (the default update path; the world model of --model-kwargs).
+    args.device, args.fast_update = "cpu", None
     if args.worker:
         Path(args.worker_out).write_text(json.dumps(run_worker(args)))
         return
@@ -219,7 +227,8 @@ def main() -> None:
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "commit": source_commit(),
         "machine": machine(),
-        "settings": f"{args.env}, learning_starts={args.learning_starts}, steps={args.steps}, seed={args.seed}, rounds={args.rounds}",
+        "settings": f"{args.env}, learning_starts={args.learning_starts}, steps={args.steps}, seed={args.seed}, rounds={args.rounds}"
+        + (f", MBPO/CausalDyna world model: {' '.join(args.model_kwargs)}" if args.model_kwargs else ", the paper's world model"),
         "plan": plan,
         "runs": runs,
         "table": median_table(runs, variants),
