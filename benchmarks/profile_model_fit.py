@@ -2,7 +2,11 @@
 
 Usage (the current table, ``results/benchmarks/model_fit_compiled.md``)::
 
-    OMP_NUM_THREADS=1 python benchmarks/profile_model_fit.py --profile
+    OMP_NUM_THREADS=1 PYTHONPATH=. python benchmarks/profile_model_fit.py --variants eager,compiled,compiled_adam \
+        --steps 50 --reps 7 --rollout-steps 20 --profile
+
+(``PYTHONPATH=.``: the checkout's package, not whichever one the Python environment has installed; the
+report names the package directory it imported.)
 
 One process, 1 torch thread. The model is the one MBPO and CausalDyna build for ``gym.make("PushingMass-v0")``
 with that entry's ``model_kwargs`` in ``hyperparams/mbpo.yml`` (7 members of 3 x 200 SiLU, Gaussian NLL,
@@ -57,6 +61,7 @@ import numpy as np
 import torch as th
 from torch.nn import functional as F
 
+import sb3_causaldyna
 import sb3_causaldyna_envs  # noqa: F401  (registers the task ids)
 from sb3_causaldyna.common.dynamics.ensemble import soft_bound_logvar
 from sb3_causaldyna.common.dynamics.model import DynamicsModel, ElitePredictor
@@ -475,7 +480,7 @@ def render_md(result: dict) -> str:
         "",
         f"- command: `{result['command']}`",
         f"- date: {result['date']}",
-        f"- commit: {result['commit']}",
+        f"- commit: {result['commit']} (the package imported from `{result.get('package')}`)",
         f"- machine: {result['machine']}; 1 torch thread; torch {result['versions'].get('torch', '?')}",
         f"- load average (1/5/15 min) before: {result['loadavg_before']}, after: {result['loadavg_after']}",
         f"- {result['load_note']}",
@@ -599,6 +604,7 @@ def main(argv: list[str] | None = None) -> int:
         + " ".join(shlex.quote(a) for a in (sys.argv[1:] if argv is None else argv)),
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "commit": source_commit(),
+        "package": str(Path(sb3_causaldyna.__file__).resolve().parent),
         "machine": f"{machine.get('cpu_model')}, {machine.get('cpu_count')} cores",
         "versions": software_versions(),
         "torch_threads": th.get_num_threads(),
