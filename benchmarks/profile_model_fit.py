@@ -473,6 +473,40 @@ def loadavg() -> list[float]:
         return []
 
 
+#: The speed-up of the compiled update that would justify a switch (issue 38: at least 10%).
+WORTH_IT = 1.10
+
+
+def verdict(result: dict) -> str:
+    """Whether the compiled update pays (>= :data:`WORTH_IT` and within float tolerance), from the figures."""
+    m = result["measure"]
+    rows, eq = m["update"], m["update_equivalence"]
+    best = max((v for v in rows if v != "eager"), key=lambda v: rows[v]["speedup_vs_eager"], default=None)
+    if best is None:
+        return "No compiled update variant was measured."
+    gain, diff = rows[best]["speedup_vs_eager"], eq[best]["max_abs_diff"] / max(eq[best]["max_abs_param"], 1e-12)
+    pays = gain >= WORTH_IT and diff < 1e-5
+    text = (
+        f"The best compiled update (`{best}`) runs at {gain:.2f}x the eager one, its parameters within {diff:.1e} "
+        f"(relative to the largest) after {result['args']['check_updates']} updates: "
+        + ("it pays (at least 1.10x and within float tolerance)." if pays else "it does not pay (the bar is 1.10x).")
+    )
+    s = result.get("op_shares")
+    if s and not pays:
+        text += (
+            f" The eager update is {s['bmm+baddbmm']:.0%} `bmm`/`baddbmm`, which inductor leaves to the same "
+            f"library GEMMs; only the rest ({1 - s['bmm+baddbmm']:.0%}: SiLU {s['silu']:.0%}, Adam {s['adam']:.0%}, "
+            f"the loss's elementwise ops, the gather and autograd's bookkeeping) could be fused."
+        )
+    roll = m["rollout"]
+    if "compiled" in roll:
+        text += f" The rollout step compiled runs at {roll['compiled']['speedup_vs_eager']:.2f}x"
+        if "compiled_dynamic" in roll:
+            text += f" ({roll['compiled_dynamic']['speedup_vs_eager']:.2f}x with dynamic shapes)"
+        text += "."
+    return text
+
+
 def render_md(result: dict) -> str:
     m = result["measure"]
     lines = [
@@ -541,8 +575,7 @@ def render_md(result: dict) -> str:
             f"bmm + baddbmm {s['bmm+baddbmm']:.1%}, SiLU (forward and backward) {s['silu']:.1%}, Adam (the fused kernel and its Python step) {s['adam']:.1%}, "
             f"other {s['other']:.1%}.",
         ]
-    if result.get("conclusion"):
-        lines += ["", "## Conclusion", "", result["conclusion"]]
+    lines += ["", "## Verdict", "", verdict(result)]
     return "\n".join(lines) + "\n"
 
 
