@@ -115,6 +115,22 @@ def options() -> list[ModelOption]:
         ModelOption(
             "fixed_200_linear_lr1e-3", FIXED_200, **linear, learning_rate=1e-3, note="200 minibatches, affine in 1/m, lr 1e-3"
         ),
+        # The same 200 minibatches with fewer holdout evaluations (each of 5000 samples costs ~40% of a
+        # 10-minibatch epoch, benchmarks/profile_model_fit.py): 10 epochs of 20, or a 2000-sample holdout subset.
+        ModelOption(
+            "fixed_200_linear_lr1e-3_e10",
+            dict(epoch_size=5120, max_epochs=10, patience=10),
+            **linear,
+            learning_rate=1e-3,
+            note="200 minibatches as 10 epochs of 20, affine in 1/m, lr 1e-3",
+        ),
+        ModelOption(
+            "fixed_200_linear_lr1e-3_eval2000",
+            dict(FIXED_200, holdout_eval_size=2000),
+            **linear,
+            learning_rate=1e-3,
+            note="200 minibatches, affine in 1/m, lr 1e-3, holdout error on 2000 samples",
+        ),
         ModelOption(
             "fixed_200_linear_elites5", FIXED_200, **linear, n_elites=5, note="200 minibatches, affine in 1/m, 5 of 7 elites"
         ),
