@@ -416,7 +416,9 @@ def test_hyperparameter_files_cover_every_task() -> None:
             if algo != "sac":
                 model = entry["model_kwargs"]
                 assert model["net_arch"] == [200, 200, 200] and model["ensemble_size"] == 7
-                assert (model["learning_rate"], model["batch_size"], entry["model_train_freq"]) == (3e-4, 256, 250)
+                # the paper's model lr [B], but on the mass tasks issue 33 measured (tests/test_task_settings.py)
+                model_lr = 1e-3 if env_id.startswith("PushingMass") else 3e-4
+                assert (model["learning_rate"], model["batch_size"], entry["model_train_freq"]) == (model_lr, 256, 250)
                 assert (entry["rollout_length"], entry["real_ratio"]) == (10, 0.2)
             if algo == "causaldyna":
                 assert entry["counterfactual_ratio"] == paper["counterfactual_ratio"]["Unbalanced" if unbalanced else ""]

@@ -27,6 +27,9 @@ from test_zoo import ENV_ID, OPTIMIZE, check_ok, cli, cli_env, command_prefix, o
 from sb3_causaldyna.zoo import tuning
 
 HEARTBEAT = 1  # --heartbeat-interval of the tests' workers: stale after 2 s without a heartbeat
+# env steps per trial of the killed-worker test (one study: its name holds the budget): long enough that a trial
+# seen running is still running 0.3 s later, when it is killed (300 steps ended in between on a faster machine)
+TRIAL_STEPS = 1500
 
 
 def _unavailable(reason: str) -> None:
@@ -195,9 +198,9 @@ def test_killed_worker_trial_is_failed_retried_and_resume_samples_new_parameters
         where = []
     common = ["--pruner", "none", "--heartbeat-interval", str(HEARTBEAT)]
 
-    def start(seed: int, *extra: str, log: str) -> subprocess.Popen:
+    def start(seed: int, *extra: str, log: str, n: int = TRIAL_STEPS) -> subprocess.Popen:
         out = open(tmp_path / log, "w")  # noqa: SIM115  (closed with the process, in finish)
-        args = train_args("causaldyna", *OPTIMIZE, *common, *where, "--seed", str(seed), *extra, n=300)
+        args = train_args("causaldyna", *OPTIMIZE, *common, *where, "--seed", str(seed), *extra, n=n)
         process = subprocess.Popen(
             [*command_prefix("train"), *args], cwd=tmp_path, stdout=out, stderr=subprocess.STDOUT, env=cli_env()
         )
