@@ -59,6 +59,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import torch as th
+from bench_training import loadavg  # noqa: E402  (benchmarks/ is on sys.path: scripts run from it)
 from torch.nn import functional as F
 
 import sb3_causaldyna
@@ -463,14 +464,6 @@ def profile_eager(setup: Setup, steps: int, seed: int) -> tuple[str, dict[str, f
 
 
 # ------------------------------------------------------------------------------------ the report
-
-
-def loadavg() -> list[float]:
-    try:
-        with open("/proc/loadavg") as f:
-            return [float(x) for x in f.read().split()[:3]]
-    except OSError:
-        return []
 
 
 #: The speed-up of the compiled update that would justify a switch (issue 38: at least 10%).

@@ -46,6 +46,7 @@ os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_
 import gymnasium as gym
 import numpy as np
 import torch as th
+from bench_training import loadavg  # noqa: E402  (benchmarks/ is on sys.path: scripts run from it)
 from stable_baselines3 import SAC
 from stable_baselines3.common.logger import configure
 from stable_baselines3.common.type_aliases import ReplayBufferSamples
@@ -197,14 +198,6 @@ def sbx_trainer(base: SAC) -> Callable[[int], None]:
     model.set_logger(base.logger)
     model._setup_learn(1)  # SBX reads its progress for the learning rate
     return lambda n: model.train(n, 256)
-
-
-def loadavg() -> list[float]:
-    try:
-        with open("/proc/loadavg") as f:
-            return [float(x) for x in f.read().split()[:3]]
-    except OSError:
-        return []
 
 
 def render_md(result: dict) -> str:
