@@ -71,12 +71,13 @@ def platform_key() -> dict[str, str]:
     give different float results from the first SAC update (MKL and oneDNN choose their kernels by CPU, and
     ``MKL_CBWR`` does not make them agree).
     """
+    machine = machine_description()
     return {
         "torch": th.__version__,
         "numpy": np.__version__,
-        "cpu_capability": str(th.backends.cpu.get_cpu_capability()),
+        "cpu_capability": machine["cpu_capability"],
         "machine": platform.machine(),
-        "cpu_model": machine_description()["cpu_model"],
+        "cpu_model": machine["cpu_model"],
     }
 
 

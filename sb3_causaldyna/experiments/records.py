@@ -40,14 +40,11 @@ def software_versions() -> dict[str, str]:
     }
 
 
-def cpu_capability() -> str | None:
+def cpu_capability() -> str:
     """torch's CPU kernel level (``torch.backends.cpu.get_cpu_capability()``: ``"AVX2"``, ``"AVX512"``, ...)."""
-    try:
-        import torch as th
+    import torch as th  # imported here: nothing else in this module uses torch
 
-        return str(th.backends.cpu.get_cpu_capability())
-    except Exception:  # an old torch without the call: the record says nothing rather than failing
-        return None
+    return str(th.backends.cpu.get_cpu_capability())
 
 
 def machine_description() -> dict[str, Any]:
