@@ -199,17 +199,25 @@ def worker(args: argparse.Namespace) -> dict:
         # A world-model setting goes into model_kwargs, any other key is a constructor argument.
         target = model_kw["model_kwargs"] if key in MODEL_KWARGS_DEFAULTS else model_kw
         target[key] = json.loads(value)
+    # "<algo>-onednn": the float32 matrix products on oneDNN: MBPO/CausalDyna's matmul_backend="onednn"; for
+    # SB3's SAC, which has no such option, the same torch switch around the whole learn() (what its user can do).
+    algo, onednn = args.worker.removesuffix("-onednn"), args.worker.endswith("-onednn")
+    if onednn and algo != "sac":
+        model_kw["matmul_backend"] = "onednn"
     clock = EnvClock()
     env = clock.wrap(gym.make(args.env))
-    if args.worker == "sac":
+    if algo == "sac":
         model = TimedSAC("MlpPolicy", env, **common)
         model.timings = {"policy_update": 0.0}
-    elif args.worker == "mbpo":
+    elif algo == "mbpo":
         model = MBPO("MlpPolicy", env, **common, **model_kw)
     else:
         model = CausalDyna("MlpPolicy", env, **common, **model_kw)
 
-    out = timed_learn(model, args, clock)
+    from sb3_causaldyna.common.matmul import matmul_backend_context
+
+    with matmul_backend_context("onednn" if onednn and algo == "sac" else "default"):
+        out = timed_learn(model, args, clock)
     out["torch_threads"] = th.get_num_threads()
     out["versions"] = {
         "python": platform.python_version(),
@@ -219,7 +227,7 @@ def worker(args: argparse.Namespace) -> dict:
         "numpy": np.__version__,
         "sb3_causaldyna": sb3_causaldyna.__version__,
     }
-    if args.worker != "sac":
+    if algo != "sac":
         out["refits_total"] = model.n_model_fits
         out.setdefault("refits_timed", 0)
         out["fast_update"] = getattr(model, "fast_update", None)

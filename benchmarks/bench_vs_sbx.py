@@ -17,6 +17,11 @@ Settings for all four, the paper's: batch 256, 5 gradient steps per env step, ac
 lr 1e-4, buffer 100k, ``--learning-starts`` random-action steps first (the pre-fill); MBPO and
 CausalDyna refit every 250 env steps (7 members 3 x 200, K = 10, their constructor's world model, or the
 settings of ``--model-kwargs``).
+``--variants`` may add ``sac-onednn``, ``mbpo-onednn``, ``causaldyna-onednn``: the float32 matrix products on
+oneDNN instead of MKL (MBPO/CausalDyna: ``matmul_backend="onednn"``; SB3's SAC: torch's switch
+``torch.backends.mkldnn.matmul.fp32_precision = "bf16"`` around its ``learn()``, which
+:mod:`sb3_causaldyna.common.matmul` checks keeps float32 accuracy on this CPU).
+
 The timed window starts after the first ``train()`` call (JAX's compilation and the first model
 fit fall outside it) and ends with ``learn()``.
 
@@ -50,9 +55,20 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 VARIANTS = ("sac", "sbx", "mbpo", "causaldyna")
-TORCH_VARIANTS = ("sac", "mbpo", "causaldyna")
+#: ``--variants`` may also name these: the torch variants with the float32 matrix products on oneDNN.
+ONEDNN_VARIANTS = ("sac-onednn", "mbpo-onednn", "causaldyna-onednn")
+ALL_VARIANTS = (*VARIANTS, *ONEDNN_VARIANTS)
+TORCH_VARIANTS = ("sac", "mbpo", "causaldyna", *ONEDNN_VARIANTS)
 DEFAULT_OUT = ROOT / "results" / "benchmarks" / "vs_sbx"
-LABELS = {"sac": "SB3 SAC", "sbx": "SBX SAC", "mbpo": "MBPO", "causaldyna": "CausalDyna"}
+LABELS = {
+    "sac": "SB3 SAC",
+    "sbx": "SBX SAC",
+    "mbpo": "MBPO",
+    "causaldyna": "CausalDyna",
+    "sac-onednn": "SB3 SAC, torch's oneDNN switch",
+    "mbpo-onednn": 'MBPO, matmul_backend="onednn"',
+    "causaldyna-onednn": 'CausalDyna, matmul_backend="onednn"',
+}
 XLA_ONE_THREAD = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
 
 
@@ -182,7 +198,7 @@ def main() -> None:
         "default: the constructor's (the paper's) model",
     )
     ap.add_argument("--out", default=str(DEFAULT_OUT.relative_to(ROOT)))
-    ap.add_argument("--worker", choices=VARIANTS, help=argparse.SUPPRESS)
+    ap.add_argument("--worker", choices=ALL_VARIANTS, help=argparse.SUPPRESS)
     ap.add_argument("--worker-out", help=argparse.SUPPRESS)
     ap.add_argument("--core", type=int, default=0, help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -193,9 +209,9 @@ def main() -> None:
         return
 
     variants = args.variants.split(",")
-    unknown = sorted(set(variants) - set(VARIANTS))
+    unknown = sorted(set(variants) - set(ALL_VARIANTS))
     if unknown:
-        raise SystemExit(f"--variants: unknown {unknown}; allowed: {', '.join(VARIANTS)}")
+        raise SystemExit(f"--variants: unknown {unknown}; allowed: {', '.join(ALL_VARIANTS)}")
     if args.steps <= args.learning_starts + 2:
         raise SystemExit(f"--steps={args.steps} must exceed --learning-starts={args.learning_starts} + 2 (the timed window)")
     cores = sorted(os.sched_getaffinity(0))

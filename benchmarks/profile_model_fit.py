@@ -23,6 +23,8 @@ ratio is measured under the same machine load:
   the index draws and the gather stay eager, and the optimiser step is the eager fused Adam kernel;
 - ``compiled_adam`` (update, ``--variants``): as ``compiled``, and the Adam step also through
   ``torch.compile`` (a non-fused ``Adam`` of the same settings and state, whose step inductor fuses itself);
+- ``onednn`` (update and rollout, ``--variants`` / ``--rollout-variants``): ``eager`` with the float32 matrix
+  products on oneDNN (``matmul_backend="onednn"``, :mod:`sb3_causaldyna.common.matmul`), a path of the package;
 - ``eager`` (rollout): ``ElitePredictor.step_with_mean`` (the entry's ``reward_from="mean"``) on a batch of
   ``--rollout-batch`` rows (the package runs its ``N_f`` branches in chunks of ``rollout_chunk_size`` = 4096);
 - ``compiled`` (rollout): the same step (a line-by-line copy of ``ElitePredictor._predict``, checked equal
@@ -67,12 +69,14 @@ import sb3_causaldyna_envs  # noqa: F401  (registers the task ids)
 from sb3_causaldyna.common.dynamics.ensemble import soft_bound_logvar
 from sb3_causaldyna.common.dynamics.model import DynamicsModel, ElitePredictor
 from sb3_causaldyna.common.dynamics.trainer import _FitData, _FitProgress, _split_data, _train_epoch
+from sb3_causaldyna.common.matmul import matmul_backend_context
 from sb3_causaldyna.experiments.records import machine_description, software_versions, source_commit
 
 ROOT = Path(__file__).resolve().parent.parent
 UPDATE_VARIANTS = ("eager", "compiled")
-ALL_UPDATE_VARIANTS = ("eager", "compiled", "compiled_adam")
+ALL_UPDATE_VARIANTS = ("eager", "compiled", "compiled_adam", "onednn")
 ROLLOUT_VARIANTS = ("eager", "compiled", "compiled_dynamic")
+ALL_ROLLOUT_VARIANTS = (*ROLLOUT_VARIANTS, "onednn")
 
 
 # ------------------------------------------------------------------------------------ the model and its data
@@ -140,6 +144,16 @@ def copy_setup(setup: Setup) -> Setup:
 # ------------------------------------------------------------------------------------ the update variants
 
 
+def on_onednn(fn: Callable) -> Callable:
+    """``fn`` with its float32 matrix products on oneDNN (``matmul_backend="onednn"``)."""
+
+    def run(*args: Any) -> Any:
+        with matmul_backend_context("onednn"):
+            return fn(*args)
+
+    return run
+
+
 def eager_update(setup: Setup, seed: int) -> Callable[[int], None]:
     """``n -> None``: ``n`` minibatch updates by the package's ``_train_epoch``; minibatches from ``seed``'s stream."""
     rng = np.random.default_rng(seed)
@@ -189,6 +203,8 @@ def update_variant(setup: Setup, variant: str, seed: int, mode: str | None = Non
         return eager_update(setup, seed)
     if variant in ("compiled", "compiled_adam"):
         return compiled_update(setup, seed, mode, compile_adam=variant == "compiled_adam")
+    if variant == "onednn":
+        return on_onednn(eager_update(setup, seed))
     raise ValueError(f"update variant {variant!r}: one of {ALL_UPDATE_VARIANTS}")
 
 
@@ -264,9 +280,11 @@ def rollout_predict(
     fn = predict_with_noise(pred)
     if variant == "eager":
         return fn
+    if variant == "onednn":
+        return on_onednn(fn)
     if variant in ("compiled", "compiled_dynamic"):
         return th.compile(fn, fullgraph=True, dynamic=variant == "compiled_dynamic", mode=mode)
-    raise ValueError(f"rollout variant {variant!r}: one of {ROLLOUT_VARIANTS}")
+    raise ValueError(f"rollout variant {variant!r}: one of {ALL_ROLLOUT_VARIANTS}")
 
 
 def rollout_variants(
@@ -283,6 +301,8 @@ def rollout_variants(
     def timed(variant: str) -> Callable[[int], None]:
         if variant == "eager":
             step = lambda: pred.step_with_mean(obs, actions)  # noqa: E731
+        elif variant == "onednn":
+            step = on_onednn(lambda: pred.step_with_mean(obs, actions))
         else:
             fn = rollout_predict(pred, variant, mode)
             step = lambda: fn(obs, actions, th.randn(shape))  # noqa: E731
@@ -582,7 +602,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rollout-steps", type=int, default=10, help="prediction steps per timed rep")
     ap.add_argument("--check-updates", type=int, default=20)
     ap.add_argument("--variants", default=",".join(UPDATE_VARIANTS), help=f"update variants, of {', '.join(ALL_UPDATE_VARIANTS)}")
-    ap.add_argument("--rollout-variants", default=",".join(ROLLOUT_VARIANTS), help=f"of {', '.join(ROLLOUT_VARIANTS)}")
+    ap.add_argument("--rollout-variants", default=",".join(ROLLOUT_VARIANTS), help=f"of {', '.join(ALL_ROLLOUT_VARIANTS)}")
     ap.add_argument("--compile-mode", default=None, help="torch.compile mode (default: inductor's)")
     ap.add_argument("--profile", action="store_true", help="print a torch.profiler op table of the eager update")
     ap.add_argument(
@@ -597,8 +617,8 @@ def main(argv: list[str] | None = None) -> int:
     if "eager" not in variants or set(variants) - set(ALL_UPDATE_VARIANTS):
         raise SystemExit(f"--variants={args.variants!r}: eager plus any of {', '.join(ALL_UPDATE_VARIANTS)}")
     rollout_names = tuple(args.rollout_variants.split(","))
-    if "eager" not in rollout_names or set(rollout_names) - set(ROLLOUT_VARIANTS):
-        raise SystemExit(f"--rollout-variants={args.rollout_variants!r}: eager plus any of {', '.join(ROLLOUT_VARIANTS)}")
+    if "eager" not in rollout_names or set(rollout_names) - set(ALL_ROLLOUT_VARIANTS):
+        raise SystemExit(f"--rollout-variants={args.rollout_variants!r}: eager plus any of {', '.join(ALL_ROLLOUT_VARIANTS)}")
     th.set_num_threads(1)
     load_before = loadavg()
     env = gym.make(args.env)

@@ -19,6 +19,8 @@ under the same machine load:
   result equals the fused update's within float tolerance: the script prints the largest parameter
   difference after 20 updates on the same batches and noise). A measurement of whether compilation pays on this CPU, not a
   path of the package; ``--compile-mode`` picks inductor's mode;
+- ``sb3-onednn``, ``fused-onednn`` (``--variants``): ``sb3`` and ``fused`` with the float32 matrix
+  products on oneDNN (``matmul_backend="onednn"``, :mod:`sb3_causaldyna.common.matmul`);
 - ``sbx`` (``--variants``, needs ``sbx-rl`` in this Python): SBX's SAC (SB3's API in JAX) on a copy
   of the same replay buffer, its ``train()`` (all gradient steps of a call in one compiled loop);
   JAX is held to one thread (``XLA_FLAGS``, set before it is imported).
@@ -53,12 +55,13 @@ from stable_baselines3.common.type_aliases import ReplayBufferSamples
 
 import sb3_causaldyna_envs  # noqa: F401  (registers the task ids)
 from sb3_causaldyna.common.fused_sac import fused_sac_train, set_optimizer_impl
+from sb3_causaldyna.common.matmul import matmul_backend_context
 from sb3_causaldyna.common.samples import split_samples
 from sb3_causaldyna.experiments.records import machine_description, software_versions, source_commit
 
 ROOT = Path(__file__).resolve().parent.parent
 VARIANTS = ("sb3", "fused")
-ALL_VARIANTS = ("sb3", "fused", "compiled", "sbx")
+ALL_VARIANTS = ("sb3", "fused", "compiled", "sbx", "sb3-onednn", "fused-onednn")
 
 
 def make_model(env_id: str, fill: int, seed: int = 0) -> SAC:
@@ -87,6 +90,14 @@ def make_model(env_id: str, fill: int, seed: int = 0) -> SAC:
 
 def trainer(base: SAC, variant: str) -> Callable[[int], None]:
     """``n -> None``: ``n`` updates of a copy of ``base`` by ``variant``."""
+    if variant.endswith("-onednn"):
+        train = trainer(base, variant.removesuffix("-onednn"))
+
+        def on_onednn(n: int) -> None:
+            with matmul_backend_context("onednn"):
+                train(n)
+
+        return on_onednn
     model = copy.deepcopy(base)
     model.set_logger(base.logger)
     if variant == "sb3":

@@ -40,6 +40,7 @@ from sb3_causaldyna.common.dynamics.model import DynamicsModel
 from sb3_causaldyna.common.dynamics.settings import attribute_name, refuse_flat_model_arguments, resolve_model_kwargs
 from sb3_causaldyna.common.dynamics.trainer import FitResult
 from sb3_causaldyna.common.fused_sac import fast_path_supported, fused_sac_train, set_optimizer_impl
+from sb3_causaldyna.common.matmul import MATMUL_BACKENDS, matmul_backend_context, validate_matmul_backend
 from sb3_causaldyna.common.model_buffer import ModelReplayBuffer
 from sb3_causaldyna.common.model_env import ModelEnv
 from sb3_causaldyna.common.non_finite import (
@@ -221,6 +222,12 @@ class MBPO(SAC):
         output layers, parameters, optimiser states and buffers stay float32 (see
         :mod:`sb3_causaldyna.common.precision`). Reduced precision, off by default: see
         ``results/bf16_comparison/`` for its effect on learning.
+    :param matmul_backend: ``"default"`` (torch's: MKL on x86 CPUs) or ``"onednn"``: the float32 matrix
+        products of :meth:`train` (the SAC updates, the model fit, the rollouts) run on oneDNN's kernels,
+        at float32 accuracy (results equal the default's to float32 rounding, not bit for bit). On AVX-512 AMD CPUs,
+        where MKL takes its AVX2 path, the SAC update runs 1.6x and the model fit 1.6x faster
+        (``results/benchmarks/matmul_backend.md``). CPU only; refused where oneDNN would round the products to
+        bfloat16 (CPUs with AMX), measured on a probe (:mod:`sb3_causaldyna.common.matmul`).
     :param kwargs: everything else :class:`~stable_baselines3.SAC` accepts.
     """
 
@@ -259,6 +266,7 @@ class MBPO(SAC):
         model_kwargs: Mapping[str, Any] | None = None,
         fast_update: bool = True,
         precision: str = "float32",
+        matmul_backend: str = "default",
         _init_setup_model: bool = True,
         **kwargs: Any,
     ):
@@ -271,13 +279,15 @@ class MBPO(SAC):
         rollout_schedule, model_settings = _checked_arguments(
             owner=type(self).__name__, rollout_length=rollout_length, model_kwargs=model_kwargs,
             model_train_freq=model_train_freq, model_retain_refits=model_retain_refits, termination_fn=termination_fn,
-            clock_indices=clock_indices, n_rollouts=n_rollouts, real_ratio=real_ratio, precision=precision, kwargs=kwargs,
+            clock_indices=clock_indices, n_rollouts=n_rollouts, real_ratio=real_ratio, precision=precision,
+            matmul_backend=matmul_backend, kwargs=kwargs,
         )  # fmt: skip
         self._set_model_based_attributes(
             rollout_schedule=rollout_schedule, property_indices=property_indices, constant_indices=constant_indices,
             clock_indices=clock_indices, termination_fn=termination_fn, model_train_freq=model_train_freq,
             n_rollouts=n_rollouts, real_ratio=real_ratio, model_kwargs=model_kwargs, model_settings=model_settings,
             model_retain_refits=model_retain_refits, fast_update=fast_update, precision=precision,
+            matmul_backend=matmul_backend,
         )  # fmt: skip
         super().__init__(
             policy,
@@ -310,6 +320,7 @@ class MBPO(SAC):
         model_retain_refits: int,
         fast_update: bool,
         precision: str,
+        matmul_backend: str,
     ) -> None:
         """The settings given and the state the env and the first refit fill in, before SB3's ``__init__``."""
         #: ``rollout_length`` as given (saved in this form); :attr:`rollout_schedule` answers ``K``.
@@ -336,6 +347,7 @@ class MBPO(SAC):
         self.linear_features: dict[int, tuple[str, float, float]] = {}
         self.fast_update = bool(fast_update)
         self.precision = precision
+        self.matmul_backend = matmul_backend
         # Resolved from the env in _setup_model (and restored from the zip on load).
         self._metadata_resolved = False
         self.constant_mask: np.ndarray | None = None
@@ -389,6 +401,8 @@ class MBPO(SAC):
     def _setup_model(self) -> None:
         # load(): the attributes SB3 set from a file of an older format brought to this one (a new model: nothing).
         migrate_saved_attributes(self)
+        # Here, not in __init__: the device is resolved, and load() (whose file may come from another CPU) passes too.
+        validate_matmul_backend(self.matmul_backend, self.device)
         # Built again after load(), from the saved value (a schedule comes back from JSON as a list).
         self.rollout_schedule = RolloutLengthSchedule.from_value(self.rollout_length)
         self.rollout_length = self.rollout_schedule.value
@@ -657,6 +671,11 @@ class MBPO(SAC):
         super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)
 
     def train(self, gradient_steps: int, batch_size: int = 64) -> None:
+        with matmul_backend_context(self.matmul_backend):
+            self._train(gradient_steps, batch_size)
+
+    def _train(self, gradient_steps: int, batch_size: int) -> None:
+        """:meth:`train`'s work, on the float32 matrix library of ``matmul_backend``."""
         due = self._model_buffer_stale or self.num_timesteps - self._last_model_fit >= self.model_train_freq
         # A fit needs at least one minibatch of real data (e.g. right after load() without its
         # replay buffer); until then the batches are real data only.
@@ -1234,6 +1253,7 @@ def _checked_arguments(
     n_rollouts: int | None,
     real_ratio: float,
     precision: str,
+    matmul_backend: str,
     kwargs: Mapping[str, Any],
 ) -> tuple[RolloutLengthSchedule, dict[str, Any]]:
     """``MBPO.__init__``'s own arguments checked, in this order, before SB3 builds anything (``kwargs``: SAC's).
@@ -1257,6 +1277,8 @@ def _checked_arguments(
     check_range("real_ratio", real_ratio, 0.0, 1.0, "in (0, 1]", low_open=True)
     if precision not in PRECISIONS:
         raise ValueError(f"precision={precision!r} must be one of {sorted(PRECISIONS)}")
+    if matmul_backend not in MATMUL_BACKENDS:
+        raise ValueError(f"matmul_backend={matmul_backend!r} must be one of {list(MATMUL_BACKENDS)}")
     check_device(owner, kwargs.get("device", "auto"))
     if kwargs.get("optimize_memory_usage"):
         raise ValueError("optimize_memory_usage=True is not supported: the model is fit on (obs, next_obs) pairs")

@@ -19,6 +19,7 @@ from stable_baselines3.common.type_aliases import ReplayBufferSamples
 
 from sb3_causaldyna.common.fused_sac.adam import set_optimizer_impl
 from sb3_causaldyna.common.fused_sac.update import fast_path_supported, fused_sac_train
+from sb3_causaldyna.common.matmul import matmul_backend_context
 
 OBS_DIM, ACT_DIM, BATCH = 12, 4, 64
 
@@ -135,6 +136,7 @@ def compare_with_sb3(
     sb3_calls_first: int = 0,
     rtol: float = 1e-4,
     atol: float = 1e-5,
+    matmul_backend: str = "default",
 ) -> Equivalence:
     """Run ``n_calls`` train() calls of ``steps_per_call`` updates with SB3's ``SAC.train`` on one
     model and :func:`fused_sac_train` on an identical copy (same batches, same noise), and compare.
@@ -151,6 +153,8 @@ def compare_with_sb3(
         then steps was created by the default kernel (on CUDA: step counters on the CPU).
     :param rtol: relative tolerance.
     :param atol: absolute tolerance.
+    :param matmul_backend: the fused copy's float32 matrix library (``MBPO``'s ``matmul_backend``); SB3's runs
+        on torch's default.
     """
     if not 0 <= sb3_calls_first < n_calls:
         raise ValueError(f"sb3_calls_first={sb3_calls_first!r} must be in [0, n_calls={n_calls}): the fused update must run")
@@ -177,7 +181,8 @@ def compare_with_sb3(
             continue
         if call == sb3_calls_first:
             set_optimizer_impl(optimizers, optimizer_impl)
-        fused_sac_train(fast, steps_per_call, BATCH, batches=batches[steps_per_call * call : steps_per_call * (call + 1)])
+        with matmul_backend_context(matmul_backend):
+            fused_sac_train(fast, steps_per_call, BATCH, batches=batches[steps_per_call * call : steps_per_call * (call + 1)])
     a, b = sac_parameters(ref), sac_parameters(fast)
     result = Equivalence(
         max_abs_diff=max(float((a[k] - b[k]).abs().max()) for k in a),

@@ -1,0 +1,109 @@
+"""Which library computes the float32 matrix products on the CPU (``matmul_backend``).
+
+PyTorch's CPU wheels hand float32 ``mm``/``addmm``/``bmm`` to Intel MKL. On AMD CPUs MKL takes its
+AVX2 code path even where the core has AVX-512, so a 256 x 256 x 256 product runs at about half of
+what the core can do; oneDNN, which the same wheels carry, has AVX-512 kernels that run on any
+x86 CPU that has the instructions (``results/benchmarks/matmul_backend.md``: 1.6-1.8x on the SAC
+networks' and the ensemble's forward and backward, AVX-512 AMD EPYC). Torch routes float32 products
+to oneDNN only when oneDNN is *allowed* to round them to bfloat16
+(``torch.backends.mkldnn.matmul.fp32_precision = "bf16"``): where the CPU has no bfloat16 matrix
+unit (AMX) oneDNN keeps float32, and the results equal MKL's to float32 rounding. Where it does,
+the products would lose precision: :func:`check_onednn_float32` measures that on a probe that
+bfloat16 rounding cannot pass, and ``matmul_backend="onednn"`` is refused there, not silently
+reduced.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+from collections.abc import Callable, Iterator
+
+import torch as th
+
+#: Allowed values of ``matmul_backend``.
+MATMUL_BACKENDS = ("default", "onednn")
+
+# Largest error allowed on the probe, relative to its largest value: float32 products err by ~1e-6
+# there (MKL and oneDNN alike, AVX-512 AMD EPYC), products of bfloat16-rounded inputs by ~1e-3.
+_PROBE_TOLERANCE = 1e-5
+
+
+def _flag():
+    """torch's switch, or None where this torch has none."""
+    matmul = getattr(getattr(th.backends, "mkldnn", None), "matmul", None)
+    return matmul if matmul is not None and hasattr(matmul, "fp32_precision") else None
+
+
+@contextlib.contextmanager
+def _allow_onednn() -> Iterator[None]:
+    flag = _flag()
+    previous = flag.fp32_precision
+    flag.fp32_precision = "bf16"
+    try:
+        yield
+    finally:
+        flag.fp32_precision = previous
+
+
+def probe_relative_error(context: Callable[[], contextlib.AbstractContextManager]) -> float:
+    """Largest error of float32 products computed inside ``context()`` against float64, relative to the
+    largest value, over the shapes the package multiplies (a batch of one, the SAC networks' 256-wide
+    layers, the ensemble's batched products), forward and backward, on inputs with detail below
+    bfloat16's resolution."""
+    generator = th.Generator().manual_seed(0)
+    worst = 0.0
+    for lead, (m, k, n) in (((), (1, 65, 256)), ((), (256, 65, 256)), ((), (256, 256, 256)), ((7,), (256, 64, 200))):
+        a = 1.0 + 1e-4 * th.randn(*lead, m, k, generator=generator)
+        b = th.randn(*lead, k, n, generator=generator, requires_grad=True)
+        with context():
+            out = a @ b
+            (grad_b,) = th.autograd.grad(out.sum(), b)
+        exact = a.double() @ b.detach().double()
+        exact_grad = a.double().transpose(-1, -2) @ th.ones_like(exact)
+        scale = max(float(exact.abs().max()), float(exact_grad.abs().max()))
+        error = max(float((out.detach().double() - exact).abs().max()), float((grad_b.double() - exact_grad).abs().max()))
+        worst = max(worst, error / scale)
+    return worst
+
+
+@functools.cache
+def check_onednn_float32() -> str | None:
+    """None where oneDNN computes float32 products at float32 accuracy on this CPU, else why not."""
+    if _flag() is None or not th.backends.mkldnn.is_available():
+        return f"this torch ({th.__version__}) has no oneDNN float32 matmul switch (torch.backends.mkldnn.matmul)"
+    error = probe_relative_error(_allow_onednn)
+    if error > _PROBE_TOLERANCE:
+        return (
+            f"oneDNN rounds float32 products to bfloat16 on this CPU (relative error {error:.1e} on the probe, "
+            f"allowed {_PROBE_TOLERANCE:.0e}): it would reduce precision"
+        )
+    return None
+
+
+def validate_matmul_backend(matmul_backend: str, device: th.device | str) -> None:
+    """Raise ``ValueError`` naming ``matmul_backend`` if it is unknown or cannot hold here."""
+    if matmul_backend not in MATMUL_BACKENDS:
+        raise ValueError(f"matmul_backend={matmul_backend!r} must be one of {list(MATMUL_BACKENDS)}")
+    if matmul_backend == "default":
+        return
+    if th.device(device).type != "cpu":
+        raise ValueError(
+            f"matmul_backend={matmul_backend!r} chooses the CPU's matrix library; the model's device is "
+            f"{th.device(device).type!r} (use 'default' there)"
+        )
+    reason = check_onednn_float32()
+    if reason is not None:
+        raise ValueError(
+            f"matmul_backend={matmul_backend!r} is not available here: {reason}; use 'default' "
+            "(load(path, matmul_backend='default') for a model saved with it)"
+        )
+
+
+def matmul_backend_context(matmul_backend: str) -> contextlib.AbstractContextManager:
+    """The block's float32 CPU matrix products run on ``matmul_backend`` (validated beforehand); torch's
+    previous setting is restored after it."""
+    return _allow_onednn() if matmul_backend == "onednn" else contextlib.nullcontext()
+
+
+__all__ = ["MATMUL_BACKENDS", "check_onednn_float32", "probe_relative_error", "matmul_backend_context", "validate_matmul_backend"]
