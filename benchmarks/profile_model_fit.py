@@ -496,11 +496,11 @@ def verdict(result: dict) -> str:
     rows, eq = m["update"], m["update_equivalence"]
     best = max((v for v in rows if v != "eager"), key=lambda v: rows[v]["speedup_vs_eager"], default=None)
     if best is None:
-        return "No compiled update variant was measured."
+        return "No update variant other than eager was measured."
     gain, diff = rows[best]["speedup_vs_eager"], eq[best]["max_abs_diff"] / max(eq[best]["max_abs_param"], 1e-12)
     pays = gain >= WORTH_IT and diff < 1e-5
     text = (
-        f"The best compiled update (`{best}`) runs at {gain:.2f}x the eager one, its parameters within {diff:.1e} "
+        f"The best update other than eager (`{best}`) runs at {gain:.2f}x the eager one, its parameters within {diff:.1e} "
         f"(relative to the largest) after {result['args']['check_updates']} updates: "
         + ("it pays (at least 1.10x and within float tolerance)." if pays else "it does not pay (the bar is 1.10x).")
     )
@@ -552,7 +552,7 @@ def render_md(result: dict) -> str:
         "",
         "`eager` is the package's `_train_epoch`; its difference is against an eager copy (0 shows the check is exact); "
         "`compiled`: `nll_loss` (forward, loss, backward) through inductor, fused Adam eager; `compiled_adam`: the Adam "
-        "step compiled too.",
+        'step compiled too; `onednn`: `eager` with the float32 products on oneDNN (`matmul_backend="onednn"`).',
         "",
         f"## Rollout prediction step ({result['args']['rollout_batch']} rows; {result['args']['rollout_steps']} steps per rep)",
         "",
