@@ -27,8 +27,8 @@ ratio is measured under the same machine load:
   products on oneDNN (``matmul_backend="onednn"``, :mod:`sb3_causaldyna.common.matmul`), a path of the package;
 - ``eager`` (rollout): ``ElitePredictor.step_with_mean`` (the entry's ``reward_from="mean"``) on a batch of
   ``--rollout-batch`` rows (the package runs its ``N_f`` branches in chunks of ``rollout_chunk_size`` = 4096);
-- ``compiled`` (rollout): the same step (a line-by-line copy of ``ElitePredictor._predict``, checked equal
-  to it) through ``torch.compile`` with the Gaussian noise drawn outside (the same draws as the package's
+- ``compiled`` (rollout): the same step (``ElitePredictor._predict`` with its standard normals passed in,
+  checked equal to ``step_with_mean``) through ``torch.compile`` with the Gaussian noise drawn outside (the same draws as the package's
   ``randn_like``), static shapes (a real rollout's batch shrinks as branches end: each new size would be a
   recompilation, so this is the compiled step's best case);
 - ``compiled_dynamic`` (rollout): the same with ``dynamic=True`` (one graph for any batch size, as a real
@@ -62,11 +62,9 @@ import gymnasium as gym
 import numpy as np
 import torch as th
 from bench_training import loadavg  # noqa: E402  (benchmarks/ is on sys.path: scripts run from it)
-from torch.nn import functional as F
 
 import sb3_causaldyna
 import sb3_causaldyna_envs  # noqa: F401  (registers the task ids)
-from sb3_causaldyna.common.dynamics.ensemble import soft_bound_logvar
 from sb3_causaldyna.common.dynamics.model import DynamicsModel, ElitePredictor
 from sb3_causaldyna.common.dynamics.trainer import _FitData, _FitProgress, _split_data, _train_epoch
 from sb3_causaldyna.common.matmul import matmul_backend_context
@@ -231,39 +229,9 @@ def update_difference(setup: Setup, variant: str, steps: int, seed: int, mode: s
 
 def predict_with_noise(pred: ElitePredictor) -> Callable[[th.Tensor, th.Tensor, th.Tensor], tuple]:
     """``(obs, actions, noise) -> ElitePredictor.step_with_mean(obs, actions)``'s outputs, the Gaussian draw's
-    standard normals given as ``noise`` (``[n_elites, ceil(n / n_elites), out_dim]``): a copy of
-    ``ElitePredictor._predict(with_mean=True)`` with ``randn_like`` taken out, so that it can be compiled."""
-
-    def predict(obs: th.Tensor, actions: th.Tensor, noise: th.Tensor) -> tuple:
-        n, m = obs.shape[0], pred.n_members
-        per = -(-n // m)
-        x = pred.model.model_inputs(obs, actions)
-        if per * m != n:
-            x = th.cat([x, x.new_zeros(per * m - n, x.shape[1])])
-        x = x.view(m, per, -1)
-        h = x[..., : pred.net_input_dim] if pred.n_linear else x
-        for weight, bias in pred.layers:
-            h = (
-                F.silu(th.baddbmm(bias, h, weight))
-                if type(pred.activation) is th.nn.SiLU
-                else pred.activation(th.baddbmm(bias, h, weight))
-            )
-        out = th.baddbmm(pred.head_bias, h, pred.head_weight)
-        mean, raw_logvar = out[..., : pred.out_dim], out[..., pred.out_dim :]
-        if pred.n_linear:
-            phi = (x[..., pred.net_input_dim :] - pred.linear_mean) / pred.linear_std
-            g = th.baddbmm(pred.linear_bias, h, pred.linear_weight).unflatten(-1, (pred.n_linear, pred.out_dim))
-            mean = mean + (phi.unsqueeze(-1) * g).sum(-2)
-        logvar = soft_bound_logvar(raw_logvar, pred.min_logvar, pred.max_logvar)
-        centre = mean
-        mean = mean + noise * th.exp(0.5 * logvar + pred.log_target_std)
-        draw = mean.reshape(per * m, -1)[:n]
-        next_obs, reward = pred._next_state(obs, draw)
-        dyn = next_obs[:, pred.dynamic_idx]
-        valid = th.isfinite(draw).all(1) & ((dyn >= pred.obs_low) & (dyn <= pred.obs_high)).all(1)
-        return (next_obs, reward, valid, *pred._next_state(obs, centre.reshape(per * m, -1)[:n]))
-
-    return predict
+    standard normals given as ``noise`` (``[n_elites, ceil(n / n_elites), out_dim]``): the package's
+    ``ElitePredictor._predict(with_mean=True, noise=noise)``, no random op inside, so that it can be compiled."""
+    return lambda obs, actions, noise: pred._predict(obs, actions, False, with_mean=True, noise=noise)
 
 
 def noise_shape(pred: ElitePredictor, n: int) -> tuple[int, int, int]:
@@ -566,10 +534,10 @@ def render_md(result: dict) -> str:
         )
     lines += [
         "",
-        "`eager` is the package's `ElitePredictor.step_with_mean`; `compiled`: a copy of its step through inductor, "
+        "`eager` is the package's `ElitePredictor.step_with_mean`; `compiled`: its step through inductor, "
         "static shapes, the noise drawn outside; `compiled_dynamic`: the same with `dynamic=True` (one graph for the "
         "shrinking batches of a real rollout). Largest output difference against `step_with_mean` on the same rows and "
-        "noise (`eager`: the uncompiled copy, which must give 0):",
+        "noise (`eager`: the step with the noise passed in, uncompiled, which must give 0):",
         "",
     ]
     for name, eq in m["rollout_equivalence"].items():

@@ -266,7 +266,17 @@ class ElitePredictor:
         store the sampled state and score it on the mean."""
         return self._predict(obs, actions, False, with_mean=True)
 
-    def _predict(self, obs: th.Tensor, actions: th.Tensor, deterministic: bool, with_mean: bool = False) -> tuple:
+    def _predict(
+        self,
+        obs: th.Tensor,
+        actions: th.Tensor,
+        deterministic: bool,
+        with_mean: bool = False,
+        noise: th.Tensor | None = None,
+    ) -> tuple:
+        """:meth:`step` (``with_mean``: :meth:`step_with_mean`); ``noise``: the Gaussian draw's standard normals
+        ``[n_elites, ceil(n / n_elites), out_dim]`` given instead of drawn (``randn_like``, the same stream), so
+        that the step can be traced without a random op (``benchmarks/profile_model_fit.py`` compiles it)."""
         n, m = obs.shape[0], self.n_members
         per = -(-n // m)
         x = self.model.model_inputs(obs, actions)
@@ -287,7 +297,9 @@ class ElitePredictor:
             mean = mean + (phi.unsqueeze(-1) * g).sum(-2)
         logvar = soft_bound_logvar(raw_logvar, self.min_logvar, self.max_logvar)
         centre = mean
-        if not deterministic:
+        if noise is not None:
+            mean = mean + noise * th.exp(0.5 * logvar + self.log_target_std)
+        elif not deterministic:
             mean = mean + th.randn_like(mean).mul_(th.exp(0.5 * logvar + self.log_target_std))
         draw = mean.reshape(per * m, -1)[:n]
         next_obs, reward = self._next_state(obs, draw)
