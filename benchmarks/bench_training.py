@@ -58,6 +58,17 @@ def loadavg() -> list[float]:
         return []
 
 
+def run_record(script: str, argv: list[str] | None = None) -> dict:
+    """The fields a benchmark's record starts with: the command that ran ``benchmarks/<script>`` (``argv``: its
+    arguments, default this process's), the UTC date, the commit and the load average."""
+    return {
+        "command": f"python benchmarks/{script} " + shlex.join(sys.argv[1:] if argv is None else argv),
+        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "commit": source_commit(),
+        "loadavg": loadavg(),
+    }
+
+
 def machine() -> dict:
     info = {"cpu": platform.processor() or None, "logical_cpus": os.cpu_count()}
     try:

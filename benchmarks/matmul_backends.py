@@ -30,21 +30,18 @@ os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_
 
 import argparse  # noqa: E402
 import contextlib  # noqa: E402
-import datetime  # noqa: E402
 import json  # noqa: E402
-import shlex  # noqa: E402
 import statistics  # noqa: E402
-import sys  # noqa: E402
 import time  # noqa: E402
 from collections.abc import Callable  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 import torch as th  # noqa: E402
-from bench_training import loadavg  # noqa: E402  (benchmarks/ is on sys.path: scripts run from it)
+from bench_training import run_record  # noqa: E402  (benchmarks/ is on sys.path: scripts run from it)
 
 from sb3_causaldyna.common.matmul import check_onednn_float32, matmul_backend_context, probe_relative_error  # noqa: E402
-from sb3_causaldyna.experiments.records import machine_description, source_commit  # noqa: E402
+from sb3_causaldyna.experiments.records import machine_description  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 PRODUCTS = ((256, 65, 256), (256, 256, 256), (256, 256, 1), (7 * 256, 200, 200))
@@ -124,12 +121,9 @@ def main() -> None:
     probe = {name: probe_relative_error(context) for name, context in settings.items()}
     machine = machine_description()
     result = {
-        "command": "python benchmarks/matmul_backends.py " + " ".join(shlex.quote(a) for a in sys.argv[1:]),
-        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-        "commit": source_commit(),
+        **run_record("matmul_backends.py"),
         "machine": f"{machine.get('cpu_model')}; torch {th.__version__}, cpu_capability {th.backends.cpu.get_cpu_capability()}",
         "affinity": sorted(os.sched_getaffinity(0)),
-        "loadavg": loadavg(),
         "onednn_unavailable": unavailable,
         "probe_relative_error": probe,
         "us_median": table,

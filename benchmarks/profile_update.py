@@ -33,11 +33,8 @@ from __future__ import annotations
 
 import argparse
 import copy
-import datetime
 import json
 import os
-import shlex
-import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -48,7 +45,7 @@ os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_
 import gymnasium as gym
 import numpy as np
 import torch as th
-from bench_training import loadavg  # noqa: E402  (benchmarks/ is on sys.path: scripts run from it)
+from bench_training import run_record  # noqa: E402  (benchmarks/ is on sys.path: scripts run from it)
 from stable_baselines3 import SAC
 from stable_baselines3.common.logger import configure
 from stable_baselines3.common.type_aliases import ReplayBufferSamples
@@ -57,7 +54,7 @@ import sb3_causaldyna_envs  # noqa: F401  (registers the task ids)
 from sb3_causaldyna.common.fused_sac import fused_sac_train, set_optimizer_impl
 from sb3_causaldyna.common.matmul import matmul_backend_context
 from sb3_causaldyna.common.samples import split_samples
-from sb3_causaldyna.experiments.records import machine_description, software_versions, source_commit
+from sb3_causaldyna.experiments.records import machine_description, software_versions
 
 ROOT = Path(__file__).resolve().parent.parent
 VARIANTS = ("sb3", "fused")
@@ -280,12 +277,9 @@ def main() -> None:
         row["speedup_vs_sb3"] = round(results["sb3"]["ms_per_step_median"] / row["ms_per_step_median"], 3)
     machine = machine_description()
     result = {
-        "command": "python benchmarks/profile_update.py " + " ".join(shlex.quote(a) for a in sys.argv[1:]),
-        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-        "commit": source_commit(),
+        **run_record("profile_update.py"),
         "machine": f"{machine.get('cpu_model')}, {machine.get('cpu_count')} cores",
         "versions": software_versions(),
-        "loadavg": loadavg(),
         "args": vars(args),
         "results": results,
         "warm_up_20_steps_s": warm_up,

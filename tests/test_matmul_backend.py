@@ -119,3 +119,17 @@ def test_train_runs_the_refit_and_the_updates_on_onednn_and_nothing_else(monkeyp
     learned(model, 450)
     assert seen == {"refit": {"bf16"}, "update": {"bf16"}}
     assert _flag() == before  # nothing outside train()
+
+
+def test_the_library_benchmark_runs_each_row_and_its_record_names_the_command(monkeypatch, tmp_path):
+    from benchmark_scripts import load_benchmark
+
+    bench = load_benchmark("matmul_backends")
+    cases = bench.torch_cases()
+    assert {"SAC MLP fwd+bwd", "ensemble baddbmm fwd+bwd", "mm 256 x 256 x 256"} <= set(cases)
+    assert bench.other_cases()["numpy"].keys() == {k for k in cases if k.startswith("mm ")}
+    monkeypatch.setattr("sys.argv", ["matmul_backends.py", "--reps", "1", "--calls", "1", "--out", str(tmp_path / "m")])
+    bench.main()
+    text = (tmp_path / "m.md").read_text()
+    assert "- command: `python benchmarks/matmul_backends.py --reps 1 --calls 1 --out" in text
+    assert ("torch onednn" in text) == (UNAVAILABLE is None)  # the column, where oneDNN holds
