@@ -19,7 +19,7 @@ under the same machine load:
   result equals the fused update's within float tolerance: the script prints the largest parameter
   difference after 20 updates on the same batches and noise). A measurement of whether compilation pays on this CPU, not a
   path of the package; ``--compile-mode`` picks inductor's mode;
-- ``sb3-onednn``, ``fused-onednn`` (``--variants``): ``sb3`` and ``fused`` with the float32 matrix
+- ``sb3-onednn``, ``fused-onednn``, ``compiled-onednn`` (``--variants``): ``sb3``, ``fused``, ``compiled`` with the float32 matrix
   products on oneDNN (``matmul_backend="onednn"``, :mod:`sb3_causaldyna.common.matmul`);
 - ``sbx`` (``--variants``, needs ``sbx-rl`` in this Python): SBX's SAC (SB3's API in JAX) on a copy
   of the same replay buffer, its ``train()`` (all gradient steps of a call in one compiled loop);
@@ -58,7 +58,7 @@ from sb3_causaldyna.experiments.records import machine_description, software_ver
 
 ROOT = Path(__file__).resolve().parent.parent
 VARIANTS = ("sb3", "fused")
-ALL_VARIANTS = ("sb3", "fused", "compiled", "sbx", "sb3-onednn", "fused-onednn")
+ALL_VARIANTS = ("sb3", "fused", "compiled", "sbx", "sb3-onednn", "fused-onednn", "compiled-onednn")
 
 
 def make_model(env_id: str, fill: int, seed: int = 0) -> SAC:
