@@ -3,14 +3,13 @@
 PyTorch's CPU wheels hand float32 ``mm``/``addmm``/``bmm`` to Intel MKL. On AMD CPUs MKL takes its
 AVX2 code path even where the core has AVX-512, so a 256 x 256 x 256 product runs at about half of
 what the core can do; oneDNN, which the same wheels carry, has AVX-512 kernels that run on any
-x86 CPU that has the instructions (``results/benchmarks/matmul_backend.md``: 1.6-1.8x on the SAC
+x86 CPU that has the instructions (``results/benchmarks/matmul_backend.md``: 1.6-2.1x on the SAC
 networks' and the ensemble's forward and backward, AVX-512 AMD EPYC). Torch routes float32 products
 to oneDNN only when oneDNN is *allowed* to round them to bfloat16
-(``torch.backends.mkldnn.matmul.fp32_precision = "bf16"``): where the CPU has no bfloat16 matrix
-unit (AMX) oneDNN keeps float32, and the results equal MKL's to float32 rounding. Where it does,
-the products would lose precision: :func:`check_onednn_float32` measures that on a probe that
-bfloat16 rounding cannot pass, and ``matmul_backend="onednn"`` is refused there, not silently
-reduced.
+(``torch.backends.mkldnn.matmul.fp32_precision = "bf16"``). On this project's AVX-512 AMD EPYC, which has
+no bfloat16 matrix unit (AMX), oneDNN kept float32 (relative error 7.7e-7 on the probe against MKL's 3.6e-7);
+a CPU with AMX may round. So :func:`check_onednn_float32` measures it on a probe that bfloat16 rounding
+cannot pass, and ``matmul_backend="onednn"`` is refused where it fails, not silently reduced.
 """
 
 from __future__ import annotations

@@ -225,7 +225,7 @@ class MBPO(SAC):
     :param matmul_backend: ``"default"`` (torch's: MKL on x86 CPUs) or ``"onednn"``: the float32 matrix
         products of :meth:`train` (the SAC updates, the model fit, the rollouts) run on oneDNN's kernels,
         at float32 accuracy (results equal the default's to float32 rounding, not bit for bit). On AVX-512 AMD CPUs,
-        where MKL takes its AVX2 path, the SAC update runs 1.6x and the model fit 1.6x faster
+        where MKL takes its AVX2 path, the SAC update runs 1.5x and the model fit 1.6x faster
         (``results/benchmarks/matmul_backend.md``). CPU only; refused where oneDNN would round the products to
         bfloat16 (CPUs with AMX), measured on a probe (:mod:`sb3_causaldyna.common.matmul`).
     :param kwargs: everything else :class:`~stable_baselines3.SAC` accepts.
