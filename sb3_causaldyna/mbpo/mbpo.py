@@ -227,7 +227,7 @@ class MBPO(SAC):
         at float32 accuracy (results equal the default's to float32 rounding, not bit for bit). On AVX-512 AMD CPUs,
         where MKL takes its AVX2 path, the SAC update runs 1.5x and the model fit 1.6x faster
         (``results/benchmarks/matmul_backend.md``). CPU only; refused where oneDNN would round the products to
-        bfloat16 (CPUs with AMX), measured on a probe (:mod:`sb3_causaldyna.common.matmul`).
+        bfloat16 (as it may on CPUs with AMX), measured on a probe (:mod:`sb3_causaldyna.common.matmul`).
     :param kwargs: everything else :class:`~stable_baselines3.SAC` accepts.
     """
 
