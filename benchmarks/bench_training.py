@@ -69,6 +69,17 @@ def run_record(script: str, argv: list[str] | None = None) -> dict:
     }
 
 
+def write_record(out: str | Path, result: dict, text: str) -> Path:
+    """Write a benchmark's record to ``out`` + ``.json`` and its table ``text`` to ``out`` + ``.md`` (``out``
+    relative to the repository root unless absolute), and print the table."""
+    path = Path(out) if Path(out).is_absolute() else ROOT / out
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.with_suffix(".json").write_text(json.dumps(result, indent=1) + "\n")
+    path.with_suffix(".md").write_text(text)
+    print(text)
+    return path
+
+
 def machine() -> dict:
     info = {"cpu": platform.processor() or None, "logical_cpus": os.cpu_count()}
     try:

@@ -26,14 +26,13 @@ Arms are compared seed by seed (same seeds in both), as the difference of the ar
 from __future__ import annotations
 
 import argparse
-import json
 import re
 import statistics
 import sys
 from pathlib import Path
 
 import pandas as pd
-from bench_training import run_record  # noqa: E402  (benchmarks/ is on sys.path: scripts run from it)
+from bench_training import run_record, write_record  # noqa: E402  (benchmarks/ is on sys.path: scripts run from it)
 
 ROOT = Path(__file__).resolve().parent.parent
 #: The goal-approach episode sum a rise must exceed for three records in a row.
@@ -136,11 +135,9 @@ def main(argv: list[str] | None = None) -> None:
     }
     text = render(result)
     if args.out:
-        out = Path(args.out) if Path(args.out).is_absolute() else ROOT / args.out
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.with_suffix(".json").write_text(json.dumps(result, indent=1) + "\n")
-        out.with_suffix(".md").write_text(text)
-    print(text)
+        write_record(args.out, result, text)
+    else:
+        print(text)
 
 
 if __name__ == "__main__":

@@ -30,7 +30,6 @@ os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_
 
 import argparse  # noqa: E402
 import contextlib  # noqa: E402
-import json  # noqa: E402
 import statistics  # noqa: E402
 import time  # noqa: E402
 from collections.abc import Callable  # noqa: E402
@@ -38,7 +37,7 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 import torch as th  # noqa: E402
-from bench_training import run_record  # noqa: E402  (benchmarks/ is on sys.path: scripts run from it)
+from bench_training import run_record, write_record  # noqa: E402  (benchmarks/ is on sys.path: scripts run from it)
 
 from sb3_causaldyna.common.matmul import check_onednn_float32, matmul_backend_context, probe_relative_error  # noqa: E402
 from sb3_causaldyna.experiments.records import machine_description  # noqa: E402
@@ -147,12 +146,7 @@ def main() -> None:
         ratio = f"{by['torch'] / min(others_here):.2f}x" if others_here else "-"
         cells = [f"{by[c]:.0f}" if c in by else "-" for c in columns]
         lines.append(f"| {row} | " + " | ".join(cells) + f" | {ratio} |")
-    text = "\n".join(lines) + "\n"
-    out = ROOT / args.out
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.with_suffix(".json").write_text(json.dumps(result, indent=1) + "\n")
-    out.with_suffix(".md").write_text(text)
-    print(text)
+    write_record(args.out, result, "\n".join(lines) + "\n")
 
 
 if __name__ == "__main__":

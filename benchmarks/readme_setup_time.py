@@ -16,7 +16,6 @@ ran, and the install time is that machine's, not a fresh one's everywhere.
 from __future__ import annotations
 
 import argparse
-import json
 import re
 import shutil
 import subprocess
@@ -25,7 +24,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from bench_training import run_record  # noqa: E402  (benchmarks/ is on sys.path: scripts run from it)
+from bench_training import run_record, write_record  # noqa: E402  (benchmarks/ is on sys.path: scripts run from it)
 
 from sb3_causaldyna.experiments.records import machine_description
 
@@ -112,11 +111,7 @@ def main() -> None:
         "",
         f"The README's promised lines ({', '.join(PROMISED)}) printed: {result['promised_lines_printed']}.",
     ]
-    out = ROOT / args.out
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.with_suffix(".json").write_text(json.dumps(result, indent=1) + "\n")
-    out.with_suffix(".md").write_text("\n".join(lines) + "\n")
-    print("\n".join(lines))
+    write_record(args.out, result, "\n".join(lines) + "\n")
     sys.exit(0 if install_rc == 0 and train_rc == 0 else 1)
 
 
