@@ -241,6 +241,8 @@ def worker(args: argparse.Namespace) -> dict:
     with matmul_backend_context("onednn" if onednn and algo == "sac" else "default"):
         out = timed_learn(model, args, clock)
     out["torch_threads"] = th.get_num_threads()
+    # Which library did the float32 products: the model's option, or for SB3's SAC the torch switch around learn().
+    out["matmul_backend"] = "onednn" if onednn else "default"
     out["versions"] = {
         "python": platform.python_version(),
         "torch": th.__version__,
