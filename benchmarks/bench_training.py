@@ -40,7 +40,9 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 from sb3_causaldyna.common.dynamics.settings import MODEL_KWARGS_DEFAULTS
 from sb3_causaldyna.experiments.records import source_commit
@@ -67,6 +69,17 @@ def run_record(script: str, argv: list[str] | None = None) -> dict:
         "commit": source_commit(),
         "loadavg": loadavg(),
     }
+
+
+def on_onednn(fn: Callable[..., Any]) -> Callable[..., Any]:
+    """``fn`` with its float32 matrix products on oneDNN (what ``matmul_backend="onednn"`` does in ``train()``)."""
+    from sb3_causaldyna.common.matmul import matmul_backend_context
+
+    def run(*args: Any) -> Any:
+        with matmul_backend_context("onednn"):
+            return fn(*args)
+
+    return run
 
 
 def write_record(out: str | Path, result: dict, text: str) -> Path:

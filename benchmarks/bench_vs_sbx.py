@@ -58,7 +58,6 @@ VARIANTS = ("sac", "sbx", "mbpo", "causaldyna")
 #: ``--variants`` may also name these: the torch variants with the float32 matrix products on oneDNN.
 ONEDNN_VARIANTS = ("sac-onednn", "mbpo-onednn", "causaldyna-onednn")
 ALL_VARIANTS = (*VARIANTS, *ONEDNN_VARIANTS)
-TORCH_VARIANTS = ("sac", "mbpo", "causaldyna", *ONEDNN_VARIANTS)
 DEFAULT_OUT = ROOT / "results" / "benchmarks" / "vs_sbx"
 LABELS = {
     "sac": "SB3 SAC",

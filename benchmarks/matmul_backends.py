@@ -121,7 +121,7 @@ def main() -> None:
     machine = machine_description()
     result = {
         **run_record("matmul_backends.py"),
-        "machine": f"{machine.get('cpu_model')}; torch {th.__version__}, cpu_capability {th.backends.cpu.get_cpu_capability()}",
+        "machine": f"{machine.get('cpu_model')}; torch {th.__version__}, cpu_capability {machine['cpu_capability']}",
         "affinity": sorted(os.sched_getaffinity(0)),
         "onednn_unavailable": unavailable,
         "probe_relative_error": probe,

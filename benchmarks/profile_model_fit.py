@@ -61,13 +61,12 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import torch as th
-from bench_training import loadavg  # noqa: E402  (benchmarks/ is on sys.path: scripts run from it)
+from bench_training import loadavg, on_onednn  # noqa: E402  (benchmarks/ is on sys.path: scripts run from it)
 
 import sb3_causaldyna
 import sb3_causaldyna_envs  # noqa: F401  (registers the task ids)
 from sb3_causaldyna.common.dynamics.model import DynamicsModel, ElitePredictor
 from sb3_causaldyna.common.dynamics.trainer import _FitData, _FitProgress, _split_data, _train_epoch
-from sb3_causaldyna.common.matmul import matmul_backend_context
 from sb3_causaldyna.experiments.records import machine_description, software_versions, source_commit
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -140,16 +139,6 @@ def copy_setup(setup: Setup) -> Setup:
 
 
 # ------------------------------------------------------------------------------------ the update variants
-
-
-def on_onednn(fn: Callable) -> Callable:
-    """``fn`` with its float32 matrix products on oneDNN (``matmul_backend="onednn"``)."""
-
-    def run(*args: Any) -> Any:
-        with matmul_backend_context("onednn"):
-            return fn(*args)
-
-    return run
 
 
 def eager_update(setup: Setup, seed: int) -> Callable[[int], None]:

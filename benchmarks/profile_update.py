@@ -45,14 +45,13 @@ os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_
 import gymnasium as gym
 import numpy as np
 import torch as th
-from bench_training import run_record  # noqa: E402  (benchmarks/ is on sys.path: scripts run from it)
+from bench_training import on_onednn, run_record  # noqa: E402  (benchmarks/ is on sys.path: scripts run from it)
 from stable_baselines3 import SAC
 from stable_baselines3.common.logger import configure
 from stable_baselines3.common.type_aliases import ReplayBufferSamples
 
 import sb3_causaldyna_envs  # noqa: F401  (registers the task ids)
 from sb3_causaldyna.common.fused_sac import fused_sac_train, set_optimizer_impl
-from sb3_causaldyna.common.matmul import matmul_backend_context
 from sb3_causaldyna.common.samples import split_samples
 from sb3_causaldyna.experiments.records import machine_description, software_versions
 
@@ -88,13 +87,7 @@ def make_model(env_id: str, fill: int, seed: int = 0) -> SAC:
 def trainer(base: SAC, variant: str) -> Callable[[int], None]:
     """``n -> None``: ``n`` updates of a copy of ``base`` by ``variant``."""
     if variant.endswith("-onednn"):
-        train = trainer(base, variant.removesuffix("-onednn"))
-
-        def on_onednn(n: int) -> None:
-            with matmul_backend_context("onednn"):
-                train(n)
-
-        return on_onednn
+        return on_onednn(trainer(base, variant.removesuffix("-onednn")))
     model = copy.deepcopy(base)
     model.set_logger(base.logger)
     if variant == "sb3":

@@ -80,10 +80,16 @@ def check_onednn_float32() -> str | None:
     return None
 
 
-def validate_matmul_backend(matmul_backend: str, device: th.device | str) -> None:
-    """Raise ``ValueError`` naming ``matmul_backend`` if it is unknown or cannot hold here."""
+def check_matmul_backend(matmul_backend: str) -> None:
+    """Raise ``ValueError`` naming ``matmul_backend`` if it is not one of :data:`MATMUL_BACKENDS` (the check that
+    needs no device, made before SB3 builds anything)."""
     if matmul_backend not in MATMUL_BACKENDS:
         raise ValueError(f"matmul_backend={matmul_backend!r} must be one of {list(MATMUL_BACKENDS)}")
+
+
+def validate_matmul_backend(matmul_backend: str, device: th.device | str) -> None:
+    """Raise ``ValueError`` naming ``matmul_backend`` if it is unknown or cannot hold here."""
+    check_matmul_backend(matmul_backend)
     if matmul_backend == "default":
         return
     if th.device(device).type != "cpu":
@@ -105,4 +111,11 @@ def matmul_backend_context(matmul_backend: str) -> contextlib.AbstractContextMan
     return _allow_onednn() if matmul_backend == "onednn" else contextlib.nullcontext()
 
 
-__all__ = ["MATMUL_BACKENDS", "check_onednn_float32", "probe_relative_error", "matmul_backend_context", "validate_matmul_backend"]
+__all__ = [
+    "MATMUL_BACKENDS",
+    "check_matmul_backend",
+    "check_onednn_float32",
+    "probe_relative_error",
+    "matmul_backend_context",
+    "validate_matmul_backend",
+]

@@ -40,7 +40,7 @@ from sb3_causaldyna.common.dynamics.model import DynamicsModel
 from sb3_causaldyna.common.dynamics.settings import attribute_name, refuse_flat_model_arguments, resolve_model_kwargs
 from sb3_causaldyna.common.dynamics.trainer import FitResult
 from sb3_causaldyna.common.fused_sac import fast_path_supported, fused_sac_train, set_optimizer_impl
-from sb3_causaldyna.common.matmul import MATMUL_BACKENDS, matmul_backend_context, validate_matmul_backend
+from sb3_causaldyna.common.matmul import check_matmul_backend, matmul_backend_context, validate_matmul_backend
 from sb3_causaldyna.common.model_buffer import ModelReplayBuffer
 from sb3_causaldyna.common.model_env import ModelEnv
 from sb3_causaldyna.common.non_finite import (
@@ -1277,8 +1277,7 @@ def _checked_arguments(
     check_range("real_ratio", real_ratio, 0.0, 1.0, "in (0, 1]", low_open=True)
     if precision not in PRECISIONS:
         raise ValueError(f"precision={precision!r} must be one of {sorted(PRECISIONS)}")
-    if matmul_backend not in MATMUL_BACKENDS:
-        raise ValueError(f"matmul_backend={matmul_backend!r} must be one of {list(MATMUL_BACKENDS)}")
+    check_matmul_backend(matmul_backend)
     check_device(owner, kwargs.get("device", "auto"))
     if kwargs.get("optimize_memory_usage"):
         raise ValueError("optimize_memory_usage=True is not supported: the model is fit on (obs, next_obs) pairs")
