@@ -222,3 +222,64 @@ def test_killed_run_resumes_from_checkpoint(tmp_path):
     # every transition and update is there: the resume dropped none (the work after the checkpoint was redone)
     assert checkpoint_counts(out / "sac" / "seed_0") == (1200, 1200, 1100)
     assert len(read(out / "experiment.json")["invocations"]) == 2
+
+
+def test_a_cell_resumes_on_another_matmul_backend_and_records_it(tmp_path, monkeypatch):
+    """matmul_backend is an execution setting: not part of the cell's identity (a long cell may finish on oneDNN),
+    recorded per session, and refused before any checkpoint is touched where it cannot hold."""
+    from sb3_causaldyna.common import matmul
+    from sb3_causaldyna.experiments.runner import RunnerError
+
+    if matmul.check_onednn_float32() is not None:
+        pytest.skip(f"oneDNN float32 products: {matmul.check_onednn_float32()}")
+    out = tmp_path / "exp"
+    run = dict(out=out, algos=["mbpo"], seeds=[0], timesteps=200, hyperparams=TINY, n_jobs=1, verbose=0, **EVAL)
+    assert [r["status"] for r in run_experiment(ExperimentSettings("ood", "PuckMass-v0", **run))] == ["finished"]
+    cell = out / "mbpo" / "seed_0"
+    identity = (cell / "config.json").read_text()
+    onednn = {**run, "timesteps": 300, "hyperparams": {**TINY, "matmul_backend": "onednn"}}
+    assert [r["status"] for r in run_experiment(ExperimentSettings("ood", "PuckMass-v0", **onednn))] == ["finished"]
+    result = read(cell / "result.json")
+    assert result["num_timesteps"] == 300
+    assert [s["execution"] for s in result["sessions"]] == [{"matmul_backend": "default"}, {"matmul_backend": "onednn"}]
+    assert (cell / "config.json").read_text() == identity and "matmul_backend" not in identity
+    # What is trained is still part of the identity.
+    with pytest.raises(RunnerError, match="trained with other settings"):
+        run_experiment(ExperimentSettings("ood", "PuckMass-v0", **{**onednn, "hyperparams": {**TINY, "gamma": 0.9}}))
+    # A backend that cannot hold here is refused naming it, and no checkpoint is moved aside for it.
+    monkeypatch.setattr(matmul, "check_onednn_float32", lambda: "a probe error of 1e-3")
+    checkpoints = sorted(p.name for p in (cell / "checkpoint").iterdir())
+    with pytest.raises(ValueError, match=r"mbpo on PuckMass-v0 .*matmul_backend='onednn' is not available here: a probe error"):
+        run_experiment(ExperimentSettings("ood", "PuckMass-v0", **{**onednn, "timesteps": 400}))
+    assert sorted(p.name for p in (cell / "checkpoint").iterdir()) == checkpoints
+    assert read(cell / "result.json")["num_timesteps"] == 300
+
+
+def test_a_resume_checks_its_execution_settings_before_loading(tmp_path, monkeypatch):
+    """run_cell on its own (no runner's up-front check): a matmul_backend that cannot hold fails the session naming
+    it; it is not taken for a damaged checkpoint (which would be moved aside)."""
+    from sb3_causaldyna.common import matmul
+    from sb3_causaldyna.experiments.cell import CellSpec, run_cell
+
+    config = load_config("mbpo", "PuckMass-v0", TINY)
+    spec = CellSpec(str(tmp_path), "ood", "PuckMass-v0", config, 0, 200, 100, 1, 1, 100)
+    assert run_cell(spec, verbose=0)["status"] == "finished"
+    monkeypatch.setattr(matmul, "check_onednn_float32", lambda: "a probe error of 1e-3")
+    onednn = CellSpec(
+        str(tmp_path),
+        "ood",
+        "PuckMass-v0",
+        load_config("mbpo", "PuckMass-v0", {**TINY, "matmul_backend": "onednn"}),
+        0,
+        300,
+        100,
+        1,
+        1,
+        100,
+    )
+    checkpoints = sorted(p.name for p in (spec.cell_dir / "checkpoint").iterdir())
+    failed = run_cell(onednn, verbose=0)
+    assert failed["status"] == "failed"
+    assert failed["error"].startswith("ValueError: matmul_backend='onednn' is not available here: a probe error")
+    assert sorted(p.name for p in (spec.cell_dir / "checkpoint").iterdir()) == checkpoints  # none moved aside
+    assert read(spec.cell_dir / "result.json")["num_timesteps"] == 200

@@ -54,6 +54,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_causaldyna.common.atomic import fsync_path
 from sb3_causaldyna.common.dynamics.settings import MODEL_KWARGS_DEFAULTS, moved_to_model_kwargs
+from sb3_causaldyna.common.matmul import validate_matmul_backend
 from sb3_causaldyna.common.non_finite import refuse_non_finite_save
 from sb3_causaldyna.evaluation.callbacks import FractionalSuccessCallback
 from sb3_causaldyna.evaluation.fractional_success import sweep_fractional_success
@@ -84,6 +85,11 @@ THREAD_ENV_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS",
 #: Default wall time between two checkpoints of a cell (seconds).
 DEFAULT_CHECKPOINT_INTERVAL_S = 15 * 60.0
 CHECKPOINT_FILES = ("model.zip", "replay_buffer.pkl", "curve.csv")
+#: Hyperparameters that change how the float arithmetic is done, not what is trained (as ``device`` does): they are
+#: not part of a cell's identity, so a cell may resume with another value (e.g. ``matmul_backend="onednn"`` for the
+#: rest of a long run), and each session records the value it ran with (``result.json``'s ``sessions``). Like a
+#: resume or a move to another CPU, a change moves the cell's later steps at float rounding, nothing else.
+EXECUTION_SETTINGS = ("matmul_backend",)
 CHECKPOINT_INFO = "checkpoint.json"
 _STEP_DIR = re.compile(r"step_(\d+)(?:_\d+)?")
 
@@ -142,9 +148,13 @@ class CellSpec:
     def name(self) -> str:
         return f"{self.algo}/seed_{self.seed}"
 
+    def execution_settings(self) -> dict[str, Any]:
+        """The :data:`EXECUTION_SETTINGS` this run gives (the others stay as the model has them)."""
+        return {k: self.config.entry[k] for k in EXECUTION_SETTINGS if k in self.config.entry}
+
     def identity(self) -> dict[str, Any]:
         """What must not change between the runs that build one cell (the budget may)."""
-        hyperparams = {k: v for k, v in self.config.entry.items() if k != "n_timesteps"}
+        hyperparams = {k: v for k, v in self.config.entry.items() if k != "n_timesteps" and k not in EXECUTION_SETTINGS}
         return {
             "protocol": self.protocol,
             "env_id": self.env_id,
@@ -366,7 +376,9 @@ class CheckpointStore:
         for tmp in self.directory.glob(".step_*.tmp"):
             shutil.rmtree(tmp, ignore_errors=True)
 
-    def load(self, cls: type, env: Any, device: str) -> tuple[Any, Checkpoint, list[dict[str, Any]], list[str]]:
+    def load(
+        self, cls: type, env: Any, device: str, settings: dict[str, Any] | None = None
+    ) -> tuple[Any, Checkpoint, list[dict[str, Any]], list[str]]:
         """Load the latest usable checkpoint: model, replay buffer, curve.
 
         A checkpoint that fails (a file missing, truncated, corrupt or unloadable) is moved aside as
@@ -375,6 +387,7 @@ class CheckpointStore:
         :param cls: the algorithm class.
         :param env: the training env.
         :param device: torch device.
+        :param settings: attributes given to ``cls.load`` (the run's :data:`EXECUTION_SETTINGS`), checked by it.
         :return: ``(model, checkpoint, curve rows, messages about the checkpoints that failed)``.
         :raises CheckpointError: if none loads (nothing is moved or deleted then).
         """
@@ -383,7 +396,7 @@ class CheckpointStore:
             try:
                 checkpoint.verify()
                 with _naming(checkpoint.directory / "model.zip"):
-                    model = cls.load(checkpoint.directory / "model.zip", env=env, device=device)
+                    model = cls.load(checkpoint.directory / "model.zip", env=env, device=device, **(settings or {}))
                 with _naming(checkpoint.directory / "replay_buffer.pkl"):
                     model.load_replay_buffer(checkpoint.directory / "replay_buffer.pkl")
                 with _naming(checkpoint.directory / "curve.csv"):
@@ -495,8 +508,10 @@ def identity_conflict(spec: CellSpec) -> str | None:
     if previous is None:
         return None
     if isinstance(previous.get("hyperparams"), dict):
-        # Cells recorded before model_kwargs hold the world-model settings as flat keys: the same settings.
-        previous = {**previous, "hyperparams": moved_to_model_kwargs(previous["hyperparams"])}
+        # Cells recorded before model_kwargs hold the world-model settings as flat keys: the same settings. Cells
+        # recorded before EXECUTION_SETTINGS left the identity may hold them: they do not count either.
+        hyperparams = {k: v for k, v in previous["hyperparams"].items() if k not in EXECUTION_SETTINGS}
+        previous = {**previous, "hyperparams": moved_to_model_kwargs(hyperparams)}
     current = json.loads(json.dumps(to_jsonable(spec.identity())))  # as it reads back from the file
     previous, current = _model_defaults_filled(previous, current)
     diff = sorted(k for k in set(previous) | set(current) if previous.get(k) != current.get(k))
@@ -519,6 +534,16 @@ def _model_defaults_filled(*identities: dict[str, Any]) -> list[dict[str, Any]]:
         {**identity, "hyperparams": {**h, "model_kwargs": {**defaults, **(h.get("model_kwargs") or {})}}}
         for identity, h in zip(identities, hyperparams, strict=True)
     ]
+
+
+def check_execution_settings(spec: CellSpec) -> dict[str, Any]:
+    """The run's :data:`EXECUTION_SETTINGS`, checked: a value that cannot hold here raises ``ValueError`` naming it.
+
+    Checked before a checkpoint is loaded: inside the load, a refusal would read as a damaged checkpoint."""
+    settings = spec.execution_settings()
+    if "matmul_backend" in settings:
+        validate_matmul_backend(settings["matmul_backend"], spec.device)
+    return settings
 
 
 def check_identity(spec: CellSpec) -> None:
@@ -645,7 +670,8 @@ def _start_model(spec: CellSpec, store: CheckpointStore, env: Any) -> _Start:
     if store.latest() is None:
         model = build_model(spec.config, env, spec.seed, spec.device)
         return _Start(model, None, [], 0.0, [], int(model.num_timesteps))
-    model, resumed, curve_rows, notes = store.load(spec.config.algorithm_class, env, spec.device)
+    settings = check_execution_settings(spec)
+    model, resumed, curve_rows, notes = store.load(spec.config.algorithm_class, env, spec.device, settings)
     for note in notes:
         warnings.warn(f"[{spec.name}] {note}", stacklevel=3)
         print(f"[{spec.name}] WARNING: {note}", flush=True)
@@ -716,6 +742,8 @@ class _SessionRecord:
             # The code that ran this stretch (None outside a git checkout): a resumed cell may span commits.
             "commit": source_commit(),
             "resumed": start.checkpoint is not None,
+            # How this stretch did its arithmetic (the EXECUTION_SETTINGS the model has): a cell may change them.
+            "execution": {key: getattr(start.model, key) for key in EXECUTION_SETTINGS if hasattr(start.model, key)},
         }
         if start.checkpoint is not None:
             entry["checkpoint"] = start.checkpoint.directory.name
