@@ -27,9 +27,16 @@ It runs three checks on ``--device`` and writes ``--out`` + ``.json`` and ``.md`
 3. **speed**: SB3 SAC and CausalDyna env steps/s side by side on the device, with
    ``benchmarks/bench_training.py``'s worker (the paper's settings, ``--bench-steps`` env steps of which
    ``--bench-learning-starts`` random; ``--tiny``: a small model side), one after the other in this
-   process. Reported, not judged.
+   process. Reported, not judged;
+4. **update variants**: one SAC update (the paper's networks and batch) on the device: SB3's ``SAC.train``, the
+   fused update and the fused update through ``torch.compile`` (``benchmarks/profile_update.py``'s ``compiled``;
+   on CUDA also ``compiled-cudagraphs``, inductor's CUDA-graph mode), ``--update-reps`` interleaved reps of
+   ``--update-steps`` updates after a 20-update warm-up that holds the compilation (its time reported); the
+   compiled variants must equal the fused update within ``COMPILED_TOLERANCE`` after 20 updates on the same
+   batches and noise. The timings are reported, not judged: on this project's CPU compiling does not pay
+   (``results/benchmarks/sac_update_avx512.md``), and whether it does on a GPU is what this measures.
 
-Exit status: 0 when checks 1, 2 and 2b pass, 1 when one fails (an exception counts as a failure; the
+Exit status: 0 when checks 1, 2, 2b and 4 pass, 1 when one fails (an exception counts as a failure; the
 others still run), 2 for bad arguments (e.g. ``--device cuda`` without CUDA).
 """
 
@@ -48,6 +55,7 @@ from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
+import numpy as np
 import torch as th
 from stable_baselines3.common.logger import configure
 from stable_baselines3.common.utils import get_device
@@ -265,11 +273,59 @@ def check_speed(args: argparse.Namespace, device: th.device) -> dict[str, Any]:
     return {"ok": True, "runs": runs, "causaldyna_vs_sac": ratio}
 
 
+#: Largest parameter difference allowed between the compiled and the fused update after 20 updates (check 4).
+COMPILED_TOLERANCE = 1e-4
+
+
+def check_update_variants(args: argparse.Namespace, device: th.device) -> dict[str, Any]:
+    """Check 4: one SAC update's cost on the device, SB3's ``SAC.train``, the fused update and the fused update
+    through ``torch.compile`` (``benchmarks/profile_update.py``'s variants; on CUDA also inductor's CUDA-graph mode),
+    interleaved; the compiled updates must equal the fused one within :data:`COMPILED_TOLERANCE`. Timings are
+    reported, not judged: whether a compiled path pays on a GPU is what this measures."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    import profile_update
+
+    variants = ["sb3", "fused", "compiled"] + (["compiled-cudagraphs"] if device.type == "cuda" else [])
+    base = profile_update.make_model(args.env, args.update_fill, args.seed, device)
+    runs, warm_up, errors = {}, {}, {}
+    for variant in variants:
+        try:
+            runs[variant] = profile_update.trainer(base, variant)
+            start = time.perf_counter()
+            runs[variant](20)  # warm-up, and the compiled variants' compilation
+            warm_up[variant] = time.perf_counter() - start
+        except Exception:  # a variant that cannot run here is reported; the others are still timed
+            errors[variant] = traceback.format_exc()
+            runs.pop(variant, None)
+    times: dict[str, list[float]] = {v: [] for v in runs}
+    for _ in range(args.update_reps):
+        for variant, fn in runs.items():
+            start = time.perf_counter()
+            fn(args.update_steps)
+            times[variant].append(1e3 * (time.perf_counter() - start) / args.update_steps)
+    medians = {v: float(np.median(t)) for v, t in times.items()}
+    differences = {}
+    for variant, mode in (("compiled", None), ("compiled-cudagraphs", "reduce-overhead")):
+        if variant in runs:
+            differences[variant] = profile_update.compiled_difference(base, 20, mode)
+    ok = "compiled" in runs and all(d <= COMPILED_TOLERANCE for d in differences.values())
+    return {
+        "ok": ok,
+        "ms_per_update_median": medians,
+        "ms_per_update_all": {v: [round(x, 3) for x in t] for v, t in times.items()},
+        "vs_sb3": {v: medians["sb3"] / m for v, m in medians.items()} if "sb3" in medians else {},
+        "warm_up_20_updates_s": warm_up,
+        "max_parameter_difference_vs_fused_20_updates": differences,
+        "errors": errors,
+    }
+
+
 CHECKS: dict[str, Callable[[argparse.Namespace, th.device], dict[str, Any]]] = {
     "fused_update": check_fused_update,
     "causaldyna_run": check_causaldyna_run,
     "bfloat16_run": check_bfloat16,
     "speed": check_speed,
+    "update_variants": check_update_variants,
 }
 
 
@@ -368,6 +424,29 @@ def render_md(res: dict[str, Any]) -> str:
                     f"{sp['sac_update_s']:.1f} | {sp['model_fit_s']:.1f} | {sp['rollout_s']:.1f} | {sp['other_s']:.1f} |"
                 )
             lines += ["", f"CausalDyna / SB3 SAC: **{c['causaldyna_vs_sac']:.3f}**"]
+    if "update_variants" in checks:
+        c = checks["update_variants"]
+        lines += ["", f"## 4. One SAC update on `{res['device']}`: SB3, fused, compiled", ""]
+        if "error" in c:
+            lines += ["```", c["error"], "```"]
+        else:
+            a = res["args"]
+            lines += [
+                f"`benchmarks/profile_update.py`'s variants, {a['update_reps']} interleaved reps of {a['update_steps']} updates "
+                f"on {a['update_fill']} transitions, after a 20-update warm-up (the compilation's time). "
+                f"**{'ok' if c['ok'] else 'FAILED'}** (compiled within {COMPILED_TOLERANCE:g} of the fused update after 20 updates).",
+                "",
+                "| variant | ms per update (median) | vs SB3 | warm-up of 20 updates (s) | max parameter difference vs fused |",
+                "|---|---:|---:|---:|---:|",
+            ]
+            for v, ms in c["ms_per_update_median"].items():
+                diff = c["max_parameter_difference_vs_fused_20_updates"].get(v)
+                lines.append(
+                    f"| {v} | {ms:.3f} | {c['vs_sb3'].get(v, float('nan')):.2f}x | {c['warm_up_20_updates_s'][v]:.1f} | "
+                    f"{'-' if diff is None else f'{diff:.2e}'} |"
+                )
+            for v, err in c["errors"].items():
+                lines += ["", f"{v} could not run:", "```", err, "```"]
     return "\n".join(lines) + "\n"
 
 
@@ -392,6 +471,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument(
         "--equivalence-calls", type=int, default=20, help="train() calls of 5 updates per case of check 1 (default: %(default)s)"
     )
+    ap.add_argument("--update-fill", type=int, default=3000, help="replay-buffer transitions of the update timing (check 4)")
+    ap.add_argument("--update-steps", type=int, default=50, help="updates per timed rep of each variant (check 4)")
+    ap.add_argument("--update-reps", type=int, default=5, help="interleaved reps of the update timing (check 4)")
     ap.add_argument("--checks", nargs="+", choices=list(CHECKS), default=list(CHECKS), help="the checks to run (default: all)")
     ap.add_argument(
         "--out",

@@ -19,6 +19,8 @@ under the same machine load:
   result equals the fused update's within float tolerance: the script prints the largest parameter
   difference after 20 updates on the same batches and noise). A measurement of whether compilation pays on this CPU, not a
   path of the package; ``--compile-mode`` picks inductor's mode;
+- ``compiled-cudagraphs`` (``--variants``, CUDA only): ``compiled`` in inductor's ``reduce-overhead`` mode (CUDA
+  graphs), which ``benchmarks/gpu_check.py`` times on a GPU;
 - ``sb3-onednn``, ``fused-onednn``, ``compiled-onednn`` (``--variants``): ``sb3``, ``fused``, ``compiled`` with the float32 matrix
   products on oneDNN (``matmul_backend="onednn"``, :mod:`sb3_causaldyna.common.matmul`);
 - ``sbx`` (``--variants``, needs ``sbx-rl`` in this Python): SBX's SAC (SB3's API in JAX) on a copy
@@ -57,11 +59,11 @@ from sb3_causaldyna.experiments.records import machine_description, software_ver
 
 ROOT = Path(__file__).resolve().parent.parent
 VARIANTS = ("sb3", "fused")
-ALL_VARIANTS = ("sb3", "fused", "compiled", "sbx", "sb3-onednn", "fused-onednn", "compiled-onednn")
+ALL_VARIANTS = ("sb3", "fused", "compiled", "compiled-cudagraphs", "sbx", "sb3-onednn", "fused-onednn", "compiled-onednn")
 
 
-def make_model(env_id: str, fill: int, seed: int = 0) -> SAC:
-    """SAC at the paper's settings with ``fill`` random-policy transitions in its buffer."""
+def make_model(env_id: str, fill: int, seed: int = 0, device: str | th.device = "cpu") -> SAC:
+    """SAC at the paper's settings on ``device`` with ``fill`` random-policy transitions in its buffer."""
     env = gym.make(env_id)
     model = SAC(
         "MlpPolicy",
@@ -71,7 +73,7 @@ def make_model(env_id: str, fill: int, seed: int = 0) -> SAC:
         buffer_size=100_000,
         policy_kwargs={"net_arch": [256, 256]},
         seed=seed,
-        device="cpu",
+        device=device,
     )
     rng = np.random.default_rng(seed)
     obs, _ = env.reset(seed=seed)
@@ -97,6 +99,10 @@ def trainer(base: SAC, variant: str) -> Callable[[int], None]:
     set_optimizer_impl([model.actor.optimizer, model.critic.optimizer, model.ent_coef_optimizer], "fused")
     if variant == "compiled":
         return compiled_trainer(model, COMPILE_MODE[0])
+    if variant == "compiled-cudagraphs":
+        if model.device.type != "cuda":
+            raise SystemExit("--variants compiled-cudagraphs: CUDA graphs need a CUDA device")
+        return compiled_trainer(model, "reduce-overhead")
     return lambda n: fused_sac_train(model, n, 256)
 
 
@@ -136,7 +142,7 @@ def compiled_trainer(model: SAC, mode: str | None) -> Callable[[int], None]:
     kw = dict(fullgraph=True, dynamic=False, mode=mode)
     sample_c, critic_c, actor_c = (th.compile(f, **kw) for f in (sample, critic_phase, actor_phase))
     critic_params, target_params = list(critic.parameters()), list(target.parameters())
-    act_dim = model.action_space.shape[0]
+    act_dim, device = model.action_space.shape[0], model.device
 
     def train(n: int, batches: ReplayBufferSamples | None = None) -> None:
         steps = [AdamKernelStep(o) for o in (actor.optimizer, critic.optimizer, model.ent_coef_optimizer)]
@@ -146,11 +152,13 @@ def compiled_trainer(model: SAC, mode: str | None) -> Callable[[int], None]:
                 t[256 * i : 256 * (i + 1)] for t in (batches.observations, batches.actions, batches.next_observations)
             )
             rew, done = batches.rewards[256 * i : 256 * (i + 1)], batches.dones[256 * i : 256 * (i + 1)]
-            actions_pi, log_prob = sample_c(obs, th.randn(256, act_dim))
+            if mode == "reduce-overhead":  # a new step: the CUDA graphs may reuse the last step's output memory
+                th.compiler.cudagraph_mark_step_begin()
+            actions_pi, log_prob = sample_c(obs, th.randn(256, act_dim, device=device))
             ent_coef = th.exp(model.log_ent_coef.detach())
             model.log_ent_coef.grad = -(log_prob.detach() + model.target_entropy).mean().reshape(model.log_ent_coef.shape)
             steps[2].step()
-            loss = critic_c(obs, act, nxt, th.randn(256, act_dim), rew, done, model.gamma, ent_coef)
+            loss = critic_c(obs, act, nxt, th.randn(256, act_dim, device=device), rew, done, model.gamma, ent_coef)
             steps[1].zero_grad()
             loss.backward()
             steps[1].step()
@@ -165,13 +173,15 @@ def compiled_trainer(model: SAC, mode: str | None) -> Callable[[int], None]:
             with th.no_grad():
                 th._foreach_mul_(target_params, 1 - model.tau)
                 th._foreach_add_(target_params, critic_params, alpha=model.tau)
+        if device.type == "cuda":  # the other variants end with a host read of their losses: the same here
+            th.cuda.synchronize(device)
 
     return train
 
 
-def compiled_difference(base: SAC, steps: int = 20) -> float:
-    """Largest parameter difference between the compiled and the fused update after ``steps`` updates
-    from the same weights, on the same batches and noise (they must agree within float tolerance)."""
+def compiled_difference(base: SAC, steps: int = 20, mode: str | None = None) -> float:
+    """Largest parameter difference between the compiled (inductor ``mode``) and the fused update after ``steps``
+    updates from the same weights, on the same batches and noise (they must agree within float tolerance)."""
     models = [copy.deepcopy(base) for _ in range(2)]
     for m in models:
         m.set_logger(base.logger)
@@ -180,7 +190,7 @@ def compiled_difference(base: SAC, steps: int = 20) -> float:
     th.manual_seed(7)
     fused_sac_train(models[0], steps, 256, batches=split_samples(batches, steps))
     th.manual_seed(7)
-    compiled_trainer(models[1], COMPILE_MODE[0])(steps, batches)
+    compiled_trainer(models[1], COMPILE_MODE[0] if mode is None else mode)(steps, batches)
     a, b = (m.policy.state_dict() for m in models)
     return max(float((a[k] - b[k]).abs().max()) for k in a)
 

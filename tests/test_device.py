@@ -111,11 +111,14 @@ def test_gpu_check_runs_end_to_end_on_the_cpu(tmp_path, monkeypatch):
     monkeypatch.setattr(sys, "path", list(sys.path))  # the speed check puts benchmarks/ on it
     tiny_flags = "--device cpu --tiny --steps 450 --learning-starts 300 --resume-steps 120 --bf16-train-steps 100"
     tiny_flags += " --bench-steps 305 --bench-learning-starts 300 --equivalence-calls 4"
+    tiny_flags += " --update-fill 600 --update-steps 3 --update-reps 2"
     argv = [*tiny_flags.split(), "--out", str(tmp_path / "check")]
     assert gpu_check.main(argv) == 0
     res = json.loads((tmp_path / "check.json").read_text())
     assert (
-        res["ok"] and res["device"] == "cpu" and set(res["checks"]) == {"fused_update", "causaldyna_run", "bfloat16_run", "speed"}
+        res["ok"]
+        and res["device"] == "cpu"
+        and set(res["checks"]) == {"fused_update", "causaldyna_run", "bfloat16_run", "speed", "update_variants"}
     )
     assert res["command"].startswith("python benchmarks/gpu_check.py --device cpu")
     assert res["commit"] and res["machine"]["cpu_count"] >= 1 and res["machine"]["gpu"] is None
@@ -129,8 +132,14 @@ def test_gpu_check_runs_end_to_end_on_the_cpu(tmp_path, monkeypatch):
     assert bf16["ok"] and bf16["settings"]["precision"] == "bfloat16" and bf16["env_steps"] == 400 and bf16["mismatches"] == {}
     speed = res["checks"]["speed"]
     assert set(speed["runs"]) == {"sac", "causaldyna"} and all(r["env_steps_per_s"] > 0 for r in speed["runs"].values())
+    variants = res["checks"]["update_variants"]
+    # On the CPU: no CUDA-graph variant; the compiled update ran (compiled) and equals the fused one.
+    assert set(variants["ms_per_update_median"]) == {"sb3", "fused", "compiled"} and not variants["errors"]
+    assert all(len(t) == 2 and min(t) > 0 for t in variants["ms_per_update_all"].values())
+    assert 0 <= variants["max_parameter_difference_vs_fused_20_updates"]["compiled"] <= gpu_check.COMPILED_TOLERANCE
     md = (tmp_path / "check.md").read_text()
     assert "all checks passed" in md and "CausalDyna / SB3 SAC" in md and res["command"] in md
+    assert "## 4. One SAC update on `cpu`" in md and "| compiled |" in md
 
 
 @pytest.mark.skipif(th.cuda.is_available(), reason="checks the refusal where CUDA is missing")
@@ -140,3 +149,17 @@ def test_gpu_check_refuses_cuda_where_there_is_none(tmp_path, capsys):
     assert exc.value.code == 2
     assert "--device cuda: CUDA is not available here" in capsys.readouterr().err
     assert not (tmp_path / "check.json").exists()
+
+
+def test_gpu_check_fails_a_compiled_update_that_differs_from_the_fused_one(monkeypatch):
+    gpu_check = _gpu_check()
+    monkeypatch.setattr(sys, "path", list(sys.path))
+    args = gpu_check.parse_args(["--device", "cpu", "--update-fill", "600", "--update-steps", "2", "--update-reps", "1"])
+    profile_update = load_benchmark("profile_update")  # the module the check imports (sys.modules)
+
+    monkeypatch.setattr(profile_update, "trainer", lambda base, variant: lambda n: None)
+    monkeypatch.setattr(profile_update, "compiled_difference", lambda base, steps, mode: 10 * gpu_check.COMPILED_TOLERANCE)
+    result = gpu_check.check_update_variants(args, th.device("cpu"))
+    assert not result["ok"] and result["max_parameter_difference_vs_fused_20_updates"] == {"compiled": 1e-3}
+    monkeypatch.setattr(profile_update, "compiled_difference", lambda base, steps, mode: 0.0)
+    assert gpu_check.check_update_variants(args, th.device("cpu"))["ok"]
