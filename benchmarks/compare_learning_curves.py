@@ -34,10 +34,11 @@ from pathlib import Path
 import pandas as pd
 from bench_training import run_record, write_record  # noqa: E402  (benchmarks/ is on sys.path: scripts run from it)
 
+from sb3_causaldyna.experiments import milestones
+from sb3_causaldyna.experiments.milestones import GOAL_APPROACH as GOAL
+from sb3_causaldyna.experiments.milestones import RISE_LEVEL
+
 ROOT = Path(__file__).resolve().parent.parent
-#: The goal-approach episode sum a rise must exceed for three records in a row.
-RISE_LEVEL = 0.25
-GOAL = "reward_goal_approach_train"
 MEASURES = (
     ("fsr_head", "head FSR at the step"),
     ("fsr_tail", "tail FSR at the step"),
@@ -52,13 +53,8 @@ MEASURES = (
 
 def first_rise(curve: pd.DataFrame, step: int, level: float = RISE_LEVEL) -> int | None:
     """The first record's step whose goal-approach sum is above ``level`` there and at the next two records
-    (all at most ``step``); None if there is none."""
-    rows = curve[curve["timesteps"] <= step].reset_index(drop=True)
-    values = rows[GOAL].to_numpy()
-    for i in range(len(values) - 2):
-        if (values[i : i + 3] > level).all():
-            return int(rows["timesteps"][i])
-    return None
+    (all at most ``step``); None if there is none (the report's rule, :func:`sb3_causaldyna.experiments.milestones.first_rise`)."""
+    return milestones.first_rise(curve, step, level)
 
 
 def cell_figures(cell: Path, step: int) -> dict:

@@ -142,6 +142,7 @@ def test_runner_parallel_report_resume_and_skip(tmp_path):
     for algo in ALGOS:
         assert f"| {algo} | 2 |" in report
     assert "no paper counterpart" in report and (out / "fsr_sweep.png").is_file() and (out / "learning_curves.png").is_file()
+    assert report.count("| finished | 300 |") == 6  # the milestones: a row per cell
 
     # a larger budget continues a finished cell from its checkpoint
     curve_before = pd.read_csv(out / "sac" / "seed_0" / "learning_curve.csv")
@@ -242,6 +243,10 @@ def test_a_cell_resumes_on_another_matmul_backend_and_records_it(tmp_path, monke
     result = read(cell / "result.json")
     assert result["num_timesteps"] == 300
     assert [s["execution"] for s in result["sessions"]] == [{"matmul_backend": "default"}, {"matmul_backend": "onednn"}]
+    # each session records the cell's wall time at its start (the report times sessions cut off with it)
+    first, second = result["sessions"]
+    # (the checkpoint's: before the first session's final sweep, which its own wall time includes)
+    assert first["cell_wall_time_s_at_start"] == 0.0 and 0 < second["cell_wall_time_s_at_start"] <= first["wall_time_s"]
     assert (cell / "config.json").read_text() == identity and "matmul_backend" not in identity
     # What is trained is still part of the identity.
     with pytest.raises(RunnerError, match="trained with other settings"):

@@ -742,6 +742,9 @@ class _SessionRecord:
             # The code that ran this stretch (None outside a git checkout): a resumed cell may span commits.
             "commit": source_commit(),
             "resumed": start.checkpoint is not None,
+            # The cell's wall time at this session's start (its checkpoint's): times a session that dies without an
+            # end record, by the next session's (the report's milestones).
+            "cell_wall_time_s_at_start": start.wall_time_before,
             # How this stretch did its arithmetic (the EXECUTION_SETTINGS the model has): a cell may change them.
             "execution": {key: getattr(start.model, key) for key in EXECUTION_SETTINGS if hasattr(start.model, key)},
         }

@@ -31,6 +31,7 @@ from sb3_causaldyna.evaluation.metrics import (
     support_group_fsr,
 )
 from sb3_causaldyna.experiments import paper
+from sb3_causaldyna.experiments.milestones import milestones_section
 from sb3_causaldyna.experiments.records import read_cell_record, read_json
 from sb3_causaldyna.hyperparams.schema import GROUP_LABELS
 
@@ -880,7 +881,9 @@ def build_report(out_dir: str | Path) -> Path:
     unfinished = folder.unfinished
     progress_lines, progress_figures = progress_section(folder.out_dir, unfinished, folder.env_id)
     figures += progress_figures
+    learning = folder.view["learning"]
     lines = [*_title_section(folder), *result_lines]
+    lines += milestones_section(folder.cells, learning, CURVE_TITLES.get(learning, learning))
     lines += ["## Figures", ""] + [f"![{Path(f).stem}]({Path(f).name})" for f in figures] + [""]
     lines += progress_lines
     if unfinished:
