@@ -330,6 +330,15 @@ CHECKS: dict[str, Callable[[argparse.Namespace, th.device], dict[str, Any]]] = {
 
 
 # ---------------------------------------------------------------------------------- report
+def _opened(lines: list[str], title: str, check: dict[str, Any]) -> bool:
+    """Open a check's section in ``lines``: its title, and its traceback if it raised; whether to go on with its body."""
+    lines += ["", title, ""]
+    if "error" in check:
+        lines += ["```", check["error"], "```"]
+        return False
+    return True
+
+
 def render_md(res: dict[str, Any]) -> str:
     """The report: where it ran, then one section per check."""
     machine = res["machine"]
@@ -348,14 +357,8 @@ def render_md(res: dict[str, Any]) -> str:
     checks = res["checks"]
     if "fused_update" in checks:
         c = checks["fused_update"]
-        lines += [
-            "",
-            f"## 1. Fused update vs SB3's `SAC.train` ({5 * res['args']['equivalence_calls']} updates, rtol 1e-4, atol 1e-5)",
-            "",
-        ]
-        if "error" in c:
-            lines += ["```", c["error"], "```"]
-        else:
+        title = f"## 1. Fused update vs SB3's `SAC.train` ({5 * res['args']['equivalence_calls']} updates, rtol 1e-4, atol 1e-5)"
+        if _opened(lines, title, c):
             lines += [
                 "| ent_coef | target_update_interval | n-step | Adam | SB3 calls first | max abs diff | max change | devices | ok |",
                 "|---|---:|---|---|---:|---:|---:|---|---|",
@@ -367,10 +370,7 @@ def render_md(res: dict[str, Any]) -> str:
                 )
     if "causaldyna_run" in checks:
         c = checks["causaldyna_run"]
-        lines += ["", f"## 2. CausalDyna on `{res['args']['env']}` on `{res['device']}`, then save/load across devices", ""]
-        if "error" in c:
-            lines += ["```", c["error"], "```"]
-        else:
+        if _opened(lines, f"## 2. CausalDyna on `{res['args']['env']}` on `{res['device']}`, then save/load across devices", c):
             s = c["model_stats"]
             lines += [
                 f"- {c['env_steps']} env steps ({res['args']['learning_starts']} random) in {c['wall_s']:.1f} s "
@@ -406,10 +406,7 @@ def render_md(res: dict[str, Any]) -> str:
             lines += [f"- failure: {f}" for f in c["failures"]]
     if "speed" in checks:
         c = checks["speed"]
-        lines += ["", f"## 3. SB3 SAC vs CausalDyna env steps/s on `{res['device']}`", ""]
-        if "error" in c:
-            lines += ["```", c["error"], "```"]
-        else:
+        if _opened(lines, f"## 3. SB3 SAC vs CausalDyna env steps/s on `{res['device']}`", c):
             lines += [
                 f"`benchmarks/bench_training.py`'s worker: {res['args']['bench_steps']} env steps, the first "
                 f"{res['args']['bench_learning_starts']} random; timed from the first `train()` to the end of `learn()`.",
@@ -426,10 +423,7 @@ def render_md(res: dict[str, Any]) -> str:
             lines += ["", f"CausalDyna / SB3 SAC: **{c['causaldyna_vs_sac']:.3f}**"]
     if "update_variants" in checks:
         c = checks["update_variants"]
-        lines += ["", f"## 4. One SAC update on `{res['device']}`: SB3, fused, compiled", ""]
-        if "error" in c:
-            lines += ["```", c["error"], "```"]
-        else:
+        if _opened(lines, f"## 4. One SAC update on `{res['device']}`: SB3, fused, compiled", c):
             a = res["args"]
             lines += [
                 f"`benchmarks/profile_update.py`'s variants, {a['update_reps']} interleaved reps of {a['update_steps']} updates "
