@@ -14,6 +14,7 @@ import pandas as pd
 import pytest
 import torch as th
 from runner_helpers import TINY, checkpoint_counts
+from stable_baselines3 import SAC
 
 from sb3_causaldyna.experiments import ExperimentSettings, load_config, parse_overrides, resolve_env_id, run_experiment
 from sb3_causaldyna.experiments.config import split_overrides
@@ -258,6 +259,29 @@ def test_a_cell_resumes_on_another_matmul_backend_and_records_it(tmp_path, monke
         run_experiment(ExperimentSettings("ood", "PuckMass-v0", **{**onednn, "timesteps": 400}))
     assert sorted(p.name for p in (cell / "checkpoint").iterdir()) == checkpoints
     assert read(cell / "result.json")["num_timesteps"] == 300
+    # SB3's SAC has no such parameter: its train() runs on oneDNN through a callback, and its session says so.
+    during_train = []
+    original = SAC.train
+
+    def train(self, gradient_steps, batch_size=64):
+        during_train.append(th.backends.mkldnn.matmul.fp32_precision)
+        return original(self, gradient_steps, batch_size)
+
+    monkeypatch.undo()  # oneDNN available again
+    monkeypatch.setattr(SAC, "train", train)
+    sac = {**run, "algos": ["sac"], "hyperparams": {**TINY, "matmul_backend": "onednn"}}
+    assert [r["status"] for r in run_experiment(ExperimentSettings("ood", "PuckMass-v0", **sac))] == ["finished"]
+    sac_result = read(out / "sac" / "seed_0" / "result.json")
+    assert [s["execution"] for s in sac_result["sessions"]] == [{"matmul_backend": "onednn"}]
+    assert during_train and set(during_train) == {"bf16"} and th.backends.mkldnn.matmul.fp32_precision != "bf16"
+    checkpoints = out / "sac" / "seed_0" / "checkpoint"
+    saved = SAC.load(checkpoints / read(checkpoints / "state.json")["directory"] / "model.zip")
+    assert "matmul_backend" not in saved.__dict__  # nothing of it is saved with the model
+    assert "execution settings, every method" in (out / "report.md").read_text()
+    # and where it cannot hold, the runner refuses it up front for SAC too (SAC builds without it)
+    monkeypatch.setattr(matmul, "check_onednn_float32", lambda: "a probe error of 1e-3")
+    with pytest.raises(RunnerError, match=r"sac/seed_0: matmul_backend='onednn' is not available here: a probe error"):
+        run_experiment(ExperimentSettings("ood", "PuckMass-v0", **{**sac, "timesteps": 300}))
 
 
 def test_a_resume_checks_its_execution_settings_before_loading(tmp_path, monkeypatch):

@@ -133,3 +133,54 @@ def test_the_library_benchmark_runs_each_row_and_its_record_names_the_command(mo
     text = (tmp_path / "m.md").read_text()
     assert "- command: `python benchmarks/matmul_backends.py --reps 1 --calls 1 --out" in text
     assert ("torch onednn" in text) == (UNAVAILABLE is None)  # the column, where oneDNN holds
+
+
+class _FlagProbe(matmul.BaseCallback):
+    """Records torch's switch at every env step of the collection."""
+
+    def __init__(self):
+        super().__init__()
+        self.during_collection: set[str] = set()
+
+    def _on_step(self) -> bool:
+        self.during_collection.add(_flag())
+        return True
+
+
+@needs_onednn
+def test_the_callback_puts_sb3_sacs_train_on_onednn_and_nothing_else(monkeypatch):
+    from stable_baselines3 import SAC
+
+    model = SAC("MlpPolicy", "Pendulum-v1", learning_starts=20, batch_size=16, policy_kwargs={"net_arch": [8]}, seed=0)
+    during_train = []
+    original = SAC.train
+
+    def train(self, gradient_steps, batch_size=64):
+        during_train.append(_flag())
+        return original(self, gradient_steps, batch_size)
+
+    monkeypatch.setattr(SAC, "train", train)
+    before, probe = _flag(), _FlagProbe()
+    model.learn(60, callback=[matmul.MatmulBackendCallback("onednn"), probe])
+    assert len(during_train) == 40 and set(during_train) == {"bf16"}  # every train() call, on oneDNN
+    assert probe.during_collection == {before}  # acting and the callbacks' steps keep torch's default
+    assert _flag() == before  # and so does everything after learn()
+    # A learn() that raises ends no training: restore() gives the switch back (the runner calls it).
+    callback = matmul.MatmulBackendCallback("onednn")
+    monkeypatch.setattr(SAC, "train", lambda self, *a, **k: (_ for _ in ()).throw(RuntimeError("boom")))
+    with pytest.raises(RuntimeError, match="boom"):
+        model.learn(30, callback=callback, reset_num_timesteps=False)
+    assert _flag() == "bf16"
+    callback.restore()
+    assert _flag() == before
+
+
+def test_the_callback_refuses_what_matmul_backend_refuses(monkeypatch):
+    from stable_baselines3 import SAC
+
+    with pytest.raises(ValueError, match="matmul_backend='mkl'"):
+        matmul.MatmulBackendCallback("mkl")
+    monkeypatch.setattr(matmul, "check_onednn_float32", lambda: "a probe error of 1e-3")
+    model = SAC("MlpPolicy", "Pendulum-v1", learning_starts=5, policy_kwargs={"net_arch": [8]})
+    with pytest.raises(ValueError, match="matmul_backend='onednn' is not available here: a probe error"):
+        model.learn(10, callback=matmul.MatmulBackendCallback("onednn"))

@@ -19,6 +19,7 @@ import functools
 from collections.abc import Callable, Iterator
 
 import torch as th
+from stable_baselines3.common.callbacks import BaseCallback
 
 #: Allowed values of ``matmul_backend``.
 MATMUL_BACKENDS = ("default", "onednn")
@@ -111,8 +112,54 @@ def matmul_backend_context(matmul_backend: str) -> contextlib.AbstractContextMan
     return _allow_onednn() if matmul_backend == "onednn" else contextlib.nullcontext()
 
 
+class MatmulBackendCallback(BaseCallback):
+    """``matmul_backend`` for an algorithm without the parameter (SB3's ``SAC``): its ``train()`` calls run on
+    ``matmul_backend``'s float32 products, as MBPO's and CausalDyna's do with ``matmul_backend=...``.
+
+    SB3's off-policy ``learn()`` calls ``train()`` between a rollout's end and the next rollout's start, so the
+    products are switched there (``on_rollout_end``) and back at the next rollout and at the end of training:
+    acting, evaluations in callbacks and everything after ``learn()`` keep torch's default. Use it as
+    ``SAC(...).learn(n, callback=MatmulBackendCallback("onednn"))``; the experiment runner adds it to SAC cells run
+    with ``--hyperparams matmul_backend=onednn``.
+
+    :param matmul_backend: ``"default"`` (nothing changes) or ``"onednn"``; refused as ``matmul_backend=`` is
+        (an unknown value at once, one that cannot hold on the model's device when training starts).
+    """
+
+    def __init__(self, matmul_backend: str, verbose: int = 0):
+        super().__init__(verbose)
+        check_matmul_backend(matmul_backend)
+        self.matmul_backend = matmul_backend
+        self._active: contextlib.ExitStack | None = None
+
+    def _init_callback(self) -> None:
+        validate_matmul_backend(self.matmul_backend, self.model.device)
+
+    def _on_step(self) -> bool:
+        return True
+
+    def _on_rollout_end(self) -> None:
+        self.restore()
+        stack = contextlib.ExitStack()
+        stack.enter_context(matmul_backend_context(self.matmul_backend))
+        self._active = stack
+
+    def _on_rollout_start(self) -> None:
+        self.restore()
+
+    def _on_training_end(self) -> None:
+        self.restore()
+
+    def restore(self) -> None:
+        """Give torch's previous products back now (e.g. after a ``learn()`` that raised, which ends no training)."""
+        if self._active is not None:
+            self._active.close()
+            self._active = None
+
+
 __all__ = [
     "MATMUL_BACKENDS",
+    "MatmulBackendCallback",
     "check_matmul_backend",
     "check_onednn_float32",
     "probe_relative_error",

@@ -35,6 +35,7 @@ Checkpoints of the earlier format (``state.json`` + ``step_<n>/`` without ``chec
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import hashlib
 import json
 import os
@@ -44,7 +45,7 @@ import shutil
 import time
 import traceback
 import warnings
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -54,7 +55,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_causaldyna.common.atomic import fsync_path
 from sb3_causaldyna.common.dynamics.settings import MODEL_KWARGS_DEFAULTS, moved_to_model_kwargs
-from sb3_causaldyna.common.matmul import validate_matmul_backend
+from sb3_causaldyna.common.matmul import MatmulBackendCallback, validate_matmul_backend
 from sb3_causaldyna.common.non_finite import refuse_non_finite_save
 from sb3_causaldyna.evaluation.callbacks import FractionalSuccessCallback
 from sb3_causaldyna.evaluation.fractional_success import sweep_fractional_success
@@ -78,7 +79,7 @@ from sb3_causaldyna.experiments.records import (
     write_csv,
     write_json,
 )
-from sb3_causaldyna.hyperparams.schema import EVAL_SEED
+from sb3_causaldyna.hyperparams.schema import EVAL_SEED, constructor_parameters
 
 THREAD_ENV_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "NUMEXPR_NUM_THREADS")
 
@@ -120,6 +121,8 @@ class CellSpec:
     :param device: torch device.
     :param command: the command line, recorded with every session.
     :param checkpoint_interval_s: wall-time seconds between checkpoints (``None``: no time-based checkpoints).
+    :param execution: the run's :data:`EXECUTION_SETTINGS` for every method, those without the parameter included
+        (SB3's SAC: ``matmul_backend`` through :class:`~sb3_causaldyna.common.matmul.MatmulBackendCallback`).
     """
 
     out_dir: str
@@ -135,6 +138,7 @@ class CellSpec:
     device: str = "cpu"
     command: str = ""
     checkpoint_interval_s: float | None = DEFAULT_CHECKPOINT_INTERVAL_S
+    execution: Mapping[str, Any] = dataclasses.field(default_factory=dict)
 
     @property
     def algo(self) -> str:
@@ -150,7 +154,8 @@ class CellSpec:
 
     def execution_settings(self) -> dict[str, Any]:
         """The :data:`EXECUTION_SETTINGS` this run gives (the others stay as the model has them)."""
-        return {k: self.config.entry[k] for k in EXECUTION_SETTINGS if k in self.config.entry}
+        given = {**self.execution, **{k: self.config.entry[k] for k in EXECUTION_SETTINGS if k in self.config.entry}}
+        return {k: v for k, v in given.items() if k in EXECUTION_SETTINGS}
 
     def identity(self) -> dict[str, Any]:
         """What must not change between the runs that build one cell (the budget may)."""
@@ -670,8 +675,10 @@ def _start_model(spec: CellSpec, store: CheckpointStore, env: Any) -> _Start:
     if store.latest() is None:
         model = build_model(spec.config, env, spec.seed, spec.device)
         return _Start(model, None, [], 0.0, [], int(model.num_timesteps))
-    settings = check_execution_settings(spec)
-    model, resumed, curve_rows, notes = store.load(spec.config.algorithm_class, env, spec.device, settings)
+    cls = spec.config.algorithm_class
+    # A method without the parameter (SAC) gets it from a callback around train() (_execution_callbacks), not here.
+    settings = {k: v for k, v in check_execution_settings(spec).items() if k in constructor_parameters(cls)}
+    model, resumed, curve_rows, notes = store.load(cls, env, spec.device, settings)
     for note in notes:
         warnings.warn(f"[{spec.name}] {note}", stacklevel=3)
         print(f"[{spec.name}] WARNING: {note}", flush=True)
@@ -746,7 +753,7 @@ class _SessionRecord:
             # end record, by the next session's (the report's milestones).
             "cell_wall_time_s_at_start": start.wall_time_before,
             # How this stretch did its arithmetic (the EXECUTION_SETTINGS the model has): a cell may change them.
-            "execution": {key: getattr(start.model, key) for key in EXECUTION_SETTINGS if hasattr(start.model, key)},
+            "execution": execution_record(spec, start.model),
         }
         if start.checkpoint is not None:
             entry["checkpoint"] = start.checkpoint.directory.name
@@ -804,15 +811,40 @@ class _SessionRecord:
         return self.result
 
 
+def execution_callbacks(spec: CellSpec, model: Any) -> list[MatmulBackendCallback]:
+    """The callbacks that give a method without the parameter (SB3's SAC) the run's ``matmul_backend``."""
+    backend = spec.execution_settings().get("matmul_backend", "default")
+    if hasattr(model, "matmul_backend") or backend == "default":
+        return []
+    return [MatmulBackendCallback(backend)]
+
+
+def execution_record(spec: CellSpec, model: Any) -> dict[str, Any]:
+    """How a session does its arithmetic: each of :data:`EXECUTION_SETTINGS`, the model's where it has the
+    parameter, else the run's (``"default"``: torch's, where none is given)."""
+    given = spec.execution_settings()
+    return {k: getattr(model, k) if hasattr(model, k) else given.get(k, "default") for k in EXECUTION_SETTINGS}
+
+
 def _train(
-    model: Any, curve: FractionalSuccessCallback, checkpoint: CellCheckpointCallback, remaining: int, resumed: bool
+    model: Any,
+    curve: FractionalSuccessCallback,
+    checkpoint: CellCheckpointCallback,
+    remaining: int,
+    resumed: bool,
+    extra: Sequence[MatmulBackendCallback] = (),
 ) -> None:
     """Train ``remaining`` env steps; then the curve reaches the end and the final model is checkpointed.
 
+    :param extra: :func:`execution_callbacks`, restored whatever happens (a ``learn()`` that raises ends no training).
     :raises CellInterrupted: on a stop request (the checkpoint is written).
     """
     if remaining > 0:
-        model.learn(remaining, callback=[curve, checkpoint], reset_num_timesteps=not resumed, progress_bar=False)
+        try:
+            model.learn(remaining, callback=[curve, checkpoint, *extra], reset_num_timesteps=not resumed, progress_bar=False)
+        finally:
+            for callback in extra:
+                callback.restore()
     n_steps = int(model.num_timesteps)
     added_point = not curve.curve or int(curve.curve[-1]["timesteps"]) < n_steps
     if added_point:  # the curve reaches the end of training
@@ -861,7 +893,8 @@ def _train_and_record(spec: CellSpec, result: dict[str, Any], verbose: int) -> d
         curve, checkpoint = _callbacks(spec, store, start, eval_env)
         session = _SessionRecord.begin(spec, result, start, checkpoint, verbose)
         try:
-            _train(start.model, curve, checkpoint, spec.total_timesteps - start.steps, resumed=start.checkpoint is not None)
+            remaining, resumed = spec.total_timesteps - start.steps, start.checkpoint is not None
+            _train(start.model, curve, checkpoint, remaining, resumed, execution_callbacks(spec, start.model))
         except CellInterrupted as stop:
             return session.interrupted(stop)
         return session.finished(_evaluate(spec, start.model, eval_env, curve))

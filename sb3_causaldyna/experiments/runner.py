@@ -42,9 +42,11 @@ from sb3_causaldyna._startup import started
 from sb3_causaldyna.evaluation.experimental_protocols import infer_protocol, training_support, varied_property
 from sb3_causaldyna.experiments.analysis import MODEL_ERROR_FILE, MODEL_ERROR_SEED, compare_arms, model_error_by_property
 from sb3_causaldyna.experiments.cell import (
+    EXECUTION_SETTINGS,
     THREAD_ENV_VARS,
     CellSpec,
     build_model,
+    check_execution_settings,
     identity_conflict,
     limit_threads,
     run_cell,
@@ -323,6 +325,11 @@ class ExperimentPlan:
         if conflicts:
             more = f" (and {len(conflicts) - 1} more cells)" if len(conflicts) > 1 else ""
             raise RunnerError(conflicts[0] + more)
+        for spec in self.specs:  # (a method without the parameter, SAC, builds without it: checked here)
+            try:
+                check_execution_settings(spec)
+            except ValueError as exc:
+                raise RunnerError(f"{spec.name}: {exc}") from None
 
     def _lock(self) -> FolderLock:
         """Create the folder if needed and take its lock (a folder created here is removed again if the lock fails).
@@ -447,6 +454,7 @@ def _cell_specs(settings: ExperimentSettings, configs: dict[str, AlgoConfig]) ->
             device=settings.device,
             command=settings.command,
             checkpoint_interval_s=float(minutes) * 60 if minutes else None,
+            execution={k: v for k, v in settings.overrides.items() if k in EXECUTION_SETTINGS},
         )
         for seed in settings.seeds
         for algo in settings.algos
