@@ -780,3 +780,19 @@ def test_evaluations_npz_is_replaced_atomically(tmp_path: Path, monkeypatch: pyt
     assert sorted(p.name for p in tmp_path.iterdir()) == ["evaluations.npz"]  # no scratch, no temporary file left
     callback.on_step()  # the next evaluation writes all three
     assert len(np.load(path)["fractional_success"]) == 3
+
+
+def test_a_zoo_entry_can_give_sb3_sac_the_onednn_products_by_callback(tmp_path: Path) -> None:
+    """rl-zoo3's ``callback`` key builds :class:`~sb3_causaldyna.common.matmul.MatmulBackendCallback` for SB3's SAC
+    (which has no ``matmul_backend``), with its argument, and hands it to ``learn()``."""
+    from sb3_causaldyna.common.matmul import MatmulBackendCallback
+
+    register_algorithms()
+    spec = [{"sb3_causaldyna.common.matmul.MatmulBackendCallback": {"matmul_backend": "onednn"}}]
+    manager = CausalDynaExperimentManager(
+        argparse.Namespace(conf_file=None), "sac", ENV_ID, str(tmp_path), hyperparams={"callback": spec}, verbose=0
+    )
+    hyperparams, _ = manager.read_hyperparameters()
+    _, _, callbacks, _ = manager._preprocess_hyperparams(hyperparams)  # (hyperparams, env wrapper, callbacks, vec wrapper)
+    built = [c for c in callbacks if isinstance(c, MatmulBackendCallback)]
+    assert len(built) == 1 and built[0].matmul_backend == "onednn"
