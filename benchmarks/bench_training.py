@@ -148,9 +148,10 @@ def paper_sac_settings(args: argparse.Namespace) -> dict:
     )
 
 
-def timed_learn(model, args: argparse.Namespace, clock: EnvClock) -> dict:
+def timed_learn(model, args: argparse.Namespace, clock: EnvClock, callbacks: list | None = None) -> dict:
     """``model.learn(args.steps)`` with its timed window (from the first ``train()`` call to the end) and the
-    split of that window; ``model.timings`` holds the seconds of ``policy_update`` (and the model side's)."""
+    split of that window; ``model.timings`` holds the seconds of ``policy_update`` (and the model side's).
+    ``callbacks``: more callbacks of ``learn()``."""
     import numpy as np
     from stable_baselines3.common.callbacks import BaseCallback
 
@@ -173,7 +174,7 @@ def timed_learn(model, args: argparse.Namespace, clock: EnvClock) -> dict:
             return True
 
     t_start = time.perf_counter()
-    model.learn(total_timesteps=args.steps, callback=Probe(), log_interval=10**9)
+    model.learn(total_timesteps=args.steps, callback=[Probe(), *(callbacks or [])], log_interval=10**9)
     t_end = time.perf_counter()
     snap = Probe.snap
     steps = model.num_timesteps - snap["steps"]
@@ -235,8 +236,11 @@ def worker(args: argparse.Namespace) -> dict:
         target = model_kw["model_kwargs"] if key in MODEL_KWARGS_DEFAULTS else model_kw
         target[key] = json.loads(value)
     # "<algo>-onednn": the float32 matrix products on oneDNN: MBPO/CausalDyna's matmul_backend="onednn"; for
-    # SB3's SAC, which has no such option, the same torch switch around the whole learn() (what its user can do).
-    algo, onednn = args.worker.removesuffix("-onednn"), args.worker.endswith("-onednn")
+    # SB3's SAC, which has no such option, the same torch switch around the whole learn(); "sac-onednn-callback":
+    # SB3's SAC with the package's MatmulBackendCallback (its train() only, as the option does).
+    by_callback = args.worker == "sac-onednn-callback"
+    worker_name = "sac" if by_callback else args.worker
+    algo, onednn = worker_name.removesuffix("-onednn"), worker_name.endswith("-onednn")
     if onednn and algo != "sac":
         model_kw["matmul_backend"] = "onednn"
     clock = EnvClock()
@@ -249,13 +253,15 @@ def worker(args: argparse.Namespace) -> dict:
     else:
         model = CausalDyna("MlpPolicy", env, **common, **model_kw)
 
-    from sb3_causaldyna.common.matmul import matmul_backend_context
+    from sb3_causaldyna.common.matmul import MatmulBackendCallback, matmul_backend_context
 
+    extra = [MatmulBackendCallback("onednn")] if by_callback else []
     with matmul_backend_context("onednn" if onednn and algo == "sac" else "default"):
-        out = timed_learn(model, args, clock)
+        out = timed_learn(model, args, clock, extra)
     out["torch_threads"] = th.get_num_threads()
-    # Which library did the float32 products: the model's option, or for SB3's SAC the torch switch around learn().
-    out["matmul_backend"] = "onednn" if onednn else "default"
+    # Which library did the float32 products: the model's option, for SB3's SAC the torch switch around learn()
+    # or the callback around its train().
+    out["matmul_backend"] = "onednn" if onednn or by_callback else "default"
     out["versions"] = {
         "python": platform.python_version(),
         "torch": th.__version__,

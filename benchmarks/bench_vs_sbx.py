@@ -17,10 +17,11 @@ Settings for all four, the paper's: batch 256, 5 gradient steps per env step, ac
 lr 1e-4, buffer 100k, ``--learning-starts`` random-action steps first (the pre-fill); MBPO and
 CausalDyna refit every 250 env steps (7 members 3 x 200, K = 10, their constructor's world model, or the
 settings of ``--model-kwargs``).
-``--variants`` may add ``sac-onednn``, ``mbpo-onednn``, ``causaldyna-onednn``: the float32 matrix products on
+``--variants`` may add ``sac-onednn``, ``sac-onednn-callback``, ``mbpo-onednn``, ``causaldyna-onednn``: the float32 matrix products on
 oneDNN instead of MKL (MBPO/CausalDyna: ``matmul_backend="onednn"``; SB3's SAC: torch's switch
 ``torch.backends.mkldnn.matmul.fp32_precision = "bf16"`` around its ``learn()``, which
-:mod:`sb3_causaldyna.common.matmul` checks keeps float32 accuracy on this CPU).
+:mod:`sb3_causaldyna.common.matmul` checks keeps float32 accuracy on this CPU; ``sac-onednn-callback``: SB3's
+SAC with the package's ``MatmulBackendCallback("onednn")``, the same switch around its ``train()`` only).
 
 The timed window starts after the first ``train()`` call (JAX's compilation and the first model
 fit fall outside it) and ends with ``learn()``.
@@ -56,7 +57,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 VARIANTS = ("sac", "sbx", "mbpo", "causaldyna")
 #: ``--variants`` may also name these: the torch variants with the float32 matrix products on oneDNN.
-ONEDNN_VARIANTS = ("sac-onednn", "mbpo-onednn", "causaldyna-onednn")
+ONEDNN_VARIANTS = ("sac-onednn", "sac-onednn-callback", "mbpo-onednn", "causaldyna-onednn")
 ALL_VARIANTS = (*VARIANTS, *ONEDNN_VARIANTS)
 DEFAULT_OUT = ROOT / "results" / "benchmarks" / "vs_sbx"
 LABELS = {
@@ -65,6 +66,7 @@ LABELS = {
     "mbpo": "MBPO",
     "causaldyna": "CausalDyna",
     "sac-onednn": "SB3 SAC, torch's oneDNN switch",
+    "sac-onednn-callback": 'SB3 SAC, MatmulBackendCallback("onednn")',
     "mbpo-onednn": 'MBPO, matmul_backend="onednn"',
     "causaldyna-onednn": 'CausalDyna, matmul_backend="onednn"',
 }

@@ -37,3 +37,33 @@ def test_the_table_takes_medians_over_rounds_and_ratios_to_sb3_sac():
             "plan": [[["sac", "sbx"]]],
         }
     )
+
+
+def test_the_callback_variant_times_sb3_sac_with_its_train_on_onednn(monkeypatch):
+    """``sac-onednn-callback``: SB3's SAC with MatmulBackendCallback; every timed train() on oneDNN, acting not."""
+    import argparse
+    import sys
+
+    import torch as th
+    from stable_baselines3 import SAC
+
+    from sb3_causaldyna.common.matmul import check_onednn_float32
+
+    if check_onednn_float32() is not None:
+        pytest.skip(f"oneDNN float32 products: {check_onednn_float32()}")
+    monkeypatch.setattr(sys, "path", list(sys.path))
+    bench = load_benchmark("bench_training")
+    flags, original = [], SAC.train
+
+    def train(self, gradient_steps, batch_size=64):
+        flags.append(th.backends.mkldnn.matmul.fp32_precision)
+        return original(self, gradient_steps, batch_size)
+
+    monkeypatch.setattr(SAC, "train", train)
+    args = argparse.Namespace(
+        env="PuckMass-v0", steps=110, learning_starts=100, seed=0, fast_update=None, model_kwargs=None,
+        worker="sac-onednn-callback", device="cpu",
+    )  # fmt: skip
+    out = bench.worker(args)
+    assert out["algo"] == "sac-onednn-callback" and out["matmul_backend"] == "onednn" and out["env_steps_per_s"] > 0
+    assert flags and set(flags) == {"bf16"} and th.backends.mkldnn.matmul.fp32_precision != "bf16"
