@@ -249,6 +249,11 @@ def test_a_cell_resumes_on_another_matmul_backend_and_records_it(tmp_path, monke
     # (the checkpoint's: before the first session's final sweep, which its own wall time includes)
     assert first["cell_wall_time_s_at_start"] == 0.0 and 0 < second["cell_wall_time_s_at_start"] <= first["wall_time_s"]
     assert (cell / "config.json").read_text() == identity and "matmul_backend" not in identity
+    # A session runs what its command says: without the setting, back on torch's default (though saved with oneDNN).
+    assert [r["status"] for r in run_experiment(ExperimentSettings("ood", "PuckMass-v0", **{**run, "timesteps": 350}))] == [
+        "finished"
+    ]
+    assert read(cell / "result.json")["sessions"][-1]["execution"] == {"matmul_backend": "default"}
     # What is trained is still part of the identity.
     with pytest.raises(RunnerError, match="trained with other settings"):
         run_experiment(ExperimentSettings("ood", "PuckMass-v0", **{**onednn, "hyperparams": {**TINY, "gamma": 0.9}}))
@@ -258,7 +263,7 @@ def test_a_cell_resumes_on_another_matmul_backend_and_records_it(tmp_path, monke
     with pytest.raises(ValueError, match=r"mbpo on PuckMass-v0 .*matmul_backend='onednn' is not available here: a probe error"):
         run_experiment(ExperimentSettings("ood", "PuckMass-v0", **{**onednn, "timesteps": 400}))
     assert sorted(p.name for p in (cell / "checkpoint").iterdir()) == checkpoints
-    assert read(cell / "result.json")["num_timesteps"] == 300
+    assert read(cell / "result.json")["num_timesteps"] == 350
     # SB3's SAC has no such parameter: its train() runs on oneDNN through a callback, and its session says so.
     during_train = []
     original = SAC.train

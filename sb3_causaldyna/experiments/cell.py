@@ -86,11 +86,12 @@ THREAD_ENV_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS",
 #: Default wall time between two checkpoints of a cell (seconds).
 DEFAULT_CHECKPOINT_INTERVAL_S = 15 * 60.0
 CHECKPOINT_FILES = ("model.zip", "replay_buffer.pkl", "curve.csv")
-#: Hyperparameters that change how the float arithmetic is done, not what is trained (as ``device`` does): they are
+#: Hyperparameters that change how the float arithmetic is done, not what is trained (as ``device`` does), with
+#: their defaults: they are
 #: not part of a cell's identity, so a cell may resume with another value (e.g. ``matmul_backend="onednn"`` for the
 #: rest of a long run), and each session records the value it ran with (``result.json``'s ``sessions``). Like a
 #: resume or a move to another CPU, a change moves the cell's later steps at float rounding, nothing else.
-EXECUTION_SETTINGS = ("matmul_backend",)
+EXECUTION_SETTINGS = {"matmul_backend": "default"}
 CHECKPOINT_INFO = "checkpoint.json"
 _STEP_DIR = re.compile(r"step_(\d+)(?:_\d+)?")
 
@@ -153,9 +154,11 @@ class CellSpec:
         return f"{self.algo}/seed_{self.seed}"
 
     def execution_settings(self) -> dict[str, Any]:
-        """The :data:`EXECUTION_SETTINGS` this run gives (the others stay as the model has them)."""
+        """Every one of :data:`EXECUTION_SETTINGS` as this run gives it, at its default where the command does not:
+        a session runs what its command says (a resume without ``matmul_backend=onednn`` goes back to torch's
+        default, whatever the model was saved with), the same for every method."""
         given = {**self.execution, **{k: self.config.entry[k] for k in EXECUTION_SETTINGS if k in self.config.entry}}
-        return {k: v for k, v in given.items() if k in EXECUTION_SETTINGS}
+        return {k: given.get(k, default) for k, default in EXECUTION_SETTINGS.items()}
 
     def identity(self) -> dict[str, Any]:
         """What must not change between the runs that build one cell (the budget may)."""
@@ -813,7 +816,7 @@ class _SessionRecord:
 
 def execution_callbacks(spec: CellSpec, model: Any) -> list[MatmulBackendCallback]:
     """The callbacks that give a method without the parameter (SB3's SAC) the run's ``matmul_backend``."""
-    backend = spec.execution_settings().get("matmul_backend", "default")
+    backend = spec.execution_settings()["matmul_backend"]
     if hasattr(model, "matmul_backend") or backend == "default":
         return []
     return [MatmulBackendCallback(backend)]
@@ -821,9 +824,9 @@ def execution_callbacks(spec: CellSpec, model: Any) -> list[MatmulBackendCallbac
 
 def execution_record(spec: CellSpec, model: Any) -> dict[str, Any]:
     """How a session does its arithmetic: each of :data:`EXECUTION_SETTINGS`, the model's where it has the
-    parameter, else the run's (``"default"``: torch's, where none is given)."""
+    parameter, else the run's."""
     given = spec.execution_settings()
-    return {k: getattr(model, k) if hasattr(model, k) else given.get(k, "default") for k in EXECUTION_SETTINGS}
+    return {k: getattr(model, k) if hasattr(model, k) else given[k] for k in EXECUTION_SETTINGS}
 
 
 def _train(
