@@ -9,33 +9,36 @@ One process, 1 torch thread. The model is ``CausalDyna(--env)`` (or ``MBPO``) bu
 the entry's settings in ``hyperparams/`` (for ``PushingMassUnbalanced-v0``: 5 SAC updates per env step, batch 256,
 2 x 256 networks, refits every 250 env steps with 200 minibatches of the 7-member ensemble, ``N_f`` branches of
 ``K`` steps), ``--matmul-backend`` its ``matmul_backend``. It learns ``--warm-steps`` env steps (the random prefill,
-the first fit, some refit cycles), then two more cycles of ``model_train_freq`` env steps, each holding one
-refit, its rollouts and ``model_train_freq`` x ``gradient_steps`` SAC updates:
+the first fit, some refit cycles), then ``--cycles`` pairs of cycles of ``model_train_freq`` env steps, each
+holding one refit, its rollouts and ``model_train_freq`` x ``gradient_steps`` SAC updates:
 
-1. timed: wall time of the cycle, split into phases by wrappers on the model's methods (``fit_model``: model fit;
+1. timed: wall time of a cycle, split into phases by wrappers on the model's methods (``fit_model``: model fit;
    ``generate_rollouts``: rollouts; the rest of ``train()``: SAC updates; outside ``train()``: acting, env and
    buffers), exclusive of nested phases;
-2. recorded: every ATen op the cycle dispatches is counted per phase (``TorchDispatchMode``), and every matrix
+2. recorded: every ATen op a cycle dispatches is counted per phase (``TorchDispatchMode``), and every matrix
    product (``mm``, ``addmm``, ``bmm``, ``baddbmm``) is kept with its operands' shapes, strides, dtype and the
    oneDNN switch (``torch.backends.mkldnn.matmul.fp32_precision``) in force when it ran.
 
-The best-library floor takes each product on the faster of torch's default library (MKL here) and oneDNN, both
-replayed. The floor of a phase is the time of its matrix products replayed alone: each distinct product (same shapes,
-strides, dtype and library) run ``--inner`` times on fresh operands, best of ``--reps``, times its count. Hot
-caches and no other work between products make it a floor (a lower bound) of what the phase's products cost in
-place; the float32 arithmetic itself is the algorithm's (the same products at the same precision), so only a
-faster matrix library, or less of the algorithm, can go below it. The record also gives the GFLOP per phase and
-the rate the replay reached.
+The products' time of a phase is measured twice: **in place**, each product timed where it ran in the recorded
+cycles (``perf_counter`` around the call, inside the dispatch mode; the mode's own work falls outside), and
+**replayed alone**: each distinct product (same shapes, strides, dtype and library) run ``--inner`` times on
+fresh operands, best of ``--reps``, times its count (hot caches, no other work between; the best-library replay
+takes each product on the faster of torch's default library, MKL here, and oneDNN). The in-place time is the
+one compared with the measured phase: on a shared machine whose speed drifts over minutes, a replay taken
+after the cycles can read slower or faster than the products ran (two quiet runs an hour apart differed by
+1.5x). ``--cycles`` timed and recorded cycles alternate, and their medians are reported. Either way the float32
+arithmetic is the algorithm's (the same products at the same precision): only faster products, or less of the
+algorithm, can go below it. The record also gives the GFLOP per phase and the rate the replay reached.
 
 ``--reference`` names a ``benchmarks/bench_vs_sbx.py`` record (run beside this one, on the same machine and load)
-whose SBX SAC row and CausalDyna row (``--reference-variant``, ``--own-variant``) are compared with the floor: the
-floor's share of CausalDyna's measured step here, times CausalDyna's step in that record, is the floor in that
-record's terms; if it is near or above SBX's whole step, no update fusion or compilation can put CausalDyna at
+whose SBX SAC row and CausalDyna row (``--reference-variant``, ``--own-variant``) are compared with the products:
+their in-place share of CausalDyna's measured step here, times CausalDyna's step in that record, is their time in
+that record's terms; if it is near or above SBX's whole step, no update fusion or compilation can put CausalDyna at
 SBX's speed on this CPU at float32.
 
-The two cycles must do the same work for the floor's share to mean anything: true of a fixed fit budget (the
+The timed and recorded cycles must do the same work for the products' share to mean anything: true of a fixed fit budget (the
 PushingMass entries: 20 epochs of 10 minibatches); with an early-stopping fit (e.g. ``PuckMass-v0``'s) their
-refits may run different numbers of epochs and the fit's floor may exceed its measured time.
+refits may run different numbers of epochs and the fit's products may exceed its measured time.
 
 Writes ``--out`` + ``.json`` and ``.md`` with the command, commit, machine and load.
 """
@@ -45,6 +48,7 @@ from __future__ import annotations
 import argparse
 import functools
 import json
+import statistics
 import sys
 import time
 from collections import Counter, defaultdict
@@ -131,14 +135,20 @@ class MatrixProductLog(TorchDispatchMode):
         self.clock = clock
         self.ops: Counter[str] = Counter()
         self.products: Counter[tuple] = Counter()
+        #: seconds spent inside the matrix products, per phase, timed where they ran (in the cycle, not replayed)
+        self.product_seconds: dict[str, float] = defaultdict(float)
 
     def __torch_dispatch__(self, func, types, args=(), kwargs=None):  # type: ignore[no-untyped-def]
         phase = self.clock.phase
         self.ops[phase] += 1
-        if func in MATRIX_PRODUCTS:
-            tensors = tuple((tuple(a.shape), a.stride(), str(a.dtype)) for a in args if isinstance(a, th.Tensor))
-            self.products[(phase, str(func), tensors, _onednn_flag())] += 1
-        return func(*args, **(kwargs or {}))
+        if func not in MATRIX_PRODUCTS:
+            return func(*args, **(kwargs or {}))
+        tensors = tuple((tuple(a.shape), a.stride(), str(a.dtype)) for a in args if isinstance(a, th.Tensor))
+        self.products[(phase, str(func), tensors, _onednn_flag())] += 1
+        start = time.perf_counter()
+        out = func(*args, **(kwargs or {}))
+        self.product_seconds[phase] += time.perf_counter() - start
+        return out
 
 
 def product_flops(func: str, tensors: tuple) -> int:
@@ -200,18 +210,26 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
     clock = PhaseClock()
     install_phases(model, clock)
 
-    clock.reset()
-    start = time.perf_counter()
-    model.learn(cycle, reset_num_timesteps=False)
-    wall = time.perf_counter() - start
-    clock.stop()
-    timed = {p: clock.seconds.get(p, 0.0) for p in PHASES}
-
+    # Timed and recorded cycles alternate: the machine's speed drifts over minutes (a shared VM), and the medians
+    # of interleaved cycles compare like with like.
+    walls, timed_runs, in_situ_runs = [], [], []
     log = MatrixProductLog(clock)
-    clock.reset()
-    with log:
+    for _ in range(args.cycles):
+        clock.reset()
+        start = time.perf_counter()
         model.learn(cycle, reset_num_timesteps=False)
-    clock.stop()
+        walls.append(time.perf_counter() - start)
+        clock.stop()
+        timed_runs.append({p: clock.seconds.get(p, 0.0) for p in PHASES})
+        log = MatrixProductLog(clock)
+        clock.reset()
+        with log:
+            model.learn(cycle, reset_num_timesteps=False)
+        clock.stop()
+        in_situ_runs.append({p: log.product_seconds.get(p, 0.0) for p in PHASES})
+    timed = {p: statistics.median(r[p] for r in timed_runs) for p in PHASES}
+    in_situ = {p: statistics.median(r[p] for r in in_situ_runs) for p in PHASES}
+    wall = statistics.median(walls)
 
     per_phase: dict[str, dict[str, float]] = {p: {"floor_s": 0.0, "best_s": 0.0, "gflop": 0.0, "products": 0} for p in PHASES}
     distinct = []
@@ -236,6 +254,8 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
         row = per_phase[p]
         phases[p] = {
             "measured_ms_per_env_step": 1e3 * timed[p] / cycle,
+            "in_situ_ms_per_env_step": 1e3 * in_situ[p] / cycle,
+            "in_situ_share_of_measured": in_situ[p] / timed[p] if timed[p] > 0 else None,
             "floor_ms_per_env_step": 1e3 * row["floor_s"] / cycle,
             "floor_share_of_measured": row["floor_s"] / timed[p] if timed[p] > 0 else None,
             "best_library_floor_ms_per_env_step": 1e3 * row["best_s"] / cycle,
@@ -243,6 +263,7 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
             "matrix_products_per_env_step": row["products"] / cycle,
             "aten_ops_per_env_step": log.ops[p] / cycle,
         }
+    in_situ_ms = 1e3 * statistics.median(sum(r.values()) for r in in_situ_runs) / cycle
     floor_ms = sum(r["floor_ms_per_env_step"] for r in phases.values())
     best_ms = sum(r["best_library_floor_ms_per_env_step"] for r in phases.values())
     machine = machine_description()
@@ -260,6 +281,9 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
         },  # fmt: skip
         "warm_up_s": round(warm_s, 1),
         "measured_ms_per_env_step": 1e3 * wall / cycle,
+        "in_situ_ms_per_env_step": in_situ_ms,
+        "measured_ms_per_env_step_each_cycle": [1e3 * w / cycle for w in walls],
+        "in_situ_ms_per_env_step_each_cycle": [1e3 * sum(r.values()) / cycle for r in in_situ_runs],
         "floor_ms_per_env_step": floor_ms,
         "best_library_floor_ms_per_env_step": best_ms,
         "reference": reference_rows(args),
@@ -287,6 +311,7 @@ def reference_rows(args: argparse.Namespace) -> dict[str, Any] | None:
 
 def render_md(result: dict) -> str:
     ref = result["reference"]
+    cycles = result["args"]["cycles"]
     lines = [
         f"# The matrix-product floor of a {result['args']['algo']} env step ({result['args']['env']}, "
         f"matmul_backend={result['args']['matmul_backend']!r})",
@@ -295,34 +320,41 @@ def render_md(result: dict) -> str:
         f"- date: {result['date']}; commit: {result['commit']}",
         f"- machine: {result['machine']}; 1 torch thread; load average at the end: {result['loadavg']}",
         f"- settings (the entry's): {result['settings']}; warm-up {result['args']['warm_steps']} env steps "
-        f"({result['warm_up_s']} s), then one timed and one recorded cycle of {result['settings']['model_train_freq']} env steps",
+        f"({result['warm_up_s']} s), then {cycles} timed and {cycles} recorded cycles of "
+        f"{result['settings']['model_train_freq']} env steps, alternating (medians)",
         "",
-        "| phase | measured ms / env step | matrix-product floor ms | floor / measured | best-library floor ms | GFLOP / env step | products / env step | ATen ops / env step |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|",
+        "| phase | measured ms / env step | products in place, ms | share of measured | products replayed alone, ms | "
+        "best library, replayed, ms | GFLOP / env step | products / env step | ATen ops / env step |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for name, row in result["phases"].items():
-        share = row["floor_share_of_measured"]
+        share = row["in_situ_share_of_measured"]
         lines.append(
-            f"| {name} | {row['measured_ms_per_env_step']:.2f} | {row['floor_ms_per_env_step']:.2f} | "
-            f"{'-' if share is None else f'{share:.0%}'} | {row['best_library_floor_ms_per_env_step']:.2f} | {row['gflop_per_env_step']:.3f} | "
+            f"| {name} | {row['measured_ms_per_env_step']:.2f} | {row['in_situ_ms_per_env_step']:.2f} | "
+            f"{'-' if share is None else f'{share:.0%}'} | {row['floor_ms_per_env_step']:.2f} | "
+            f"{row['best_library_floor_ms_per_env_step']:.2f} | {row['gflop_per_env_step']:.3f} | "
             f"{row['matrix_products_per_env_step']:.0f} | {row['aten_ops_per_env_step']:.0f} |"
         )
-    measured, floor = result["measured_ms_per_env_step"], result["floor_ms_per_env_step"]
-    best = result["best_library_floor_ms_per_env_step"]
-    lines.append(f"| **whole env step** | **{measured:.2f}** | **{floor:.2f}** | {floor / measured:.0%} | {best:.2f} | | | |")
+    measured, in_situ = result["measured_ms_per_env_step"], result["in_situ_ms_per_env_step"]
+    floor, best = result["floor_ms_per_env_step"], result["best_library_floor_ms_per_env_step"]
+    lines.append(
+        f"| **whole env step** | **{measured:.2f}** | **{in_situ:.2f}** | {in_situ / measured:.0%} | {floor:.2f} | {best:.2f} | | | |"
+    )
+    each = ", ".join(f"{x:.1f}" for x in result["measured_ms_per_env_step_each_cycle"])
+    each_in_situ = ", ".join(f"{x:.1f}" for x in result["in_situ_ms_per_env_step_each_cycle"])
     lines += [
         "",
-        f"Env steps/s: measured {1e3 / measured:.2f}; at the floor (nothing but the matrix products) {1e3 / floor:.2f}; "
-        f"at the best-library floor (each product on the faster of MKL and oneDNN) {1e3 / best:.2f}.",
+        f"Each cycle, ms per env step: measured {each}; products in place {each_in_situ}. Env steps/s: measured "
+        f"{1e3 / measured:.2f}; with nothing but the products (in place) {1e3 / in_situ:.2f}.",
     ]
     if ref:
-        in_ref = floor / measured * ref["own_ms_per_env_step"]
+        share = in_situ / measured
+        in_ref = share * ref["own_ms_per_env_step"]
         lines.append(
             f"Against `{ref['file']}` ({ref['date']}): {ref['reference_variant']} {ref['reference_ms_per_env_step']:.2f} ms per "
-            f"env step, {ref['own_variant']} {ref['own_ms_per_env_step']:.2f} ms. The floor's share of the measured step "
-            f"here ({floor / measured:.0%}) puts the floor at {in_ref:.2f} ms in that record's terms: "
-            f"**{in_ref / ref['reference_ms_per_env_step']:.2f}x {ref['reference_variant']}'s whole env step** "
-            f"(best-library floor {best / measured * ref['own_ms_per_env_step'] / ref['reference_ms_per_env_step']:.2f}x)."
+            f"env step, {ref['own_variant']} {ref['own_ms_per_env_step']:.2f} ms. The products' share of the measured step "
+            f"here ({share:.0%}) puts them at {in_ref:.2f} ms in that record's terms: "
+            f"**{in_ref / ref['reference_ms_per_env_step']:.2f}x {ref['reference_variant']}'s whole env step**."
         )
     lines += ["", "The ten costliest distinct products (replayed alone):", "",
               "| phase | op | operands | strides | oneDNN switch | count per cycle | us each | GFLOP/s | us each, other library |",
@@ -344,6 +376,7 @@ def main(argv: list[str] | None = None) -> int:
         "--warm-steps", type=int, default=6000, help="env steps learnt before the cycles (a multiple of model_train_freq)"
     )
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--cycles", type=int, default=3, help="timed and recorded cycles, alternating (medians reported)")
     ap.add_argument("--inner", type=int, default=20, help="calls of each distinct product per timed rep")
     ap.add_argument("--reps", type=int, default=5)
     ap.add_argument("--reference", help="a bench_vs_sbx.py .json record to compare the floor with")

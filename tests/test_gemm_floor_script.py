@@ -68,6 +68,8 @@ def test_the_clock_times_phases_exclusively_and_the_log_files_products_under_the
     assert set(phases) == {"SAC updates", "model fit"}
     assert phases["model fit"][2][0][0] == (8, 4) and phases["SAC updates"][2][1][0] == (4, 3)
     assert log.ops["SAC updates"] > 1  # the randn calls are counted too
+    assert set(log.product_seconds) == {"SAC updates", "model fit"} and all(v > 0 for v in log.product_seconds.values())
+    assert log.product_seconds["model fit"] < 0.05  # the product, not the sleep beside it
 
 
 def test_end_to_end_on_the_puck(bench, tmp_path):
@@ -75,7 +77,7 @@ def test_end_to_end_on_the_puck(bench, tmp_path):
     reference.write_text(json.dumps({"date": "x", "table": [
         {"variant": "sbx", "env_steps_per_s": 40.0}, {"variant": "causaldyna-onednn", "env_steps_per_s": 20.0}]}))  # fmt: skip
     out = tmp_path / "floor"
-    argv = ["--env", "PuckMass-v0", "--warm-steps", "500", "--matmul-backend", "default", "--inner", "1", "--reps", "1",
+    argv = ["--env", "PuckMass-v0", "--warm-steps", "500", "--matmul-backend", "default", "--inner", "1", "--reps", "1", "--cycles", "2",
             "--reference", str(reference), "--out", str(out)]  # fmt: skip
     assert bench.main(argv) == 0
     result = json.loads(out.with_suffix(".json").read_text())
@@ -85,9 +87,13 @@ def test_end_to_end_on_the_puck(bench, tmp_path):
     # two gradient steps per env step of the entry, each with more than a dozen products
     assert phases["SAC updates"]["matrix_products_per_env_step"] > 24
     assert 0 < result["floor_ms_per_env_step"] < result["measured_ms_per_env_step"]
+    # products timed in place: each cycle's, below its measured step; the medians of the two cycles
+    assert len(result["in_situ_ms_per_env_step_each_cycle"]) == len(result["measured_ms_per_env_step_each_cycle"]) == 2
+    assert 0 < result["in_situ_ms_per_env_step"] < result["measured_ms_per_env_step"]
+    assert all(phases[p]["in_situ_ms_per_env_step"] > 0 for p in ("SAC updates", "model fit", "rollouts"))
     assert result["best_library_floor_ms_per_env_step"] <= result["floor_ms_per_env_step"]
     assert result["reference"]["reference_ms_per_env_step"] == pytest.approx(25.0)
     text = out.with_suffix(".md").read_text()
-    assert "x sbx's whole env step" in text and "aten." in text
+    assert "x sbx's whole env step" in text and "aten." in text and "products in place" in text
     with pytest.raises(SystemExit, match="a multiple of model_train_freq"):
         bench.main(["--env", "PuckMass-v0", "--warm-steps", "510", "--out", str(out)])
