@@ -86,11 +86,11 @@ THREAD_ENV_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS",
 #: Default wall time between two checkpoints of a cell (seconds).
 DEFAULT_CHECKPOINT_INTERVAL_S = 15 * 60.0
 CHECKPOINT_FILES = ("model.zip", "replay_buffer.pkl", "curve.csv")
-#: Hyperparameters that change how the float arithmetic is done, not what is trained (as ``device`` does), with
-#: their defaults: they are
-#: not part of a cell's identity, so a cell may resume with another value (e.g. ``matmul_backend="onednn"`` for the
-#: rest of a long run), and each session records the value it ran with (``result.json``'s ``sessions``). Like a
-#: resume or a move to another CPU, a change moves the cell's later steps at float rounding, nothing else.
+#: Hyperparameters that change how the float arithmetic is done, not what is trained (as ``device`` does), with their
+#: defaults. They are not part of a cell's identity, so a cell may resume with another value (e.g.
+#: ``matmul_backend="onednn"`` for the rest of a long run), and each session records the value it ran with
+#: (``result.json``'s ``sessions``). Like a resume or a move to another CPU, a change moves the cell's later steps
+#: at float rounding, nothing else.
 EXECUTION_SETTINGS = {"matmul_backend": "default"}
 CHECKPOINT_INFO = "checkpoint.json"
 _STEP_DIR = re.compile(r"step_(\d+)(?:_\d+)?")
@@ -549,8 +549,7 @@ def check_execution_settings(spec: CellSpec) -> dict[str, Any]:
 
     Checked before a checkpoint is loaded: inside the load, a refusal would read as a damaged checkpoint."""
     settings = spec.execution_settings()
-    if "matmul_backend" in settings:
-        validate_matmul_backend(settings["matmul_backend"], spec.device)
+    validate_matmul_backend(settings["matmul_backend"], spec.device)
     return settings
 
 
@@ -679,7 +678,7 @@ def _start_model(spec: CellSpec, store: CheckpointStore, env: Any) -> _Start:
         model = build_model(spec.config, env, spec.seed, spec.device)
         return _Start(model, None, [], 0.0, [], int(model.num_timesteps))
     cls = spec.config.algorithm_class
-    # A method without the parameter (SAC) gets it from a callback around train() (_execution_callbacks), not here.
+    # A method without the parameter (SAC) gets it from a callback around train() (execution_callbacks), not here.
     settings = {k: v for k, v in check_execution_settings(spec).items() if k in constructor_parameters(cls)}
     model, resumed, curve_rows, notes = store.load(cls, env, spec.device, settings)
     for note in notes:
