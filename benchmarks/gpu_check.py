@@ -5,7 +5,7 @@ Usage::
     python benchmarks/gpu_check.py                    # on a CUDA machine (a few minutes on one GPU)
     python benchmarks/gpu_check.py --device cpu --tiny --out /tmp/gpu_check   # the same checks, tiny, on the CPU
 
-It runs three checks on ``--device`` and writes ``--out`` + ``.json`` and ``.md`` (default
+It runs its checks (1, 2, 2b, 3, 4 below) on ``--device`` and writes ``--out`` + ``.json`` and ``.md`` (default
 ``results/benchmarks/gpu_check``) with the command, commit, machine (GPU included), versions and date:
 
 1. **fused update**: :func:`~sb3_causaldyna.testing.fused_sac_equivalence.compare_with_sb3` on the device
@@ -345,7 +345,7 @@ def render_md(res: dict[str, Any]) -> str:
     gpu = machine.get("gpu")
     where = f"{gpu['name']} (CUDA {gpu['cuda']}, {gpu['memory_gib']} GiB)" if gpu else f"{machine['cpu_model']} (no GPU)"
     lines = [
-        "# GPU check: the fused update, a CausalDyna run and the save/load round trip on one device, and the speed",
+        "# GPU check: the fused update, a CausalDyna run and the save/load round trip on one device, the speed, and the compiled update",
         "",
         f"- result: **{'all checks passed' if res['ok'] else 'FAILED: ' + ', '.join(k for k, c in res['checks'].items() if not c['ok'])}**",
         f"- device: `{res['device']}` on {where}",
