@@ -574,7 +574,8 @@ def _add_cell_arguments(p: argparse.ArgumentParser) -> None:
         action="extend",  # given twice, both lists count (a key given twice is refused)
         default=[],
         metavar="KEY=VALUE",
-        help="overrides (key=value or key:value), applied to every method that has the key",
+        help="overrides (key=value or key:value), applied to every method that has the key; matmul_backend=onednn "
+        "applies to every method (SAC's train() through MatmulBackendCallback) and may change on a resume",
     )
     p.add_argument("--hyperparams-dir", default=None, help="folder of <algo>.yml (default: the package's)")
     p.add_argument("--n-jobs", type=_int, default=None, help="parallel processes (default: the cores available)")
