@@ -22,9 +22,7 @@ under the same machine load:
 - ``compiled-cudagraphs`` (``--variants``, CUDA only): ``compiled`` in inductor's ``reduce-overhead`` mode (CUDA
   graphs), which ``benchmarks/gpu_check.py`` times on a GPU;
 - ``sb3-onednn``, ``fused-onednn``, ``compiled-onednn`` (``--variants``): ``sb3``, ``fused``, ``compiled`` with the float32 matrix
-  products on oneDNN (``matmul_backend="onednn"``, :mod:`sb3_causaldyna.common.matmul`); ``fused-onednn`` as MBPO and
-  CausalDyna run it there, with the critics' one-wide heads elementwise (``elementwise_heads``), and
-  ``fused-onednn-gemm-heads`` with them as matrix products (the package before that change);
+  products on oneDNN (``matmul_backend="onednn"``, :mod:`sb3_causaldyna.common.matmul`);
 - ``sbx`` (``--variants``, needs ``sbx-rl`` in this Python): SBX's SAC (SB3's API in JAX) on a copy
   of the same replay buffer, its ``train()`` (all gradient steps of a call in one compiled loop);
   JAX is held to one thread (``XLA_FLAGS``, set before it is imported).
@@ -61,10 +59,7 @@ from sb3_causaldyna.experiments.records import machine_description, software_ver
 
 ROOT = Path(__file__).resolve().parent.parent
 VARIANTS = ("sb3", "fused")
-ALL_VARIANTS = (
-    "sb3", "fused", "compiled", "compiled-cudagraphs", "sbx", "sb3-onednn", "fused-onednn", "fused-onednn-gemm-heads",
-    "compiled-onednn",
-)  # fmt: skip
+ALL_VARIANTS = ("sb3", "fused", "compiled", "compiled-cudagraphs", "sbx", "sb3-onednn", "fused-onednn", "compiled-onednn")
 
 
 def make_model(env_id: str, fill: int, seed: int = 0, device: str | th.device = "cpu") -> SAC:
@@ -91,13 +86,10 @@ def make_model(env_id: str, fill: int, seed: int = 0, device: str | th.device = 
     return model
 
 
-def trainer(base: SAC, variant: str, elementwise_heads: bool = False) -> Callable[[int], None]:
+def trainer(base: SAC, variant: str) -> Callable[[int], None]:
     """``n -> None``: ``n`` updates of a copy of ``base`` by ``variant``."""
-    if variant == "fused-onednn-gemm-heads":
-        return on_onednn(trainer(base, "fused"))
     if variant.endswith("-onednn"):
-        # as MBPO and CausalDyna run it with matmul_backend="onednn": the critics' heads elementwise
-        return on_onednn(trainer(base, variant.removesuffix("-onednn"), elementwise_heads=True))
+        return on_onednn(trainer(base, variant.removesuffix("-onednn")))
     model = copy.deepcopy(base)
     model.set_logger(base.logger)
     if variant == "sb3":
@@ -111,7 +103,7 @@ def trainer(base: SAC, variant: str, elementwise_heads: bool = False) -> Callabl
         if model.device.type != "cuda":
             raise SystemExit("--variants compiled-cudagraphs: CUDA graphs need a CUDA device")
         return compiled_trainer(model, "reduce-overhead")
-    return lambda n: fused_sac_train(model, n, 256, elementwise_heads=elementwise_heads)
+    return lambda n: fused_sac_train(model, n, 256)
 
 
 COMPILE_MODE: list[str | None] = [None]

@@ -250,32 +250,3 @@ def test_sb3_path_samples_the_mix_without_swapping_the_replay_buffer(monkeypatch
     assert len(seen) == 2 * 30 and all(is_real and of_real for is_real, of_real, _ in seen)
     assert all(n_model > 0 for *_, n_model in seen), "model transitions in every batch after the first refit"
     assert model._n_updates == 2 * 30 and model.logger.name_to_value["train/n_updates"] == 60
-
-
-def test_elementwise_critic_heads_give_the_critics_values_and_sb3s_updates():
-    """``elementwise_heads`` (MBPO's on oneDNN): the critics' one-wide output layers as a product and a sum. The same
-    values as the critics' own forward up to float rounding, the same 100 updates as SB3's within the tolerance, and
-    a critic whose networks end otherwise is called as it is."""
-    from stable_baselines3 import SAC
-    from torch import nn
-
-    from sb3_causaldyna.common.fused_sac.update import critic_values
-
-    model = SAC("MlpPolicy", "Pendulum-v1", policy_kwargs={"net_arch": [16, 16]}, seed=0)
-    obs, actions = th.randn(32, 3), th.rand(32, 1) * 2 - 1
-    for critic in (model.critic, model.critic_target):
-        for got, want in zip(critic_values(critic, obs, actions, True), critic(obs, actions), strict=True):
-            th.testing.assert_close(got, want, rtol=1e-5, atol=1e-6)
-            assert got.shape == (32, 1)
-    grads = [th.autograd.grad(sum(v.sum() for v in f()), model.critic.parameters()) for f in (
-        lambda: critic_values(model.critic, obs, actions, True), lambda: model.critic(obs, actions))]  # fmt: skip
-    for a, b in zip(*grads, strict=True):
-        th.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
-    # 100 updates against SB3's, on torch's default products (the oneDNN case is tests/test_matmul_backend.py's)
-    result = compare_with_sb3("auto", 1, False, "fused", elementwise_heads=True)
-    assert result.moved > 1e-2 and result.ok, result.mismatches
-    assert result.max_abs_diff > 0  # another summation order: equal within float tolerance, not bit for bit
-    # a network that does not end in Linear(n, 1): the critic's own forward, unchanged
-    model.critic.q_networks[0].append(nn.Tanh())
-    for got, want in zip(critic_values(model.critic, obs, actions, True), model.critic(obs, actions), strict=True):
-        assert th.equal(got, want)

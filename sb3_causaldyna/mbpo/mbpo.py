@@ -686,10 +686,7 @@ class MBPO(SAC):
         with self._autocast(), self._float32_outputs():
             if self._uses_fused_update():
                 batches = mixed.sample_batches(gradient_steps, batch_size, self._vec_normalize_env) if gradient_steps > 0 else []
-                # on oneDNN, the critics' 256 x 1 output products are slow: computed elementwise there
-                fused_sac_train(
-                    self, gradient_steps, batch_size, batches=batches, elementwise_heads=self.matmul_backend == "onednn"
-                )
+                fused_sac_train(self, gradient_steps, batch_size, batches=batches)
             else:
                 # SB3's SAC.train samples self.replay_buffer: it runs on the model as seen with the mixed view for
                 # its replay buffer, so that it samples the mix while the model's replay_buffer stays the real one.

@@ -137,7 +137,6 @@ def compare_with_sb3(
     rtol: float = 1e-4,
     atol: float = 1e-5,
     matmul_backend: str = "default",
-    elementwise_heads: bool | None = None,
 ) -> Equivalence:
     """Run ``n_calls`` train() calls of ``steps_per_call`` updates with SB3's ``SAC.train`` on one
     model and :func:`fused_sac_train` on an identical copy (same batches, same noise), and compare.
@@ -156,10 +155,7 @@ def compare_with_sb3(
     :param atol: absolute tolerance.
     :param matmul_backend: the fused copy's float32 matrix library (``MBPO``'s ``matmul_backend``); SB3's runs
         on torch's default.
-    :param elementwise_heads: the fused update's ``elementwise_heads`` (default: as MBPO sets it, on oneDNN only).
     """
-    if elementwise_heads is None:
-        elementwise_heads = matmul_backend == "onednn"
     if not 0 <= sb3_calls_first < n_calls:
         raise ValueError(f"sb3_calls_first={sb3_calls_first!r} must be in [0, n_calls={n_calls}): the fused update must run")
     ref = small_sac(ent_coef, target_update_interval, device=device)
@@ -186,8 +182,7 @@ def compare_with_sb3(
         if call == sb3_calls_first:
             set_optimizer_impl(optimizers, optimizer_impl)
         with matmul_backend_context(matmul_backend):
-            batch = batches[steps_per_call * call : steps_per_call * (call + 1)]
-            fused_sac_train(fast, steps_per_call, BATCH, batches=batch, elementwise_heads=elementwise_heads)
+            fused_sac_train(fast, steps_per_call, BATCH, batches=batches[steps_per_call * call : steps_per_call * (call + 1)])
     a, b = sac_parameters(ref), sac_parameters(fast)
     result = Equivalence(
         max_abs_diff=max(float((a[k] - b[k]).abs().max()) for k in a),

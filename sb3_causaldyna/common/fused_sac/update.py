@@ -20,12 +20,7 @@ on the parameters as ``SAC.train``, except for work whose result SB3 throws away
 - the target update is one ``torch._foreach`` multiply-add over all parameters (the same two
   operations per tensor as ``polyak_update``);
 - fused Adam optimisers (:func:`~sb3_causaldyna.common.fused_sac.adam.set_optimizer_impl`) are
-  stepped by :class:`~sb3_causaldyna.common.fused_sac.adam.AdamKernelStep`;
-- with ``elementwise_heads=True`` (what MBPO and CausalDyna pass with ``matmul_backend="onednn"``), the critics'
-  one-wide output layers are computed as a product and a sum over the hidden units instead of a matrix product:
-  oneDNN runs those 256 x 1 products several times slower than MKL (and than the elementwise form), which cost
-  a fifth of the update there (``results/benchmarks/sac_update_heads.md``). The same values up to float rounding
-  (the sum's order), so not on the default path, whose results are SB3's.
+  stepped by :class:`~sb3_causaldyna.common.fused_sac.adam.AdamKernelStep`.
 
 Without batches it draws them from ``model.replay_buffer`` with :func:`sample_batches`, all at once.
 
@@ -87,7 +82,6 @@ def fused_sac_train(
     gradient_steps: int,
     batch_size: int = 64,
     batches: Sequence[ReplayBufferSamples] | None = None,
-    elementwise_heads: bool = False,
 ) -> None:
     """``gradient_steps`` SAC updates of ``model``, equivalent to ``SAC.train(model, ...)``.
 
@@ -95,13 +89,11 @@ def fused_sac_train(
     :param gradient_steps: number of updates.
     :param batch_size: minibatch size.
     :param batches: one batch per gradient step (default: :func:`sample_batches` on ``model.replay_buffer``).
-    :param elementwise_heads: compute the critics' one-wide output layers elementwise (:func:`critic_values`): faster
-        where the matrix products run on oneDNN, equal up to float rounding.
     """
     if gradient_steps <= 0:
         return
     batches = _prepare_update(model, gradient_steps, batch_size, batches)
-    update = _SACGradientStep(model, elementwise_heads)
+    update = _SACGradientStep(model)
     # The loop calls one bound method per step: the step reads its set-up from slots, no set-up is repeated.
     step = update.step
     for gradient_step in range(gradient_steps):
@@ -125,34 +117,6 @@ def _prepare_update(
     return batches
 
 
-def _elementwise_head(q_net: th.nn.Module) -> th.nn.Linear | None:
-    """The one-wide output layer of an SB3 critic network (an ``nn.Sequential`` ending in ``Linear(n, 1)``), or None."""
-    if not isinstance(q_net, th.nn.Sequential) or len(q_net) == 0:
-        return None
-    head = q_net[-1]
-    return head if type(head) is th.nn.Linear and head.out_features == 1 else None
-
-
-def critic_values(critic: Any, obs: th.Tensor, actions: th.Tensor, elementwise_heads: bool = False) -> tuple[th.Tensor, ...]:
-    """``critic(obs, actions)`` (SB3's ``ContinuousCritic``), with ``elementwise_heads`` its one-wide output layers as
-    ``(h * w).sum(-1) + b``: the same values up to float rounding, without a 256 x 1 matrix product (slow on
-    oneDNN). A critic whose networks do not end in such a layer is called as it is."""
-    heads = [_elementwise_head(q_net) for q_net in critic.q_networks] if elementwise_heads else [None]
-    if any(head is None for head in heads):
-        return critic(obs, actions)
-    # ContinuousCritic.forward: the features (without gradient when the extractor is the actor's), then each network
-    with th.set_grad_enabled(not critic.share_features_extractor):
-        features = critic.extract_features(obs, critic.features_extractor)
-    hidden = th.cat([features, actions], dim=1)
-    values = []
-    for q_net, head in zip(critic.q_networks, heads, strict=True):
-        h = hidden
-        for layer in q_net[:-1]:
-            h = layer(h)
-        values.append((h * head.weight[0]).sum(dim=1, keepdim=True) + head.bias)
-    return tuple(values)
-
-
 class _SACGradientStep:
     """SAC's gradient steps on ``model``'s networks, one :meth:`step` call each, and the losses they log.
 
@@ -162,12 +126,10 @@ class _SACGradientStep:
 
     :param model: the SAC model, after :func:`_prepare_update` (the Adam steps check the optimisers, learning rates
         included, when they are built).
-    :param elementwise_heads: the critics' one-wide output layers elementwise (:func:`critic_values`).
     """
 
     __slots__ = (
         "actor",
-        "elementwise_heads",
         "actor_losses",
         "actor_opt",
         "critic",
@@ -188,9 +150,8 @@ class _SACGradientStep:
         "tau",
     )
 
-    def __init__(self, model: SAC, elementwise_heads: bool = False):
+    def __init__(self, model: SAC):
         actor, critic, ent_opt = model.actor, model.critic, model.ent_coef_optimizer
-        self.elementwise_heads = elementwise_heads
         self.actor, self.critic, self.critic_target = actor, critic, model.critic_target
         self.actor_opt, self.critic_opt = AdamKernelStep(actor.optimizer), AdamKernelStep(critic.optimizer)
         # SB3 learns the entropy coefficient when it has both its optimiser and its log; otherwise it is fixed.
@@ -236,14 +197,12 @@ class _SACGradientStep:
 
         with th.no_grad():
             next_actions, next_log_prob = actor_sample(actor, data.next_observations)
-            next_q_values = th.cat(
-                critic_values(self.critic_target, data.next_observations, next_actions, self.elementwise_heads), dim=1
-            )
+            next_q_values = th.cat(self.critic_target(data.next_observations, next_actions), dim=1)
             next_q_values, _ = th.min(next_q_values, dim=1, keepdim=True)
             next_q_values = next_q_values - ent_coef * next_log_prob.reshape(-1, 1)
             target_q_values = data.rewards + (1 - data.dones) * discounts * next_q_values
 
-        current_q_values = critic_values(critic, data.observations, data.actions, self.elementwise_heads)
+        current_q_values = critic(data.observations, data.actions)
         critic_loss = 0.5 * sum(F.mse_loss(current_q, target_q_values) for current_q in current_q_values)
         self.critic_losses.append(critic_loss.detach())
         self.critic_opt.zero_grad()
@@ -253,7 +212,7 @@ class _SACGradientStep:
         for p in self.frozen:
             p.requires_grad_(False)
         try:
-            q_values_pi = th.cat(critic_values(critic, data.observations, actions_pi, self.elementwise_heads), dim=1)
+            q_values_pi = th.cat(critic(data.observations, actions_pi), dim=1)
             min_qf_pi, _ = th.min(q_values_pi, dim=1, keepdim=True)
             actor_loss = (ent_coef * log_prob - min_qf_pi).mean()
             self.actor_losses.append(actor_loss.detach())
@@ -292,4 +251,4 @@ def _finish_update(model: SAC, gradient_steps: int, update: _SACGradientStep) ->
         logger.record(key, mean)
 
 
-__all__ = ["critic_values", "fast_path_supported", "fused_sac_train", "sample_batches"]
+__all__ = ["fast_path_supported", "fused_sac_train", "sample_batches"]
