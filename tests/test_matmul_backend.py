@@ -184,3 +184,26 @@ def test_the_callback_refuses_what_matmul_backend_refuses(monkeypatch):
     model = SAC("MlpPolicy", "Pendulum-v1", learning_starts=5, policy_kwargs={"net_arch": [8]})
     with pytest.raises(ValueError, match="matmul_backend='onednn' is not available here: a probe error"):
         model.learn(10, callback=matmul.MatmulBackendCallback("onednn"))
+
+
+@needs_onednn
+@pytest.mark.parametrize("algo", ["PPO", "TD3"])
+def test_the_callback_works_for_other_sb3_algorithms_too(algo, monkeypatch):
+    """On-policy (PPO) and other off-policy (TD3) learn() loops also call train() between a rollout's end and the next
+    rollout's start: the callback puts exactly their train() on oneDNN."""
+    import stable_baselines3 as sb3
+
+    cls = getattr(sb3, algo)
+    kwargs = {"n_steps": 32, "batch_size": 16, "n_epochs": 1} if algo == "PPO" else {"learning_starts": 20, "batch_size": 16}
+    model = cls("MlpPolicy", "Pendulum-v1", policy_kwargs={"net_arch": [8]}, seed=0, **kwargs)
+    during_train, original = [], cls.train
+
+    def train(self, *args, **kw):
+        during_train.append(_flag())
+        return original(self, *args, **kw)
+
+    monkeypatch.setattr(cls, "train", train)
+    before, probe = _flag(), _FlagProbe()
+    model.learn(64, callback=[matmul.MatmulBackendCallback("onednn"), probe])
+    assert during_train and set(during_train) == {"bf16"}
+    assert probe.during_collection == {before} and _flag() == before

@@ -116,9 +116,10 @@ class MatmulBackendCallback(BaseCallback):
     """``matmul_backend`` for an algorithm without the parameter (SB3's ``SAC``): its ``train()`` calls run on
     ``matmul_backend``'s float32 products, as MBPO's and CausalDyna's do with ``matmul_backend=...``.
 
-    SB3's off-policy ``learn()`` calls ``train()`` between a rollout's end and the next rollout's start, so the
-    products are switched there (``on_rollout_end``) and back at the next rollout and at the end of training:
-    acting, evaluations in callbacks and everything after ``learn()`` keep torch's default. Use it as
+    SB3's ``learn()`` (off-policy, as SAC's and TD3's, and on-policy, as PPO's) calls ``train()`` between a rollout's
+    end and the next rollout's start, so the products are switched there (``on_rollout_end``) and back at the next
+    rollout and at the end of training: acting, evaluations in callbacks and everything after ``learn()`` keep
+    torch's default. Use it as
     ``SAC(...).learn(n, callback=MatmulBackendCallback("onednn"))``; the experiment runner adds it to SAC cells run
     with ``--hyperparams matmul_backend=onednn``.
 
