@@ -219,7 +219,7 @@ def main() -> None:
     plan = rounds_of_pairs(variants, args.rounds, len(cores))
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "XLA_FLAGS": XLA_ONE_THREAD, "JAX_PLATFORMS": "cpu"}
     sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from bench_training import machine, run_workers
+    from bench_training import machine, run_workers, write_record
 
     from sb3_causaldyna.experiments.records import source_commit
 
@@ -251,11 +251,7 @@ def main() -> None:
         "table": median_table(runs, variants),
         "wall_s": time.perf_counter() - t0,
     }
-    out = ROOT / args.out
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.with_suffix(".json").write_text(json.dumps(res, indent=1) + "\n")
-    out.with_suffix(".md").write_text(render_md(res))
-    print(render_md(res))
+    write_record(args.out, res, render_md(res))
 
 
 if __name__ == "__main__":

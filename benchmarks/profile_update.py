@@ -35,7 +35,6 @@ from __future__ import annotations
 
 import argparse
 import copy
-import json
 import os
 import time
 from collections.abc import Callable
@@ -47,7 +46,7 @@ os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_
 import gymnasium as gym
 import numpy as np
 import torch as th
-from bench_training import on_onednn, run_record  # noqa: E402  (benchmarks/ is on sys.path: scripts run from it)
+from bench_training import on_onednn, run_record, write_record  # noqa: E402  (benchmarks/ is on sys.path: scripts run from it)
 from stable_baselines3 import SAC
 from stable_baselines3.common.logger import configure
 from stable_baselines3.common.type_aliases import ReplayBufferSamples
@@ -288,11 +287,7 @@ def main() -> None:
         "warm_up_20_steps_s": warm_up,
         "compiled_vs_fused_max_abs_diff_20_updates": difference,
     }
-    out = ROOT / args.out
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.with_suffix(".json").write_text(json.dumps(result, indent=1) + "\n")
-    out.with_suffix(".md").write_text(render_md(result))
-    print(render_md(result))
+    write_record(args.out, result, render_md(result))
     if args.profile:
         from torch.profiler import ProfilerActivity, profile
 

@@ -92,6 +92,13 @@ CHECKPOINT_FILES = ("model.zip", "replay_buffer.pkl", "curve.csv")
 #: (``result.json``'s ``sessions``). Like a resume or a move to another CPU, a change moves the cell's later steps
 #: at float rounding, nothing else.
 EXECUTION_SETTINGS = {"matmul_backend": "default"}
+
+
+def execution_overrides(overrides: Mapping[str, Any]) -> dict[str, Any]:
+    """The :data:`EXECUTION_SETTINGS` among a run's ``--hyperparams`` overrides (they apply to every method)."""
+    return {k: v for k, v in overrides.items() if k in EXECUTION_SETTINGS}
+
+
 CHECKPOINT_INFO = "checkpoint.json"
 _STEP_DIR = re.compile(r"step_(\d+)(?:_\d+)?")
 

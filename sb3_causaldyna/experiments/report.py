@@ -31,7 +31,7 @@ from sb3_causaldyna.evaluation.metrics import (
     support_group_fsr,
 )
 from sb3_causaldyna.experiments import paper
-from sb3_causaldyna.experiments.cell import EXECUTION_SETTINGS
+from sb3_causaldyna.experiments.cell import execution_overrides
 from sb3_causaldyna.experiments.milestones import milestones_section
 from sb3_causaldyna.experiments.records import read_cell_record, read_json
 from sb3_causaldyna.hyperparams.schema import GROUP_LABELS
@@ -832,7 +832,7 @@ def _setup_section(folder: _Folder) -> list[str]:
     lines = ["## Setup", "", f"Overrides (`--hyperparams`): {experiment.get('overrides') or 'none'}."]
     for algo, applied in (experiment.get("overrides_applied") or {}).items():
         lines.append(f"- applied to {algo}: {applied or 'none'}")
-    execution = {k: v for k, v in (experiment.get("overrides") or {}).items() if k in EXECUTION_SETTINGS}
+    execution = execution_overrides(experiment.get("overrides") or {})
     if execution:
         lines.append(
             f"- execution settings, every method (not part of a cell's identity; SB3's SAC gets them through "

@@ -42,11 +42,11 @@ from sb3_causaldyna._startup import started
 from sb3_causaldyna.evaluation.experimental_protocols import infer_protocol, training_support, varied_property
 from sb3_causaldyna.experiments.analysis import MODEL_ERROR_FILE, MODEL_ERROR_SEED, compare_arms, model_error_by_property
 from sb3_causaldyna.experiments.cell import (
-    EXECUTION_SETTINGS,
     THREAD_ENV_VARS,
     CellSpec,
     build_model,
     check_execution_settings,
+    execution_overrides,
     identity_conflict,
     limit_threads,
     run_cell,
@@ -454,7 +454,7 @@ def _cell_specs(settings: ExperimentSettings, configs: dict[str, AlgoConfig]) ->
             device=settings.device,
             command=settings.command,
             checkpoint_interval_s=float(minutes) * 60 if minutes else None,
-            execution={k: v for k, v in settings.overrides.items() if k in EXECUTION_SETTINGS},
+            execution=execution_overrides(settings.overrides),
         )
         for seed in settings.seeds
         for algo in settings.algos
