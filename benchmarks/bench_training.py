@@ -84,10 +84,11 @@ def on_onednn(fn: Callable[..., Any]) -> Callable[..., Any]:
 
 def write_record(out: str | Path, result: dict, text: str) -> Path:
     """Write a benchmark's record to ``out`` + ``.json`` and its table ``text`` to ``out`` + ``.md`` (``out``
-    relative to the repository root unless absolute), and print the table."""
+    relative to the repository root unless absolute), and print the table. Values JSON cannot hold (paths,
+    dtypes) are written as their ``str``."""
     path = Path(out) if Path(out).is_absolute() else ROOT / out
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.with_suffix(".json").write_text(json.dumps(result, indent=1) + "\n")
+    path.with_suffix(".json").write_text(json.dumps(result, indent=1, default=str) + "\n")
     path.with_suffix(".md").write_text(text)
     print(text)
     return path

@@ -49,7 +49,6 @@ from __future__ import annotations
 import argparse
 import copy
 import datetime
-import json
 import shlex
 import sys
 import time
@@ -61,7 +60,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import torch as th
-from bench_training import loadavg, on_onednn  # noqa: E402  (benchmarks/ is on sys.path: scripts run from it)
+from bench_training import loadavg, on_onednn, write_record  # noqa: E402  (benchmarks/ is on sys.path: scripts run from it)
 
 import sb3_causaldyna
 import sb3_causaldyna_envs  # noqa: F401  (registers the task ids)
@@ -628,11 +627,7 @@ def main(argv: list[str] | None = None) -> int:
         "measure": result_measure,
         "op_shares": shares,
     }
-    out = ROOT / args.out if not Path(args.out).is_absolute() else Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.with_suffix(".json").write_text(json.dumps(result, indent=1, default=str) + "\n")
-    out.with_suffix(".md").write_text(render_md(result))
-    print(render_md(result))
+    write_record(args.out, result, render_md(result))
     return 0
 
 
