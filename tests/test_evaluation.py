@@ -133,8 +133,32 @@ def test_auc_ratio_hand_computed():
     # beyond the last point the curve holds: n=20..30 -> 1  =>  (5 + 11) / 30
     assert auc_ratio(steps, fsr, n_steps=30) == pytest.approx(16 / 30)
     assert auc_ratio([0], [1.0], n_steps=5) == 1.0
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="strictly increasing"):
         auc_ratio([0, 0], [0.1, 0.2])
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        (dict(steps=[0, float("nan")], fsr=[0.1, 0.2]), r"steps=.*entries \[1\] are not finite"),
+        (dict(steps=[0, 10], fsr=[0.1, float("nan")]), r"fsr=.*entries \[1\] are not finite"),
+        (dict(steps=[0, 10], fsr=[0.1, float("inf")]), r"fsr=.*entries \[1\] are not finite"),
+        (dict(steps=[0, 10], fsr=[0.1, 0.2], n_steps=2.5), r"n_steps=2.5 must be a whole number"),
+        (dict(steps=[0, 10], fsr=[0.1, 0.2], n_steps=True), r"n_steps=True must be a whole number"),
+        (dict(steps=[0, 10], fsr=[0.1, 0.2], n_steps=0), r"n_steps=0 must be a whole number"),
+        (dict(steps=[0, 10.5], fsr=[0.1, 0.2]), r"steps\[-1\]=.*give n_steps"),
+        (dict(steps=[0], fsr=[0.1]), r"steps\[-1\]=.*give n_steps"),
+        (dict(steps=[0, 10], fsr=[0.1, 0.2], method="trapezoid"), r"method='trapezoid' is unknown"),
+    ],
+)
+def test_auc_ratio_refuses_bad_input(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        auc_ratio(**kwargs)
+
+
+def test_auc_ratio_takes_integral_float_budgets():
+    # YAML and numpy give budgets as floats (6e5) or numpy integers: whole numbers are budgets as ints are.
+    assert auc_ratio([0, 10], [0.0, 1.0], n_steps=20.0) == auc_ratio([0, 10], [0.0, 1.0], n_steps=np.int64(20)) == 0.55
 
 
 class MemoryWriter(KVWriter):

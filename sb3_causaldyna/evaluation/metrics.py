@@ -10,6 +10,7 @@ import gymnasium as gym
 import numpy as np
 import pandas as pd
 
+from sb3_causaldyna.common.checks import check_budget
 from sb3_causaldyna.evaluation.experimental_protocols import support_position, sweep_value_groups
 
 AUC_METHODS = ("previous", "linear")
@@ -38,13 +39,22 @@ def auc_ratio(steps: Sequence[float], fsr: Sequence[float], n_steps: int | None 
     fsr = np.asarray(fsr, dtype=float)
     if steps.ndim != 1 or steps.shape != fsr.shape or len(steps) == 0:
         raise ValueError(f"steps and fsr must be 1-d of the same non-zero length; got {steps.shape} and {fsr.shape}")
+    # NaN would pass the ordering test below (every comparison with NaN is False) and turn the area into NaN.
+    for name, values in (("steps", steps), ("fsr", fsr)):
+        if not np.all(np.isfinite(values)):
+            bad = np.flatnonzero(~np.isfinite(values)).tolist()
+            raise ValueError(f"{name}={values.tolist()!r}: entries {bad} are not finite; every entry must be a finite number")
     if np.any(np.diff(steps) <= 0):
-        raise ValueError("steps must be strictly increasing")
+        raise ValueError(f"steps={steps.tolist()!r} must be strictly increasing")
     if method not in AUC_METHODS:
         raise ValueError(f"method={method!r} is unknown; allowed are {list(AUC_METHODS)}")
-    n_steps = int(steps[-1]) if n_steps is None else int(n_steps)
-    if n_steps < 1:
-        raise ValueError(f"n_steps={n_steps!r} must be >= 1")
+    if n_steps is None:
+        if steps[-1] < 1 or not float(steps[-1]).is_integer():
+            raise ValueError(f"steps[-1]={steps[-1]!r} is the default n_steps and must be a whole number >= 1; give n_steps")
+        n_steps = int(steps[-1])
+    else:
+        # A budget of env steps: 2.5 would otherwise be truncated to 2 without a word.
+        n_steps = check_budget("n_steps", n_steps)
     n = np.arange(1, n_steps + 1, dtype=float)
     # "previous": the latest evaluation at or before n (before the first one: the first one)
     latest = np.clip(np.searchsorted(steps, n, side="right") - 1, 0, None)
