@@ -244,3 +244,50 @@ def test_plots_write_png(tmp_path):
     ):
         with open(path, "rb") as f:
             assert f.read(8) == b"\x89PNG\r\n\x1a\n"
+
+
+class _ZeroPolicy:
+    def predict(self, obs, state=None, episode_start=None, deterministic=False):
+        return np.zeros(2, dtype=np.float32), None
+
+
+@pytest.mark.parametrize(
+    "call, message",
+    [
+        (lambda: episode_fractional_success([0.1, 0.2], last_n=2.5), r"last_n=2.5 must be an integer >= 1"),
+        (lambda: episode_fractional_success([0.1, 0.2], last_n=True), r"last_n=True must be an integer >= 1"),
+        (lambda: episode_fractional_success([0.1, float("nan")]), r"step_successes: steps \[1\] are not finite"),
+        (
+            lambda: sweep_fractional_success(_ZeroPolicy(), gym.make("PuckMass-v0"), n_episodes=1.5),
+            r"n_episodes=1.5 must be an integer >= 1",
+        ),
+        (
+            lambda: sweep_fractional_success(_ZeroPolicy(), gym.make("PuckMass-v0"), values=[], n_episodes=1),
+            r"values=\[\]: a sweep needs at least one value of 'mass'",
+        ),
+        (
+            lambda: sweep_fractional_success(_ZeroPolicy(), gym.make("PuckMass-v0"), n_episodes=1, last_n=0),
+            r"last_n=0 must be an integer >= 1",
+        ),
+        (
+            lambda: sweep_fractional_success(_ZeroPolicy(), gym.make("Pendulum-v1"), n_episodes=1),
+            r"env=PendulumEnv declares no property_distributions.*property-env contract",
+        ),
+        (lambda: learning_curve_plan(gym.make("PuckMass-v0"), "ood", n_episodes=2.0), r"n_episodes=2.0 must be an integer"),
+        (lambda: FractionalSuccessCallback("PuckMass-v0", eval_freq=2.5), r"eval_freq=2.5 must be an integer >= 1"),
+        (lambda: FractionalSuccessCallback("PuckMass-v0", eval_freq=10, last_n=0), r"last_n=0 must be an integer >= 1"),
+    ],
+)
+def test_evaluation_refuses_bad_arguments(call, message):
+    with pytest.raises(ValueError, match=message):
+        call()
+
+
+def test_evaluation_refuses_a_vec_env():
+    from stable_baselines3.common.env_util import make_vec_env
+
+    venv = make_vec_env("PuckMass-v0", n_envs=1)
+    with pytest.raises(ValueError, match=r"env=DummyVecEnv \(a VecEnv\).*pass a single gym.Env"):
+        sweep_fractional_success(_ZeroPolicy(), venv, n_episodes=1)
+    with pytest.raises(ValueError, match=r"env=DummyVecEnv \(a VecEnv\)"):
+        learning_curve_plan(venv, "ood", n_episodes=1)

@@ -12,6 +12,7 @@ import pandas as pd
 from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_causaldyna.common.atomic import atomic_path
+from sb3_causaldyna.common.checks import check_int
 from sb3_causaldyna.evaluation.experimental_protocols import check_protocol, infer_protocol, learning_curve_plan
 from sb3_causaldyna.evaluation.fractional_success import LAST_N_STEPS, evaluate_plan_details
 
@@ -90,8 +91,8 @@ class FractionalSuccessCallback(BaseCallback):
         verbose: int = 0,
     ):
         super().__init__(verbose)
-        if int(eval_freq) < 1:
-            raise ValueError(f"eval_freq={eval_freq!r} must be >= 1")
+        check_int("eval_freq", eval_freq, 1)
+        check_int("last_n", last_n, 1)
         self.eval_env = make_eval_env(eval_env, env_kwargs)
         self.eval_freq = int(eval_freq)
         self.protocol = check_protocol(protocol) if protocol is not None else infer_protocol(self.eval_env, property_name)

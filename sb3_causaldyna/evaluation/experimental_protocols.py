@@ -17,10 +17,12 @@ algorithm's counterfactual space (CausalDyna's ``M`` may differ from the test di
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
 
+from sb3_causaldyna.common.checks import check_int
 from sb3_causaldyna_envs.properties import Choice, Fixed, PropertyDistribution
 
 PROTOCOLS = ("ood", "unbalanced")
@@ -30,6 +32,30 @@ PROTOCOLS = ("ood", "unbalanced")
 _SUPPORT_RTOL = 1e-9
 
 
+def check_property_env(env: Any) -> None:
+    """``env`` must be one env (not a ``VecEnv``) whose unwrapped env declares its properties.
+
+    Every evaluation resets one env with ``options={property: value}`` and reads its declared distributions; a
+    ``VecEnv`` or an env without them would otherwise fail later with an ``AttributeError`` that names neither.
+
+    :raises ValueError: naming what ``env`` is and what is allowed.
+    """
+    from stable_baselines3.common.vec_env import VecEnv
+
+    if isinstance(env, VecEnv):
+        raise ValueError(
+            f"env={type(env).__name__} (a VecEnv): the evaluation runs episodes on one env, whose property it sets at "
+            "each reset; pass a single gym.Env (e.g. gym.make(env_id)), not a vectorised one"
+        )
+    base = getattr(env, "unwrapped", None)
+    missing = [a for a in ("property_distributions", "test_distributions", "evaluation_values") if not hasattr(base, a)]
+    if missing:
+        raise ValueError(
+            f"env={type(base).__name__ if base is not None else type(env).__name__} declares no {', '.join(missing)}: "
+            "the evaluation needs an env following the property-env contract (sb3_causaldyna_envs.PropertyEnv)"
+        )
+
+
 def varied_property(env: gym.Env, property_name: str | None = None) -> str:
     """The property an experiment varies: ``property_name`` if given, else the only one in ``test_distributions``.
 
@@ -37,6 +63,7 @@ def varied_property(env: gym.Env, property_name: str | None = None) -> str:
     :param property_name: an explicit choice, checked against the env's properties.
     :return: the property name.
     """
+    check_property_env(env)
     base = env.unwrapped
     if property_name is not None:
         if property_name not in base.property_distributions:
@@ -182,8 +209,7 @@ def learning_curve_plan(
     :param property_name: the varied property (default: :func:`varied_property`).
     :param seed: seed of the draws.
     """
-    if n_episodes < 1:
-        raise ValueError(f"n_episodes={n_episodes!r} must be >= 1")
+    check_int("n_episodes", n_episodes, 1)
     name = varied_property(env, property_name)
     base = env.unwrapped
     rng = np.random.default_rng(seed)

@@ -15,6 +15,7 @@ import gymnasium as gym
 import numpy as np
 import pandas as pd
 
+from sb3_causaldyna.common.checks import check_int
 from sb3_causaldyna.evaluation.experimental_protocols import EvaluationPlan, varied_property
 from sb3_causaldyna_envs.base import FSR_LAST_STEPS
 
@@ -39,11 +40,14 @@ def episode_fractional_success(step_successes: Sequence[float], last_n: int = LA
         (not the value of ``reset()``: no action has been taken yet).
     :param last_n: number of final steps to average.
     """
-    if last_n < 1:
-        raise ValueError(f"last_n={last_n!r} must be >= 1")
+    check_int("last_n", last_n, 1)
     if len(step_successes) == 0:
         raise ValueError("an episode needs at least one step")
-    return float(np.mean(np.asarray(step_successes, dtype=float)[-last_n:]))
+    successes = np.asarray(step_successes, dtype=float)
+    if not np.all(np.isfinite(successes)):
+        bad = np.flatnonzero(~np.isfinite(successes)).tolist()
+        raise ValueError(f"step_successes: steps {bad} are not finite; a fractional success is a number in [0, 1]")
+    return float(np.mean(successes[-last_n:]))
 
 
 def run_episode(
@@ -118,13 +122,15 @@ def sweep_fractional_success(
     :param last_n: steps averaged at the end of each episode.
     :return: one row per episode: ``property, value, applied_value, episode, seed, fsr, length, return``.
     """
+    check_int("n_episodes", n_episodes, 1)
+    check_int("last_n", last_n, 1)
     name = varied_property(env, property_name)
     if values is None:
         if name not in env.unwrapped.evaluation_values:
             raise ValueError(f"{type(env.unwrapped).__name__} has no evaluation_values[{name!r}]; pass values=")
         values = env.unwrapped.evaluation_values[name]
-    if n_episodes < 1:
-        raise ValueError(f"n_episodes={n_episodes!r} must be >= 1")
+    if len(values) == 0:
+        raise ValueError(f"values={values!r}: a sweep needs at least one value of {name!r}")
     rows = []
     for value in values:
         for j in range(n_episodes):
