@@ -48,7 +48,10 @@ def test_explicit_roles_override_the_env_and_are_checked():
     for kwargs, match in (
         (dict(property_indices={"gain": 4}), "property_indices\\['gain'\\]=4: must be an integer index in \\[0, 3\\]"),
         (dict(property_indices=[3]), "property_indices=\\[3\\]: expected a mapping"),
-        (dict(constant_indices=[9]), "constant_indices=\\[9\\]: index 9 is outside"),
+        (dict(constant_indices=[9]), "constant_indices=\\[9\\]: index 9 must be an integer observation index in \\[0, 3\\]"),
+        (dict(constant_indices=[1.5]), "constant_indices=\\[1.5\\]: index 1.5 must be an integer observation index"),
+        (dict(constant_indices=[True]), "constant_indices=\\[True\\]: index True must be an integer observation index"),
+        (dict(counterfactual_space={}), "counterfactual_space={}: an empty mapping names no property"),
         (dict(constant_indices=[0, 1, 2, 3]), "nothing is left for the model to predict"),
         (dict(property_indices={"gain": 3}, clock_indices={3: (1.0, None)}), "index 3 is also a constant or property entry"),
         (dict(counterfactual_space={"gain": Uniform(1, 2)}), "'gain', whose observation index is unknown"),

@@ -158,6 +158,11 @@ def test_a_fit_never_steps_on_a_non_finite_loss():
         (dict(tau=float("nan")), r"tau=nan must be in \(0, 1\]"),
         (dict(gamma=1.5), r"gamma=1.5 must be in \[0, 1\]"),
         (dict(gamma=-0.1), r"gamma=-0.1 must be in \[0, 1\]"),
+        # bool("no") is True, int(1.5) is 1: a switch or an index of another type is a mistake, not a value
+        (dict(fast_update="no"), r"fast_update='no' must be True or False"),
+        (dict(fast_update=1), r"fast_update=1 must be True or False"),
+        (dict(constant_indices=[1.5]), r"constant_indices=\[1.5\]: index 1.5 must be an integer observation index"),
+        (dict(constant_indices=3), r"constant_indices=3: expected a sequence of observation indices"),
     ],
 )
 @pytest.mark.parametrize("cls", MODEL_BASED)
@@ -472,3 +477,57 @@ def test_load_checks_the_sac_settings_it_sets(cls, tmp_path):
     with pytest.raises(ValueError, match=r"gamma"):
         cls.load(tmp_path / "m.zip", gamma=1.5)
     assert cls.load(tmp_path / "m.zip", gradient_steps=3).gradient_steps == 3
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(real_ratio=5.0), r"^real_ratio=5.0 must be in \(0, 1\]"),
+        (dict(model_train_freq=0), r"^model_train_freq=0 must be an integer >= 1"),
+        (dict(n_rollouts=0), r"^n_rollouts=0 must be an integer >= 1"),
+        (dict(fast_update="no"), r"^fast_update='no' must be True or False"),
+        (dict(precision="fp8"), r"^precision='fp8' must be one of"),
+        (dict(model_retain_refits=1.5), r"^model_retain_refits=1.5 must be an integer >= 1"),
+        (dict(constant_indices=[1.5]), r"constant_indices=\[1.5\]: index 1.5 must be an integer"),
+    ],
+)
+@pytest.mark.parametrize("cls", MODEL_BASED)
+def test_load_checks_the_model_based_settings_it_sets(cls, kwargs, match, tmp_path):
+    """As the SAC settings: load(path, real_ratio=5.0) set the attribute past __init__'s checks and trained on it."""
+    tiny(cls).save(tmp_path / "m.zip")
+    with pytest.raises(ValueError, match=match):
+        cls.load(tmp_path / "m.zip", env=gym.make("PuckMass-v0"), **kwargs)
+
+
+def test_load_checks_the_counterfactual_settings_and_mbpo_refuses_them(tmp_path):
+    tiny(CausalDyna).save(tmp_path / "cd.zip")
+    tiny(MBPO).save(tmp_path / "mbpo.zip")
+    with pytest.raises(ValueError, match=r"^counterfactual_ratio=2.0 must be in \[0, 1\]"):
+        CausalDyna.load(tmp_path / "cd.zip", counterfactual_ratio=2.0)
+    with pytest.raises(ValueError, match=r"^counterfactual_temperature=1.0 applies only to counterfactual_space='auto'"):
+        CausalDyna.load(tmp_path / "cd.zip", counterfactual_temperature=1.0)
+    with pytest.raises(ValueError, match=r"^counterfactual_ratio=0.5: MBPO has no counterfactual rollouts"):
+        MBPO.load(tmp_path / "mbpo.zip", counterfactual_ratio=0.5)
+
+
+def test_load_takes_arguments_kept_under_another_attribute(tmp_path):
+    """n_rollouts and counterfactual_space are kept as n_rollouts_spec / counterfactual_space_spec (the resolved
+    values have the names): load() sets those, so they take effect at the next refit instead of being overwritten."""
+    model = learned(tiny(CausalDyna), 350)
+    model.save(tmp_path / "m.zip")
+    model.save_replay_buffer(tmp_path / "rb.pkl")
+    with pytest.warns(UserWarning, match=r"M \(counterfactual_space=\{'mass': Uniform\(low=3.0, high=3.5\)\}\) is now"):
+        loaded = CausalDyna.load(
+            tmp_path / "m.zip", env=gym.make("PuckMass-v0"), n_rollouts=150, counterfactual_space={"mass": Uniform(3.0, 3.5)}
+        )
+    loaded.load_replay_buffer(tmp_path / "rb.pkl")
+    fits = loaded.n_model_fits
+    learned(loaded, 60, reset=False)  # one refit: at the first update after load (the model buffer is not saved)
+    assert loaded.n_model_fits == fits + 1 and loaded.model_stats["rollouts"] == 150.0
+    buf = loaded.model_buffer
+    n, mass = buf.size(), loaded.counterfactual_space.indices["mass"]
+    counterfactual = buf.counterfactual[:n]
+    assert counterfactual.any() and (~counterfactual).any()
+    cf_mass = buf.observations[:n][counterfactual, mass]
+    assert bool(((cf_mass >= 3.0) & (cf_mass <= 3.5)).all()), "counterfactual branches carry the new M's values"
+    assert bool((buf.observations[:n][~counterfactual, mass] <= 1.5).all()), "factual branches keep training masses"

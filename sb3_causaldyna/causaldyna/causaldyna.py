@@ -60,6 +60,10 @@ class CausalDyna(MBPO):
     """
 
     has_counterfactual_rollouts: ClassVar[bool] = True
+    argument_attributes: ClassVar[dict[str, str]] = {
+        **MBPO.argument_attributes,
+        "counterfactual_space": "counterfactual_space_spec",
+    }
 
     @with_task_settings
     def __init__(
@@ -89,15 +93,32 @@ class CausalDyna(MBPO):
         self.counterfactual_space: CounterfactualSpace | None = None
         super().__init__(policy, env, _init_setup_model=_init_setup_model, **kwargs)
 
+    def _check_settings(self) -> None:
+        """MBPO's checks, and the counterfactual settings as ``__init__`` checks them (``load()`` sets them as attributes)."""
+        super()._check_settings()
+        check_range("counterfactual_ratio", self.counterfactual_ratio, 0.0, 1.0, "in [0, 1]")
+        _check_auto_options(
+            self.counterfactual_space_spec,
+            self.counterfactual_temperature,
+            self.counterfactual_extension,
+            self.counterfactual_max_distinct,
+        )
+
     def _resolve_env_metadata(self) -> None:
         roles = self._observation_roles(
             counterfactual_space=self.counterfactual_space_spec, test_distributions=self._env_attr("test_distributions")
         )
         self.counterfactual_space = roles.counterfactual_space
         if self.counterfactual_space is None and self.counterfactual_ratio > 0:
+            why = (
+                "counterfactual_space=None asks for no counterfactual space"
+                if self.counterfactual_space_spec is None
+                else "the env declares no properties / test distributions and none was given "
+                "(counterfactual_space, property_indices)"
+            )
             warnings.warn(
-                f"{type(self).__name__}: the env declares no properties / test distributions and none was given "
-                "(counterfactual_space, property_indices): training as MBPO, without counterfactual rollouts",
+                f"{type(self).__name__}: {why}: training as MBPO, without counterfactual rollouts "
+                f"(counterfactual_ratio={self.counterfactual_ratio} is not used)",
                 stacklevel=4,
             )
         self._set_observation_roles(roles)
@@ -159,7 +180,7 @@ class CausalDyna(MBPO):
         elif self.counterfactual_space != saved:
             warnings.warn(
                 f"{type(self).__name__}.load(): M (counterfactual_space={self.counterfactual_space_spec!r}) is now "
-                f"{self.counterfactual_space}, read from the given env; the saved model had {saved}",
+                f"{self.counterfactual_space}, resolved against the given env; the saved model had {saved}",
                 stacklevel=5,
             )
 

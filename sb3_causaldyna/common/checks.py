@@ -7,6 +7,12 @@ from typing import Any
 import numpy as np
 
 
+def check_bool(name: str, value: Any) -> None:
+    """``value`` must be ``True`` or ``False`` (a numpy bool too), not a string or a number standing for one."""
+    if not isinstance(value, (bool, np.bool_)):
+        raise ValueError(f"{name}={value!r} must be True or False")
+
+
 def check_int(name: str, value: Any, minimum: int) -> None:
     """``value`` must be an integer (not a bool) >= ``minimum``."""
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:

@@ -93,9 +93,12 @@ def resolve_observation_roles(
     space = _counterfactual_space(counterfactual_space, indices, test_distributions, full_layout)
     mask = np.zeros(obs_dim, dtype=bool)
     if constant_indices is not None:
-        bad = [i for i in constant_indices if not 0 <= i < obs_dim]
+        bad = [i for i in constant_indices if isinstance(i, bool) or not isinstance(i, (int, np.integer)) or not 0 <= i < obs_dim]
         if bad:
-            raise ValueError(f"constant_indices={list(constant_indices)!r}: index {bad[0]} is outside [0, {obs_dim - 1}]")
+            raise ValueError(
+                f"constant_indices={list(constant_indices)!r}: index {bad[0]!r} must be an integer observation index in "
+                f"[0, {obs_dim - 1}]"
+            )
         mask[list(constant_indices)] = True
     elif full_layout is not None:
         mask |= full_layout.constant_mask
@@ -207,6 +210,12 @@ def _counterfactual_space(
         else:
             dists = dict(test_distributions)
     elif isinstance(spec, Mapping):
+        if not spec:
+            # Names no property: CausalDyna would train as MBPO, which is a choice to make by name.
+            raise ValueError(
+                f"counterfactual_space={spec!r}: an empty mapping names no property; give name -> distribution, "
+                f"{FROM_ENV!r}, {AUTO!r}, or None (no intervention: MBPO, or counterfactual_ratio=0)"
+            )
         dists = {str(n): as_distribution(v, str(n), f"counterfactual_space[{n!r}]") for n, v in spec.items()}
     else:
         raise ValueError(f"counterfactual_space={spec!r}: {allowed}")

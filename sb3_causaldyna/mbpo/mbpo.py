@@ -29,6 +29,7 @@ from stable_baselines3.common.vec_env import VecEnv
 from sb3_causaldyna.common.atomic import write_zip_atomically
 from sb3_causaldyna.common.batch_mix import MixedReplayView
 from sb3_causaldyna.common.checks import (
+    check_bool,
     check_budget,
     check_device,
     check_finite_transitions,
@@ -237,6 +238,14 @@ class MBPO(SAC):
     has_counterfactual_rollouts: ClassVar[bool] = False
     #: ``save`` writes atomically (:func:`~sb3_causaldyna.common.atomic.save_atomically` need not wrap it).
     saves_atomically: ClassVar[bool] = True
+    #: Constructor arguments kept under another attribute (the resolved value has the name): ``load(path, n_rollouts=...)``
+    #: sets that attribute, as SB3's ``load`` sets an argument's own attribute.
+    argument_attributes: ClassVar[dict[str, str]] = {
+        "n_rollouts": "n_rollouts_spec",
+        "property_indices": "property_indices_spec",
+        "constant_indices": "constant_indices_spec",
+        "clock_indices": "clock_indices_spec",
+    }
     #: Saved tensors that may be infinite by design (the model's bounds, the holdout error of a member
     #: never evaluated): a save refuses a NaN there, and any non-finite value elsewhere.
     infinite_by_design: ClassVar[tuple[str, ...]] = (
@@ -279,8 +288,8 @@ class MBPO(SAC):
         rollout_schedule, model_settings = _checked_arguments(
             owner=type(self).__name__, rollout_length=rollout_length, model_kwargs=model_kwargs,
             model_train_freq=model_train_freq, model_retain_refits=model_retain_refits, termination_fn=termination_fn,
-            clock_indices=clock_indices, n_rollouts=n_rollouts, real_ratio=real_ratio, precision=precision,
-            matmul_backend=matmul_backend, kwargs=kwargs,
+            constant_indices=constant_indices, clock_indices=clock_indices, n_rollouts=n_rollouts, real_ratio=real_ratio, fast_update=fast_update,
+            precision=precision, matmul_backend=matmul_backend, kwargs=kwargs,
         )  # fmt: skip
         self._set_model_based_attributes(
             rollout_schedule=rollout_schedule, property_indices=property_indices, constant_indices=constant_indices,
@@ -327,7 +336,8 @@ class MBPO(SAC):
         self.rollout_length = rollout_schedule.value
         self.rollout_schedule = rollout_schedule
         self.property_indices_spec = None if property_indices is None else dict(property_indices)
-        self.constant_indices_spec = None if constant_indices is None else [int(i) for i in constant_indices]
+        # As given (an index list is checked against the observation with the env): int() would make 1.5 an index.
+        self.constant_indices_spec = None if constant_indices is None else list(constant_indices)
         self.clock_indices_spec = None if clock_indices is None else dict(clock_indices)
         self.termination_fn = termination_fn
         self.model_train_freq = int(model_train_freq)
@@ -401,6 +411,8 @@ class MBPO(SAC):
     def _setup_model(self) -> None:
         # load(): the attributes SB3 set from a file of an older format brought to this one (a new model: nothing).
         migrate_saved_attributes(self)
+        # load() sets its keyword arguments as attributes, past __init__'s checks: the same checks, before anything is built.
+        self._check_settings()
         # Here, not in __init__: the device is resolved, and load() (whose file may come from another CPU) passes too.
         validate_matmul_backend(self.matmul_backend, self.device)
         # Built again after load(), from the saved value (a schedule comes back from JSON as a list).
@@ -461,6 +473,17 @@ class MBPO(SAC):
         self._reward_fn: TransitionFn | None = None
         self._derive_fn: Callable[[th.Tensor], th.Tensor] | None = None
         self._termination: TerminationFn | None = None
+
+    def _check_settings(self) -> None:
+        """The model-based settings, as ``__init__`` checks its arguments, read from the attributes (``load()`` sets
+        its keyword arguments there; ``model_kwargs`` it checks itself)."""
+        _checked_arguments(
+            owner=type(self).__name__, rollout_length=self.rollout_length, model_kwargs=None,
+            model_train_freq=self.model_train_freq, model_retain_refits=self.model_retain_refits,
+            termination_fn=self.termination_fn, constant_indices=self.constant_indices_spec,
+            clock_indices=self.clock_indices_spec, n_rollouts=self.n_rollouts_spec, real_ratio=self.real_ratio,
+            fast_update=self.fast_update, precision=self.precision, matmul_backend=self.matmul_backend, kwargs={},
+        )  # fmt: skip
 
     def _env_attr(self, name: str) -> Any:
         """An attribute of the (first) env, or ``None`` when it has none."""
@@ -821,8 +844,10 @@ class MBPO(SAC):
         default, ``N_f``) for this refit, the model buffer resized to match; CausalDyna also rebuilds ``M`` there
         (``counterfactual_space="auto"``)."""
         self.current_rollout_length = self.rollout_schedule(self.num_timesteps)
-        if self.n_rollouts_spec is None:
-            self.n_rollouts = self._default_n_rollouts(self.current_rollout_length)
+        # (From the spec too: one given to load() replaces the saved run's N_f; otherwise it is the same value.)
+        self.n_rollouts = (
+            self._default_n_rollouts(self.current_rollout_length) if self.n_rollouts_spec is None else int(self.n_rollouts_spec)
+        )
         self.model_buffer.resize(self._model_buffer_capacity())
 
     # ------------------------------------------------------------------------------ rollouts
@@ -1140,6 +1165,11 @@ class MBPO(SAC):
         ``ValueError`` naming the file and the part, where SB3 reports ``<path>.zip.zip``, a bare
         ``AssertionError`` or torch's hint to load unsafely."""
         refuse_flat_model_arguments(kwargs)
+        if not cls.has_counterfactual_rollouts:
+            refuse_counterfactual_arguments(cls.__name__, kwargs)
+        for argument, attribute in cls.argument_attributes.items():
+            if argument in kwargs:
+                kwargs[attribute] = kwargs.pop(argument)
         # model_kwargs=dict(...) sets those settings (SB3's load sets attributes by their names), the
         # others stay as saved.
         given = dict(kwargs.pop("model_kwargs", None) or {})
@@ -1249,9 +1279,11 @@ def _checked_arguments(
     model_train_freq: int,
     model_retain_refits: int,
     termination_fn: TerminationFn | None,
+    constant_indices: Sequence[int] | None,
     clock_indices: Mapping[int, tuple[float, float | None]] | None,
     n_rollouts: int | None,
     real_ratio: float,
+    fast_update: bool,
     precision: str,
     matmul_backend: str,
     kwargs: Mapping[str, Any],
@@ -1260,9 +1292,7 @@ def _checked_arguments(
 
     :return: the rollout-length schedule and the world model's settings (defaults filled in).
     """
-    for name in ("counterfactual_ratio", "counterfactual_space", *_AUTO_SPACE_KWARGS):
-        if name in kwargs:
-            raise ValueError(f"{name}={kwargs[name]!r}: {owner} has no counterfactual rollouts; use CausalDyna for that")
+    refuse_counterfactual_arguments(owner, kwargs)
     refuse_flat_model_arguments(kwargs)
     rollout_schedule = RolloutLengthSchedule.from_value(rollout_length)
     model_settings = resolve_model_kwargs(model_kwargs)
@@ -1270,11 +1300,17 @@ def _checked_arguments(
     check_int("model_retain_refits", model_retain_refits, 1)
     if termination_fn is not None and not callable(termination_fn):
         raise ValueError(f"termination_fn={termination_fn!r} must be a callable (obs, action, next_obs) -> bool tensor, or None")
+    if constant_indices is not None and (
+        isinstance(constant_indices, (str, bytes)) or not isinstance(constant_indices, Sequence)
+    ):
+        raise ValueError(f"constant_indices={constant_indices!r}: expected a sequence of observation indices")
     if clock_indices is not None and not isinstance(clock_indices, Mapping):
         raise ValueError(f"clock_indices={clock_indices!r}: expected a mapping observation index -> (step, end)")
     if n_rollouts is not None:
         check_int("n_rollouts", n_rollouts, 1)
     check_range("real_ratio", real_ratio, 0.0, 1.0, "in (0, 1]", low_open=True)
+    # bool("no") is True: a string or a number here is a mistake, not a switch.
+    check_bool("fast_update", fast_update)
     if precision not in PRECISIONS:
         raise ValueError(f"precision={precision!r} must be one of {sorted(PRECISIONS)}")
     check_matmul_backend(matmul_backend)
@@ -1282,6 +1318,13 @@ def _checked_arguments(
     if kwargs.get("optimize_memory_usage"):
         raise ValueError("optimize_memory_usage=True is not supported: the model is fit on (obs, next_obs) pairs")
     return rollout_schedule, model_settings
+
+
+def refuse_counterfactual_arguments(owner: str, kwargs: Mapping[str, Any]) -> None:
+    """MBPO's constructor and ``load`` refuse CausalDyna's arguments (SB3 would pass them to SAC, or set them)."""
+    for name in ("counterfactual_ratio", "counterfactual_space", *_AUTO_SPACE_KWARGS):
+        if name in kwargs:
+            raise ValueError(f"{name}={kwargs[name]!r}: {owner} has no counterfactual rollouts; use CausalDyna for that")
 
 
 def _check_sac_settings(model: SAC) -> None:

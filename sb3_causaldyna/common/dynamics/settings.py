@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 from torch import nn
 
-from sb3_causaldyna.common.checks import check_int, is_number
+from sb3_causaldyna.common.checks import check_bool, check_int, is_number
 from sb3_causaldyna.common.model_env import REWARD_FROM
 from sb3_causaldyna.common.observation_roles import check_model_options
 
@@ -92,8 +92,7 @@ def _check_choice(key: str, value: Any, allowed: tuple) -> None:
 
 
 def _check_bool(key: str, value: Any) -> None:
-    if not isinstance(value, bool):
-        raise ValueError(f"model_kwargs[{key!r}]={value!r} must be True or False")
+    check_bool(f"model_kwargs[{key!r}]", value)
 
 
 def _check_positive_number(key: str, value: Any, or_none: bool = False) -> None:
