@@ -122,6 +122,27 @@ def test_same_seed_same_trajectory():
     assert not np.array_equal(first, rollout(b, 9))
 
 
+@pytest.mark.parametrize("env_id", ["PushingMass-v0", "PickingMass-v0"])
+@pytest.mark.parametrize("before", ["two steps", "an untouched block"])
+def test_an_episode_does_not_depend_on_the_one_before(env_id, before):
+    """Bullet keeps each touching pair's contact impulses to warm-start the next step, and moving a body keeps them:
+    a block put back where the last episode left it started warm and settled otherwise (a whole episode differed,
+    by up to 1.4 in observed units after 20 steps). Episodes that had moved the block never showed it."""
+    actions = np.random.default_rng(0).uniform(-1, 1, (40, 9)).astype(np.float32)
+
+    def rollout(env: TriFingerTaskEnv) -> np.ndarray:
+        obs, _ = env.reset(seed=3)
+        return np.array([obs] + [env.step(a)[0] for a in actions])
+
+    fresh = rollout(make(env_id))
+    env = make(env_id)
+    env.reset(seed=5)
+    for a in actions[:2] if before == "two steps" else np.zeros((250, 9), np.float32):
+        env.step(a)
+    np.testing.assert_array_equal(rollout(env), fresh)
+    np.testing.assert_array_equal(rollout(env), fresh)
+
+
 def test_goal_sampling():
     # CausalWorld's default tasks: one fixed goal.
     push, pick = make("PushingMass-v0"), make("PickingMass-v0")

@@ -21,6 +21,8 @@ WALL_RADIUS: float = 0.242
 WALL_HEIGHT: float = 0.25
 WALL_SEGMENTS: int = 16
 WALL_THICKNESS: float = 0.01
+#: Where :meth:`Arena.reset` parks the block for one collision pass: far above anything it could touch.
+PARKED_POSITION: list[float] = [0.0, 0.0, 10.0]
 
 
 class Arena:
@@ -104,7 +106,17 @@ class Arena:
             self.friction = friction
 
     def reset(self, block_position: np.ndarray, goal_position: np.ndarray, goal_orientation: np.ndarray) -> None:
-        """Place the block (at rest, unrotated) and the goal marker."""
+        """Place the block (at rest, unrotated) and the goal marker, with no contact carried over from before.
+
+        Bullet keeps a contact manifold per touching pair, with the impulses of the last step to warm-start the
+        next one, and moving a body does not drop it: a block put back where the last episode left it (an episode
+        that never moved it, or ended within ~20 steps) would start warm on the floor, settle otherwise than in a
+        fresh env, and the episode (its seed, its policy) would depend on the one before. Parked out of reach, one
+        collision pass drops every manifold that no longer touches: the block's, and those of the robot, which
+        must be at its start pose already. Every episode then starts as in a fresh env, bit for bit.
+        """
+        p.resetBasePositionAndOrientation(self.block, PARKED_POSITION, [0, 0, 0, 1], physicsClientId=self.client)
+        p.performCollisionDetection(physicsClientId=self.client)
         p.resetBasePositionAndOrientation(self.block, list(block_position), [0, 0, 0, 1], physicsClientId=self.client)
         p.resetBaseVelocity(self.block, [0, 0, 0], [0, 0, 0], physicsClientId=self.client)
         p.resetBasePositionAndOrientation(self.goal, list(goal_position), list(goal_orientation), physicsClientId=self.client)

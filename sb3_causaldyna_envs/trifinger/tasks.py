@@ -262,6 +262,7 @@ class TriFingerTaskEnv(PropertyEnv):
         block_position, goal_position = self._sample_start()
         yaw = self.np_random.uniform(-self.goal_yaw_range, self.goal_yaw_range) if self.goal_yaw_range > 0 else 0.0
         goal_orientation = np.array([0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2)])
+        # The robot first: the arena's reset drops every contact that no longer touches (Arena.reset).
         self.robot.reset()
         self.arena.reset(block_position, goal_position, goal_orientation)
         s, o = self._sl, self._obs
