@@ -46,6 +46,17 @@ def test_model_buffer_is_replaced_at_each_refit():
     assert all(v > 0 for v in model.timings.values())
 
 
+@pytest.mark.parametrize("cls", [MBPO, CausalDyna])
+def test_a_second_learn_that_resets_num_timesteps_refits_on_schedule(cls):
+    """learn() resets num_timesteps to 0 by default (SB3's reset_num_timesteps=True): a second learn() of 350 steps
+    after one of 450 (last refit at 401) did no refit at all, training on the first call's model buffer."""
+    model = learned(tiny(cls, model_train_freq=100, seed=0), 450)
+    fits, since = model.n_model_fits, model.num_timesteps - model._last_model_fit
+    assert fits == 2 and since == 49
+    model.learn(350)  # num_timesteps from 0: SB3 trains once past learning_starts (300), and the refit is due
+    assert model.num_timesteps == 350 and model.n_model_fits == fits + 1 and model._last_model_fit == 301
+
+
 # ---------------------------------------------------------------------------------------- clocks
 def test_clocks_are_carried_forward_exactly_and_branches_end_with_the_episode(record_branches):
     model = tiny(seed=0, rollout_length=10)

@@ -651,7 +651,12 @@ class MBPO(SAC):
         )
 
     def _setup_learn(self, total_timesteps: int, *args: Any, **kwargs: Any) -> tuple[int, Any]:
+        steps_before = self.num_timesteps
         total_timesteps, callback = super()._setup_learn(total_timesteps, *args, **kwargs)
+        if self.num_timesteps != steps_before and self.n_model_fits:
+            # learn(reset_num_timesteps=True) counts env steps from 0 again: the last refit keeps its distance from
+            # now (it may lie "before 0"), or a second learn() would refit only once past the first one's last refit.
+            self._last_model_fit -= steps_before - self.num_timesteps
         # SB3's time/time_elapsed and time/fps count from the start of this learn() call (also after load()):
         # time/<part>_s too, while self.timings keeps the totals since construction (saved with the model)
         self._timings_at_learn_start = dict(self.timings)
