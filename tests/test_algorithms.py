@@ -25,6 +25,16 @@ def test_mbpo_is_the_base_and_causaldyna_adds_the_counterfactual_hook():
         assert name not in vars(CausalDyna), name
 
 
+def test_causaldyna_with_no_counterfactual_rollouts_is_mbpo_bit_for_bit():
+    """The paper's MBPO is CausalDyna with alpha = 0: the same seed trains the same policy and world model."""
+    models = [learned(tiny(cls, seed=4, **kw), 450) for cls, kw in ((MBPO, {}), (CausalDyna, dict(counterfactual_ratio=0.0)))]
+    assert models[0].n_model_fits == models[1].n_model_fits == 2
+    for part in ("policy", "dynamics_model"):
+        a, b = (getattr(m, part).state_dict() for m in models)
+        assert a.keys() == b.keys() and all(th.equal(a[k], b[k]) for k in a), part
+    assert th.equal(models[0].model_buffer.observations, models[1].model_buffer.observations)
+
+
 @pytest.mark.parametrize("cls", MODEL_BASED)
 def test_an_env_alone_builds_the_paper_defaults(cls):
     """An env object gets the constructor's defaults, the paper's settings (an env id gets its task's: test_task_settings)."""
