@@ -288,8 +288,8 @@ class MBPO(SAC):
         rollout_schedule, model_settings = _checked_arguments(
             owner=type(self).__name__, rollout_length=rollout_length, model_kwargs=model_kwargs,
             model_train_freq=model_train_freq, model_retain_refits=model_retain_refits, termination_fn=termination_fn,
-            constant_indices=constant_indices, clock_indices=clock_indices, n_rollouts=n_rollouts, real_ratio=real_ratio, fast_update=fast_update,
-            precision=precision, matmul_backend=matmul_backend, kwargs=kwargs,
+            constant_indices=constant_indices, clock_indices=clock_indices, n_rollouts=n_rollouts, real_ratio=real_ratio,
+            fast_update=fast_update, precision=precision, matmul_backend=matmul_backend, kwargs=kwargs,
         )  # fmt: skip
         self._set_model_based_attributes(
             rollout_schedule=rollout_schedule, property_indices=property_indices, constant_indices=constant_indices,
