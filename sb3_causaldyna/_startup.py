@@ -1,7 +1,8 @@
 """Ctrl-C while one of the package's command-line tools starts: one line and exit status 130, not a traceback.
 
 A tool imports torch, Stable-Baselines3 (and rl-zoo3) before its ``main`` runs, which takes seconds; a SIGINT
-then raised ``KeyboardInterrupt`` inside some import, printed as a traceback. ``import sb3_causaldyna`` calls
+then raised ``KeyboardInterrupt`` inside some import, printed as a traceback (or, inside torch's C++ import code,
+aborted the process). ``import sb3_causaldyna`` calls
 :func:`quiet_interrupt_while_starting` first, which does something only in a process started as one of the
 tools (a console script, or ``python -m`` of its module) and only while Python's default SIGINT handler is in
 place; each tool's ``main`` calls :func:`started` first, which puts the default handler back. Imported as a
@@ -43,9 +44,16 @@ def command_name() -> str | None:
     return None
 
 
+#: How :func:`_interrupted` ends the process (a test replaces it).
+_exit = os._exit
+
+
 def _interrupted(signum: int, frame: FrameType | None) -> None:
     print(f"{command_name() or 'sb3_causaldyna'}: interrupted while starting; nothing was written", file=sys.stderr, flush=True)
-    raise SystemExit(EXIT_SIGINT)
+    # Not SystemExit: the handler runs wherever the main thread is, and an import may be inside C++ then (torch's
+    # pybind11 registrations), where a Python exception cannot unwind: std::terminate aborted the process with a
+    # C++ trace instead of this line. Nothing has been written yet, so there is nothing to clean up.
+    _exit(EXIT_SIGINT)
 
 
 def quiet_interrupt_while_starting() -> None:

@@ -300,6 +300,11 @@ def test_sigint_while_the_runner_starts_is_one_line_and_exit_130(tmp_path):
 def test_sigint_while_starting_is_one_line_only_in_a_process_started_as_a_tool(monkeypatch, capsys):
     from sb3_causaldyna import _startup
 
+    def exit_here(status):  # the handler ends the process with os._exit; here it raises instead
+        raise SystemExit(status)
+
+    monkeypatch.setattr(_startup, "_exit", exit_here)
+
     monkeypatch.setattr(sys, "orig_argv", ["python3", "script.py"])
     monkeypatch.setattr(sys, "argv", ["/venv/bin/causaldyna-experiment", "ood"])  # (as a worker inherits it)
     _startup.quiet_interrupt_while_starting()  # a library import, or a worker process: nothing changes
