@@ -49,6 +49,22 @@ def test_export_copies_the_records_only_and_rebuilds_the_same_report(tmp_path):
     assert destination.joinpath("report.md").read_text() == build_report(source).read_text()
 
 
+def test_export_records_the_latest_checkpoints_step_and_wall_time_not_the_checkpoint(tmp_path):
+    source = run_folder(tmp_path)
+    cell = source / "mbpo" / "seed_0"
+    state = {"num_timesteps": 3000, "wall_time_s": 90.5, "saved_at": "2026-12-24T16:33:25", "directory": "step_3000"}
+    (cell / "checkpoint" / "state.json").write_text(json.dumps(state))
+    destination = tmp_path / "copy"
+    summary = export_experiment(source, destination)
+    copied = json.loads((destination / "mbpo" / "seed_0" / "last_checkpoint.json").read_text())
+    assert copied == {"num_timesteps": 3000, "wall_time_s": 90.5, "saved_at": "2026-12-24T16:33:25"}
+    assert not (destination / "mbpo" / "seed_0" / "checkpoint").exists()
+    assert not (destination / "mbpo" / "seed_1" / "last_checkpoint.json").exists()  # no state.json there
+    assert summary.files == 6 * len(CELL_RECORDS) + 2 + 1
+    # the copy's report reads it as the run folder's reads the checkpoint
+    assert destination.joinpath("report.md").read_text() == build_report(source).read_text()
+
+
 def test_export_again_updates_the_copy_and_removes_nothing(tmp_path):
     """The workflow of a long run: export as the curves grow, commit, export again."""
     source = write_folder(tmp_path / "run", "unbalanced", "PuckMassUnbalanced-v0", (0.01, 0.05), unbalanced_cells([0.5], [0.4]))

@@ -71,6 +71,8 @@ def test_the_report_lists_every_cells_milestones_finished_or_running(tmp_path):
         "sessions": sessions,
     }
     (running / "result.json").write_text(json.dumps(record))
+    (running / "checkpoint").mkdir()  # the run folder's latest checkpoint times the running session
+    (running / "checkpoint" / "state.json").write_text(json.dumps({"num_timesteps": 30_000, "wall_time_s": 2100.0}))
     milestones = section(build_report(out).read_text(), "Milestones")
     rows = {
         line.split(" | ")[0].strip("| "): line for line in milestones.splitlines() if line.startswith("| ") and "/seed_" in line
@@ -79,7 +81,30 @@ def test_the_report_lists_every_cells_milestones_finished_or_running(tmp_path):
     # the synthetic finished cells' curves end at their AUCRatio column value (0.45 and 0.425): no mark reached
     assert "| finished | 3,000 | not reached | not reached |" in rows["causaldyna/seed_0"]
     assert rows["mbpo/seed_1"].startswith(
-        "| mbpo/seed_1 | running | 30,000 | 20,000 | not reached | 10,000 | 800 s (1,600 s for 20,000 steps) | "
-        "0-20,000: 800 s (AVX512, matmul_backend=default) |"
+        "| mbpo/seed_1 | running | 30,000 | 20,000 | not reached | 10,000 | 700 s (2,100 s for 30,000 steps) | "
+        "0-20,000: 800 s (AVX512, matmul_backend=default); "
+        "20,000-30,000: 500 s (AVX512, matmul_backend=onednn, to its latest checkpoint) |"
     )
     assert "`fsr_all` >= 0.5 first at" in milestones and "goal approach rises at" in milestones
+
+
+def test_the_running_session_is_timed_to_the_cells_latest_checkpoint():
+    """A running (or cut off) last session has no end record and no next session: the latest checkpoint times it."""
+    result = {
+        "wall_time_s": 1600.0,
+        "sessions": [
+            {"from_timesteps": 0, "to_timesteps": 20_000, "wall_time_s": 1600.0},
+            {"from_timesteps": 20_000, "cell_wall_time_s_at_start": 1600.0, "execution": {"matmul_backend": "onednn"}},
+        ],
+    }
+    checkpoint = {"num_timesteps": 50_000, "wall_time_s": 3700.0, "saved_at": "2026-12-24T16:33:25"}
+    speeds = session_speeds(result, checkpoint)
+    assert [(r["from_timesteps"], r["to_timesteps"], r["to_checkpoint"]) for r in speeds] == [
+        (0, 20_000, False),
+        (20_000, 50_000, True),
+    ]
+    assert speeds[1]["s_per_10k"] == 700.0
+    assert cell_wall_time(result, checkpoint) == (50_000, 3700.0)
+    # without it, or with one taken when the session started (nothing kept since), the session is left out
+    assert len(session_speeds(result)) == len(session_speeds(result, {"num_timesteps": 20_000, "wall_time_s": 1600.0})) == 1
+    assert cell_wall_time(result, {"num_timesteps": 20_000, "wall_time_s": 1600.0}) == (20_000, 1600.0)

@@ -3,7 +3,8 @@
 Long experiments run in a folder outside the repository (a fresh checkout must not remove their checkpoints),
 while their curves are committed as they grow. ``export`` copies what a report is built from -- the
 experiment's ``experiment.json``, each cell's ``config.json``, ``result.json``, ``learning_curve.csv`` and
-``sweep.csv``, and the folder's ``model-error`` tables -- and rebuilds the report in the copy. It leaves out
+``sweep.csv``, its latest checkpoint's step and wall time (``last_checkpoint.json``, which times a running
+session), and the folder's ``model-error`` tables -- and rebuilds the report in the copy. It leaves out
 the checkpoints (models, replay buffers: hundreds of MB per cell) and, unless asked (``--with-logs``), the SB3
 logs. It reads the source without taking its lock (every record is written atomically, so a running experiment
 can be exported at any time: each record copied is one complete version of it; a log, appended line by line,
@@ -12,6 +13,7 @@ may end one line short) and never deletes anything in the destination.
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 from dataclasses import dataclass
@@ -20,6 +22,7 @@ from pathlib import Path
 from sb3_causaldyna.common.atomic import atomic_path
 from sb3_causaldyna.experiments.analysis import MODEL_ERROR_FILE
 from sb3_causaldyna.experiments.control import RunnerError
+from sb3_causaldyna.experiments.milestones import LAST_CHECKPOINT_FILE, latest_checkpoint
 from sb3_causaldyna.experiments.records import read_experiment_record, read_json
 from sb3_causaldyna.experiments.report import build_report
 
@@ -135,6 +138,13 @@ def export_experiment(
     logs = sorted(p for c in cells for p in c.glob(CELL_LOGS) if p.is_file()) if with_logs else []
     for path in files + cell_files + logs:
         _copy(path, destination / path.relative_to(source))
+    # The latest checkpoint's step and wall time (not the checkpoint): the report times the running session by it.
+    states = {c: latest_checkpoint(c) for c in cells if (c / "checkpoint").is_dir()}
+    states = {c: state for c, state in states.items() if state is not None}
+    for cell, state in states.items():
+        with atomic_path(destination / cell.relative_to(source) / LAST_CHECKPOINT_FILE, durable=False) as tmp:
+            Path(tmp).write_text(json.dumps(state, indent=2) + "\n")
     copied_cells = {path.parent for path in cell_files}
     path = build_report(destination) if report else None
-    return ExportSummary(files=len(files) + len(cell_files) + len(logs), cells=len(copied_cells), report=path)
+    n_files = len(files) + len(cell_files) + len(logs) + len(states)
+    return ExportSummary(files=n_files, cells=len(copied_cells), report=path)

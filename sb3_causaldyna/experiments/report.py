@@ -32,7 +32,7 @@ from sb3_causaldyna.evaluation.metrics import (
 )
 from sb3_causaldyna.experiments import paper
 from sb3_causaldyna.experiments.cell import execution_overrides
-from sb3_causaldyna.experiments.milestones import milestones_section
+from sb3_causaldyna.experiments.milestones import latest_checkpoint, milestones_section
 from sb3_causaldyna.experiments.records import read_cell_record, read_json
 from sb3_causaldyna.hyperparams.schema import GROUP_LABELS
 
@@ -65,7 +65,8 @@ PAPER_METRICS = {"unseen_above": "unseen", "tail": "tail", "head_tail_gap": "hea
 
 
 def load_cells(out_dir: str | Path) -> list[dict[str, Any]]:
-    """Every cell of an experiment folder: ``{"algo", "seed", "dir", "result", "curve", "sweep"}`` (frames ``None`` if missing)."""
+    """Every cell of an experiment folder: ``{"algo", "seed", "dir", "result", "curve", "sweep", "checkpoint"}`` (frames
+    ``None`` if missing; ``checkpoint``: the latest checkpoint's record, :func:`~.milestones.latest_checkpoint`)."""
     cells = []
     for result_path in sorted(Path(out_dir).glob("*/seed_*/result.json")):
         cell_dir = result_path.parent
@@ -78,6 +79,7 @@ def load_cells(out_dir: str | Path) -> list[dict[str, Any]]:
                 "result": read_cell_record(result_path),
                 "curve": pd.read_csv(curve_path) if curve_path.is_file() else None,
                 "sweep": pd.read_csv(sweep_path) if sweep_path.is_file() else None,
+                "checkpoint": latest_checkpoint(cell_dir),
             }
         )
     return cells
