@@ -37,7 +37,7 @@ from bench_training import write_record  # noqa: E402  (benchmarks/ is on sys.pa
 from scripted_pusher import ScriptedPusher  # noqa: E402
 
 import sb3_causaldyna_envs  # noqa: F401  (registers the task ids)
-from sb3_causaldyna.evaluation import episode_fractional_success, learning_curve_plan
+from sb3_causaldyna.evaluation import EvaluationPlan, episode_fractional_success, learning_curve_plan
 from sb3_causaldyna.experiments.records import machine_description, software_versions, source_commit
 from sb3_causaldyna_envs.trifinger import scene
 
@@ -73,11 +73,10 @@ def model_policy(path: Path) -> Callable[[np.ndarray], np.ndarray]:
 
 
 def evaluate(
-    policy: Callable[[np.ndarray], np.ndarray], reset_policy: Callable[[], None], env_id: str, episodes: int
+    policy: Callable[[np.ndarray], np.ndarray], reset_policy: Callable[[], None], env_id: str, plan: EvaluationPlan
 ) -> list[dict]:
-    """Every episode of the runner's learning-curve plan, in plan order, in one env (as the runner's callback)."""
+    """Every episode of the runner's learning-curve ``plan``, in plan order, in one env (as the runner's callback)."""
     env = gym.make(env_id)
-    plan = learning_curve_plan(env, "unbalanced", episodes, seed=EVAL_SEED)
     rows, episode = [], 0
     for value, n in zip(plan.values, plan.episodes, strict=True):
         for _ in range(n):
@@ -95,8 +94,7 @@ def evaluate(
     return rows
 
 
-def group_means(rows: list[dict], env_id: str, episodes: int, measure: str) -> dict[str, float]:
-    plan = learning_curve_plan(gym.make(env_id), "unbalanced", episodes, seed=EVAL_SEED)
+def group_means(rows: list[dict], plan: EvaluationPlan, measure: str) -> dict[str, float]:
     per_value, start = [], 0
     for n in plan.episodes:
         per_value.append(float(np.mean([r[measure] for r in rows[start : start + n]])))
@@ -105,15 +103,18 @@ def group_means(rows: list[dict], env_id: str, episodes: int, measure: str) -> d
 
 
 def compare(name: str, make_policy: Callable[[], tuple[Callable, Callable]], env_id: str, episodes: int) -> dict[str, Any]:
+    plan_env = gym.make(env_id)
+    plan = learning_curve_plan(plan_env, "unbalanced", episodes, seed=EVAL_SEED)
+    plan_env.close()
     results, seconds = {}, {}
     for mode in MODES:
         policy, reset_policy = make_policy()
         start = time.perf_counter()
         if mode == "carried_over":
             with carried_over_contacts():
-                results[mode] = evaluate(policy, reset_policy, env_id, episodes)
+                results[mode] = evaluate(policy, reset_policy, env_id, plan)
         else:
-            results[mode] = evaluate(policy, reset_policy, env_id, episodes)
+            results[mode] = evaluate(policy, reset_policy, env_id, plan)
         seconds[mode] = time.perf_counter() - start
     old, new = results["carried_over"], results["fresh"]
     differ = [i for i, (a, b) in enumerate(zip(old, new, strict=True)) if a["fsr"] != b["fsr"] or a["return"] != b["return"]]
@@ -124,10 +125,7 @@ def compare(name: str, make_policy: Callable[[], tuple[Callable, Callable]], env
         "first_differing_episodes": differ[:10],
         "max_abs_fsr_difference": max(abs(a["fsr"] - b["fsr"]) for a, b in zip(old, new, strict=True)),
         "max_abs_return_difference": max(abs(a["return"] - b["return"]) for a, b in zip(old, new, strict=True)),
-        "groups": {
-            mode: {measure: group_means(results[mode], env_id, episodes, measure) for measure in ("fsr", "return")}
-            for mode in MODES
-        },
+        "groups": {mode: {measure: group_means(results[mode], plan, measure) for measure in ("fsr", "return")} for mode in MODES},
         "seconds": seconds,
         "rows": results,
     }

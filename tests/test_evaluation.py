@@ -140,9 +140,9 @@ def test_auc_ratio_hand_computed():
 @pytest.mark.parametrize(
     "kwargs, message",
     [
-        (dict(steps=[0, float("nan")], fsr=[0.1, 0.2]), r"steps=.*entries \[1\] are not finite"),
-        (dict(steps=[0, 10], fsr=[0.1, float("nan")]), r"fsr=.*entries \[1\] are not finite"),
-        (dict(steps=[0, 10], fsr=[0.1, float("inf")]), r"fsr=.*entries \[1\] are not finite"),
+        (dict(steps=[0, float("nan")], fsr=[0.1, 0.2]), r"steps has non-finite entries steps\[1\]=nan"),
+        (dict(steps=[0, 10], fsr=[0.1, float("nan")]), r"fsr has non-finite entries fsr\[1\]=nan"),
+        (dict(steps=[0, 10], fsr=[0.1, float("inf")]), r"fsr has non-finite entries fsr\[1\]=inf"),
         (dict(steps=[0, 10], fsr=[0.1, 0.2], n_steps=2.5), r"n_steps=2.5 must be a whole number"),
         (dict(steps=[0, 10], fsr=[0.1, 0.2], n_steps=True), r"n_steps=True must be a whole number"),
         (dict(steps=[0, 10], fsr=[0.1, 0.2], n_steps=0), r"n_steps=0 must be a whole number"),
@@ -256,7 +256,10 @@ class _ZeroPolicy:
     [
         (lambda: episode_fractional_success([0.1, 0.2], last_n=2.5), r"last_n=2.5 must be an integer >= 1"),
         (lambda: episode_fractional_success([0.1, 0.2], last_n=True), r"last_n=True must be an integer >= 1"),
-        (lambda: episode_fractional_success([0.1, float("nan")]), r"step_successes: steps \[1\] are not finite"),
+        (
+            lambda: episode_fractional_success([0.1, float("nan")]),
+            r"step_successes has non-finite entries step_successes\[1\]=nan",
+        ),
         (
             lambda: sweep_fractional_success(_ZeroPolicy(), gym.make("PuckMass-v0"), n_episodes=1.5),
             r"n_episodes=1.5 must be an integer >= 1",

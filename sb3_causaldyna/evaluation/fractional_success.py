@@ -15,7 +15,7 @@ import gymnasium as gym
 import numpy as np
 import pandas as pd
 
-from sb3_causaldyna.common.checks import check_int
+from sb3_causaldyna.common.checks import check_int, non_finite_entries
 from sb3_causaldyna.evaluation.experimental_protocols import EvaluationPlan, varied_property
 from sb3_causaldyna_envs.base import FSR_LAST_STEPS
 
@@ -44,9 +44,9 @@ def episode_fractional_success(step_successes: Sequence[float], last_n: int = LA
     if len(step_successes) == 0:
         raise ValueError("an episode needs at least one step")
     successes = np.asarray(step_successes, dtype=float)
-    if not np.all(np.isfinite(successes)):
-        bad = np.flatnonzero(~np.isfinite(successes)).tolist()
-        raise ValueError(f"step_successes: steps {bad} are not finite; a fractional success is a number in [0, 1]")
+    bad = non_finite_entries("step_successes", successes)
+    if bad:
+        raise ValueError(f"step_successes has non-finite entries {', '.join(bad)}; a fractional success is a number in [0, 1]")
     return float(np.mean(successes[-last_n:]))
 
 

@@ -10,7 +10,7 @@ import gymnasium as gym
 import numpy as np
 import pandas as pd
 
-from sb3_causaldyna.common.checks import check_budget
+from sb3_causaldyna.common.checks import check_budget, non_finite_entries
 from sb3_causaldyna.evaluation.experimental_protocols import support_position, sweep_value_groups
 
 AUC_METHODS = ("previous", "linear")
@@ -41,9 +41,9 @@ def auc_ratio(steps: Sequence[float], fsr: Sequence[float], n_steps: int | None 
         raise ValueError(f"steps and fsr must be 1-d of the same non-zero length; got {steps.shape} and {fsr.shape}")
     # NaN would pass the ordering test below (every comparison with NaN is False) and turn the area into NaN.
     for name, values in (("steps", steps), ("fsr", fsr)):
-        if not np.all(np.isfinite(values)):
-            bad = np.flatnonzero(~np.isfinite(values)).tolist()
-            raise ValueError(f"{name}={values.tolist()!r}: entries {bad} are not finite; every entry must be a finite number")
+        bad = non_finite_entries(name, values)
+        if bad:
+            raise ValueError(f"{name} has non-finite entries {', '.join(bad)}; every entry must be a finite number")
     if np.any(np.diff(steps) <= 0):
         raise ValueError(f"steps={steps.tolist()!r} must be strictly increasing")
     if method not in AUC_METHODS:
