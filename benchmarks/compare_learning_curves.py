@@ -4,7 +4,7 @@ Usage (the current table, ``results/experiments/pushing-unbalanced-150k-chosen/c
 
     python benchmarks/compare_learning_curves.py --step 150000 \\
         --arm "paper model=results/experiments/pushing-unbalanced-150k/mbpo/seed_0,results/experiments/pushing-unbalanced-150k/mbpo/seed_1" \\
-        --arm "chosen model=results/experiments/pushing-unbalanced-600k/mbpo/seed_0,results/experiments/pushing-unbalanced-150k-chosen/mbpo/seed_1" \\
+        --arm "chosen model=results/experiments/pushing-unbalanced-600k-first-start/mbpo/seed_0,results/experiments/pushing-unbalanced-150k-chosen/mbpo/seed_1" \\
         --out results/experiments/pushing-unbalanced-150k-chosen/comparison
 
 An arm is ``name=cell,cell,...``; a cell is a folder with the runner's ``learning_curve.csv`` (its seed read
