@@ -10,6 +10,7 @@ from test_report import ood_cells, unbalanced_cells, write_folder
 
 from sb3_causaldyna.experiments import build_report
 from sb3_causaldyna.experiments.export import CELL_RECORDS, export_experiment
+from sb3_causaldyna.experiments.control import RunnerError
 from sb3_causaldyna.experiments.runner import main
 
 
@@ -190,3 +191,36 @@ def test_export_accepts_a_copy_of_the_same_start_of_each_cell(tmp_path):
     result_path.write_text(json.dumps({**result, "sessions": [first, {"started": "2026-12-20T09:00:00", "from_timesteps": 61}]}))
     export_experiment(source, destination, report=False)
     assert len(json.loads((destination / "mbpo" / "seed_1" / "result.json").read_text())["sessions"]) == 2
+
+
+def test_export_carries_the_notes_and_keeps_the_copys_own(tmp_path):
+    """A run's history that no record holds (a lost folder, a restart) is written by hand in ``notes.md``: it travels
+    with the records, and a note kept only in the committed copy survives later exports."""
+    source = run_folder(tmp_path)
+    destination = tmp_path / "copy"
+    export_experiment(source, destination)
+    assert not (destination / "notes.md").exists() and "## Notes" not in (destination / "report.md").read_text()
+    # kept in the copy only (the run folder was lost and restarted; the note belongs with the committed records)
+    (destination / "notes.md").write_text("The first start was lost at 410k; its records are in `exp-first-start/`.\n")
+    export_experiment(source, destination)
+    report = (destination / "report.md").read_text()
+    assert "## Notes" in report and "The first start was lost at 410k; its records are in `exp-first-start/`." in report
+    # written in the run folder, it is copied over the copy's
+    (source / "notes.md").write_text("Restarted from step 0 on a new machine.\n")
+    summary = export_experiment(source, destination)
+    assert summary.files == 6 * len(CELL_RECORDS) + 3
+    assert (destination / "notes.md").read_text() == "Restarted from step 0 on a new machine.\n"
+    assert "Restarted from step 0 on a new machine." in (destination / "report.md").read_text()
+    # a new copy may hold its notes before the first export; anything else there is still refused
+    fresh = tmp_path / "fresh"
+    fresh.mkdir()
+    (fresh / "notes.md").write_text("Second start.\n")
+    (source / "notes.md").unlink()
+    export_experiment(source, fresh)
+    assert "Second start." in (fresh / "report.md").read_text()
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "notes.md").write_text("x\n")
+    (other / "stray.txt").write_text("x\n")
+    with pytest.raises(RunnerError, match="neither empty nor an experiment folder"):
+        export_experiment(source, other)

@@ -458,3 +458,18 @@ def test_report_names_the_cpu_models_and_which_cells_ran_on_each(tmp_path):
     pd.DataFrame({"timesteps": [0], "fsr_train": [0.0], "fsr_test": [0.0]}).to_csv(running / "learning_curve.csv", index=False)
     (running / "result.json").write_text(json.dumps({"status": "running", "num_timesteps": 0, "total_timesteps": 3000}))
     assert "Not recorded (yet) for sac/seed_0." in section(build_report(out).read_text(), "Setup")
+
+
+def test_report_puts_the_hand_written_notes_under_its_title_verbatim(tmp_path):
+    """What no record says (a run folder lost with its machine, where its records went) is the folder's ``notes.md``."""
+    out = write_folder(tmp_path / "exp", "ood", "PuckMass-v0", (0.015, 0.045), ood_cells(3, [0.9, 0.8, 0.7], [0.1, 0.2, 0.3]))
+    assert "## Notes" not in build_report(out).read_text()
+    (out / "notes.md").write_text("  \n\n")  # blank: no section
+    assert "## Notes" not in build_report(out).read_text()
+    note = "- 2026-12-24 19:00 UTC: folder lost with the machine at 410k;\n  restarted from step 0 (`| a | table |` kept as is)."
+    (out / "notes.md").write_text(note + "\n")
+    report = build_report(out).read_text()
+    notes = section(report, "Notes")
+    assert note in notes and "not by the runner" in notes
+    # under the title, before the results
+    assert report.index("Cells finished:") < report.index("## Notes") < report.index("## What this shows")

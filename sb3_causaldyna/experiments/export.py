@@ -4,7 +4,7 @@ Long experiments run in a folder outside the repository (a fresh checkout must n
 while their curves are committed as they grow. ``export`` copies what a report is built from -- the
 experiment's ``experiment.json``, each cell's ``config.json``, ``result.json``, ``learning_curve.csv`` and
 ``sweep.csv``, its latest checkpoint's step and wall time (``last_checkpoint.json``, which times a running
-session), and the folder's ``model-error`` tables -- and rebuilds the report in the copy. It leaves out
+session), the folder's ``model-error`` tables and hand-written ``notes.md`` -- and rebuilds the report in the copy. It leaves out
 the checkpoints (models, replay buffers: hundreds of MB per cell) and, unless asked (``--with-logs``), the SB3
 logs. It reads the source without taking its lock (every record is written atomically, so a running experiment
 can be exported at any time: each record copied is one complete version of it; a log, appended line by line,
@@ -24,10 +24,10 @@ from sb3_causaldyna.experiments.analysis import MODEL_ERROR_FILE
 from sb3_causaldyna.experiments.control import RunnerError
 from sb3_causaldyna.experiments.milestones import LAST_CHECKPOINT_FILE, latest_checkpoint
 from sb3_causaldyna.experiments.records import read_experiment_record, read_json
-from sb3_causaldyna.experiments.report import build_report
+from sb3_causaldyna.experiments.report import NOTES_FILE, build_report
 
-#: Files of the experiment folder itself that are records.
-EXPERIMENT_RECORDS = ("experiment.json", f"{MODEL_ERROR_FILE}.csv", f"{MODEL_ERROR_FILE}.md")
+#: Files of the experiment folder itself that are records (the hand-written notes among them).
+EXPERIMENT_RECORDS = ("experiment.json", f"{MODEL_ERROR_FILE}.csv", f"{MODEL_ERROR_FILE}.md", NOTES_FILE)
 #: Files of a cell folder (``<method>/seed_<n>``) that are records.
 CELL_RECORDS = ("config.json", "result.json", "learning_curve.csv", "sweep.csv")
 #: The SB3 logger's CSV of each session of a cell (``--with-logs``): losses, entropy coefficient, model fits, training return.
@@ -54,7 +54,8 @@ def _check_destination(source: Path, destination: Path, record: dict) -> None:
     if dst == src or src in dst.parents or dst in src.parents:
         raise RunnerError(f"--to {destination} and --out {source} overlap: give a folder outside the experiment folder")
     previous = read_experiment_record(destination, "--to")  # refuses a file
-    if previous is None and (not destination.is_dir() or not any(destination.iterdir())):
+    # a new folder may hold the hand-written notes alone (written before the first export of a restarted run)
+    if previous is None and (not destination.is_dir() or all(p.name == NOTES_FILE for p in destination.iterdir())):
         return
     if previous is None:
         raise RunnerError(

@@ -2,7 +2,9 @@
 
 Built from the files on disk only (``experiment.json`` and every ``<algo>/seed_<k>/``), so it can be
 rebuilt at any time with ``causaldyna-experiment report --out <folder>``. Only finished cells enter
-the tables and the plots; unfinished or failed ones are listed.
+the tables and the plots; unfinished or failed ones are listed. What the files cannot say (a run folder lost
+with its machine and restarted from step 0, where the lost start's records went) is written by hand in the
+folder's :data:`NOTES_FILE`, which the report puts under its title, verbatim.
 
 Statistics: every "±" is the sample standard deviation over seeds (``ddof=1``) and every table gives
 n; CausalDyna and MBPO are compared on the protocol's headline measure (unseen FSR above the training
@@ -36,6 +38,8 @@ from sb3_causaldyna.experiments.milestones import latest_checkpoint, milestones_
 from sb3_causaldyna.experiments.records import read_cell_record, read_json
 from sb3_causaldyna.hyperparams.schema import GROUP_LABELS
 
+#: A hand-written Markdown file of an experiment folder (its history: a lost folder, a restart), put in the report as is.
+NOTES_FILE = "notes.md"
 #: Significance level of the report's sentences on what the comparison supports.
 ALPHA = 0.05
 
@@ -684,6 +688,15 @@ def _title_section(folder: _Folder) -> list[str]:
     return [*lines, "", f"Cells finished: {len(folder.done)} of {len(planned)}{started}.", ""]
 
 
+def _notes_section(out_dir: Path) -> list[str]:
+    """``Notes``: the folder's hand-written :data:`NOTES_FILE`, verbatim; nothing when it is missing or blank."""
+    path = out_dir / NOTES_FILE
+    text = path.read_text(encoding="utf-8").strip() if path.is_file() else ""
+    if not text:
+        return []
+    return ["## Notes", "", f"Written by hand beside the records (`{NOTES_FILE}`), not by the runner:", "", text, ""]
+
+
 def _findings_section(folder: _Folder, res: _Results, return_comparisons: dict[str, SeedComparison]) -> list[str]:
     """``What this shows``: what the folder supports, in plain sentences."""
     table, view, headline = res.table, folder.view, folder.view["headline"]
@@ -891,7 +904,7 @@ def build_report(out_dir: str | Path) -> Path:
     progress_lines, progress_figures = progress_section(folder.out_dir, unfinished, folder.env_id)
     figures += progress_figures
     learning = folder.view["learning"]
-    lines = [*_title_section(folder), *result_lines]
+    lines = [*_title_section(folder), *_notes_section(folder.out_dir), *result_lines]
     lines += milestones_section(folder.cells, learning, CURVE_TITLES.get(learning, learning))
     lines += ["## Figures", ""] + [f"![{Path(f).stem}]({Path(f).name})" for f in figures] + [""]
     lines += progress_lines
