@@ -9,8 +9,8 @@ import pytest
 from test_report import ood_cells, unbalanced_cells, write_folder
 
 from sb3_causaldyna.experiments import build_report
-from sb3_causaldyna.experiments.export import CELL_RECORDS, export_experiment
 from sb3_causaldyna.experiments.control import RunnerError
+from sb3_causaldyna.experiments.export import CELL_RECORDS, export_experiment
 from sb3_causaldyna.experiments.runner import main
 
 
