@@ -25,7 +25,6 @@ rule, one table per cell).
 from __future__ import annotations
 
 import argparse
-import json
 import re
 import shlex
 import sys
@@ -33,6 +32,8 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+
+from sb3_causaldyna.experiments.records import read_json
 
 #: The step column of SB3's logger.
 STEP = "time/total_timesteps"
@@ -56,10 +57,7 @@ def session_logs(cell: Path) -> list[tuple[int, Path]]:
 
 def session_starts(cell: Path) -> dict[int, int]:
     """The step each listed session resumed from (``result.json``'s ``sessions[k]["from_timesteps"]``)."""
-    path = cell / "result.json"
-    if not path.is_file():
-        return {}
-    sessions = json.loads(path.read_text()).get("sessions") or []
+    sessions = (read_json(cell / "result.json") or {}).get("sessions") or []
     return {k: int(s["from_timesteps"]) for k, s in enumerate(sessions) if s.get("from_timesteps") is not None}
 
 
@@ -75,14 +73,12 @@ def stitch(cell: Path) -> pd.DataFrame:
         frame = pd.read_csv(path)
         if STEP not in frame:
             raise SystemExit(f"{path}: no {STEP} column")
-        frames.append(frame.assign(session=k))
+        if len(frame):  # a session that logged nothing bounds no other
+            frames.append(frame.assign(session=k))
     listed = session_starts(cell)
     # the step each session starts after: as listed (its checkpoint), else just before its first logged step
     # (steps are whole numbers, so half a step below keeps that row in this session and out of the one before)
-    starts = [
-        float(listed[k]) if k in listed else (float(f[STEP].min()) - 0.5 if len(f) else np.inf)
-        for (k, _), f in zip(logs, frames, strict=True)
-    ]
+    starts = [float(listed.get(f["session"].iat[0], f[STEP].min() - 0.5)) for f in frames]
     kept = []
     for i, frame in enumerate(frames):
         end = starts[i + 1] if i + 1 < len(frames) else np.inf
@@ -97,11 +93,9 @@ def bins(log: pd.DataFrame, width: int, columns: tuple[str, ...]) -> pd.DataFram
     :param width: the bin width in env steps (at least 1).
     :param columns: the columns to average; one absent from the log gives an empty column.
     """
-    start = (log[STEP] // width) * width
-    grouped = log.assign(bin_start=start).groupby("bin_start", sort=True)
-    table = pd.DataFrame({"bin_start": sorted(start.unique())})
-    table["bin_end"] = table["bin_start"] + width
-    table["rows"] = grouped.size().to_numpy()
+    grouped = log.groupby((log[STEP] // width) * width, sort=True)
+    table = grouped.size().rename("rows").rename_axis("bin_start").reset_index()
+    table.insert(1, "bin_end", table["bin_start"] + width)
     for column in columns:
         table[column] = grouped[column].mean().to_numpy() if column in log else np.nan
     return table

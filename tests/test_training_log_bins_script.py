@@ -34,6 +34,9 @@ def test_stitch_drops_the_steps_a_resumed_session_redid(tmp_path):
     assert log["time/total_timesteps"].tolist() == [1000, 2000, 3000, 4000, 5000, 6000, 7000, 7500, 9000]
     assert log["session"].tolist() == [0, 0, 0, 1, 1, 1, 1, 10, 10]
     assert log["rollout/success_rate"].tolist() == [0.0, 0.0, 0.1, 0.2, 0.3, 0.4, 0.9, 0.5, 0.6]
+    # a session that logged no row (cut off before its first) bounds no other
+    write_session(tmp_path / "mbpo" / "seed_0", 5, [], [])
+    assert bench.stitch(tmp_path / "mbpo" / "seed_0").equals(log)
 
 
 def test_bins_average_each_column_and_leave_a_column_never_logged_empty(tmp_path):
