@@ -70,11 +70,17 @@ def stitch(cell: Path) -> pd.DataFrame:
     logs = session_logs(cell)
     frames = []
     for k, path in logs:
+        # a session that logged nothing bounds no other; SB3 writes the header with the first row, so a session cut
+        # off before its first dump left 0 bytes
+        if not path.stat().st_size:
+            continue
         frame = pd.read_csv(path)
         if STEP not in frame:
             raise SystemExit(f"{path}: no {STEP} column")
-        if len(frame):  # a session that logged nothing bounds no other
+        if len(frame):
             frames.append(frame.assign(session=k))
+    if not frames:  # no session logged a row: an empty log, as before any session ran
+        return pd.DataFrame({STEP: pd.Series(dtype=float), "session": pd.Series(dtype=int)})
     listed = session_starts(cell)
     # the step each session starts after: as listed (its checkpoint), else just before its first logged step
     # (steps are whole numbers, so half a step below keeps that row in this session and out of the one before)

@@ -34,9 +34,24 @@ def test_stitch_drops_the_steps_a_resumed_session_redid(tmp_path):
     assert log["time/total_timesteps"].tolist() == [1000, 2000, 3000, 4000, 5000, 6000, 7000, 7500, 9000]
     assert log["session"].tolist() == [0, 0, 0, 1, 1, 1, 1, 10, 10]
     assert log["rollout/success_rate"].tolist() == [0.0, 0.0, 0.1, 0.2, 0.3, 0.4, 0.9, 0.5, 0.6]
-    # a session that logged no row (cut off before its first) bounds no other
+    # a session that logged no row bounds no other: SB3 leaves 0 bytes when cut off before its first dump
     write_session(tmp_path / "mbpo" / "seed_0", 5, [], [])
     assert bench.stitch(tmp_path / "mbpo" / "seed_0").equals(log)
+    (tmp_path / "mbpo" / "seed_0" / "logs" / "session_6").mkdir()
+    (tmp_path / "mbpo" / "seed_0" / "logs" / "session_6" / "progress.csv").write_bytes(b"")
+    assert bench.stitch(tmp_path / "mbpo" / "seed_0").equals(log)
+
+
+def test_a_cell_whose_sessions_logged_nothing_gives_empty_bins(tmp_path):
+    bench = load_benchmark("training_log_bins")
+    cell = tmp_path / "mbpo" / "seed_0"
+    (cell / "logs" / "session_0").mkdir(parents=True)
+    (cell / "logs" / "session_0" / "progress.csv").write_bytes(b"")
+    write_session(cell, 1, [], [])
+    log = bench.stitch(cell)
+    assert len(log) == 0 and {"time/total_timesteps", "session"} <= set(log.columns)
+    table = bench.bins(log, 20_000, ("rollout/success_rate",))
+    assert len(table) == 0 and list(table.columns) == ["bin_start", "bin_end", "rows", "rollout/success_rate"]
 
 
 def test_bins_average_each_column_and_leave_a_column_never_logged_empty(tmp_path):
